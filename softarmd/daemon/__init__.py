@@ -1,0 +1,1 @@
+"""The softarm daemon process: configuration, start-up and the real-time loop."""
