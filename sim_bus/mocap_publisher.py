@@ -1,0 +1,89 @@
+"""MocapPublisher: puts pose samples on ``{prefix}/mocap/{body}`` like a mocap bridge would.
+
+It publishes exactly what it is given (noise, latency and dropout are modelled by the caller),
+giving each body its own sequence number, increasing by one per published sample.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import zenoh
+
+from softarmd.wire.codec import MIME, SCHEMA_POSE, encode_pose
+from softarmd.wire.keys import WireKeys
+
+
+class MocapPublisher:
+    def __init__(
+        self, session: zenoh.Session, keys: WireKeys, bodies: Sequence[str] | None = None
+    ) -> None:
+        self.bodies = tuple(keys.bodies if bodies is None else bodies)
+        for b in self.bodies:
+            keys.body_index(b)  # raises ValueError naming an unknown body
+        encoding = zenoh.Encoding(MIME).with_schema(SCHEMA_POSE)
+        # A late pose is worthless: never queue behind congestion, send without batching.
+        self._pubs = [
+            session.declare_publisher(
+                keys.mocap(b),
+                encoding=encoding,
+                congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.REAL_TIME,
+                express=True,
+            )
+            for b in self.bodies
+        ]
+        self._seq = [0] * len(self.bodies)
+
+    @property
+    def next_seq(self) -> tuple[int, ...]:
+        """Sequence number each body's next sample will carry."""
+        return tuple(self._seq)
+
+    def publish(
+        self,
+        positions: np.ndarray,
+        quats: np.ndarray,
+        t_source_ns: int,
+        mask: np.ndarray | None = None,
+    ) -> None:
+        """Publish one frame: positions (nb, 3) m, quats (nb, 4) w, x, y, z, source time
+        CLOCK_REALTIME ns. ``mask`` (nb,) bool publishes only the selected bodies (dropout).
+
+        Raises ValueError on wrong shapes or non-finite values (strict JSON has no NaN).
+        """
+        nb = len(self.bodies)
+        p = np.asarray(positions, dtype=float)
+        q = np.asarray(quats, dtype=float)
+        if p.shape != (nb, 3) or q.shape != (nb, 4):
+            raise ValueError(
+                f"positions must be ({nb}, 3) and quats ({nb}, 4), got {p.shape} and {q.shape}"
+            )
+        if mask is not None and np.shape(mask) != (nb,):
+            raise ValueError(f"mask must be ({nb},), got {np.shape(mask)}")
+        send = np.ones(nb, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        bad = send & ~(np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1))
+        if bad.any():  # check the whole frame first: never publish half of it
+            names = [b for b, x in zip(self.bodies, bad, strict=True) if x]
+            raise ValueError(f"non-finite pose for bodies {names}")
+        t = int(t_source_ns)
+        p_rows, q_rows = p.tolist(), q.tolist()
+        for i, body in enumerate(self.bodies):
+            if send[i]:
+                self._pubs[i].put(encode_pose(body, self._seq[i], t, p_rows[i], q_rows[i]))
+                self._seq[i] += 1
+
+    def close(self) -> None:
+        for pub in self._pubs:
+            try:
+                pub.undeclare()
+            except Exception:
+                pass  # session already closed
+        self._pubs = []
+
+    def __enter__(self) -> MocapPublisher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,1 @@
+"""Command-line entry points of softarm (console scripts declared in pyproject.toml)."""

@@ -1,0 +1,132 @@
+"""MocapSubscriber: latest valid pose per rigid body, for the 500 Hz control loop.
+
+Samples are decoded and validated in the Zenoh callback thread; the loop copies the latest
+accepted pose of every body out of preallocated arrays with :meth:`MocapSubscriber.read_into`,
+which allocates nothing and holds a lock only for the few array copies.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import zenoh
+
+from softarmd.wire.codec import PoseDecoder
+from softarmd.wire.keys import WireKeys
+
+
+class MocapSubscriber:
+    """Subscribes to ``{prefix}/mocap/{body}`` for each of ``bodies`` (row order = given order).
+
+    Until a body has a valid sample its row reads seq = -1, t_ns = 0, position 0 and the
+    identity quaternion. Rejected samples are counted in ``decoder.rejected`` by reason.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: WireKeys,
+        bodies: Sequence[str] | None = None,
+        stale_s: float = 0.05,
+    ) -> None:
+        bodies = tuple(keys.bodies if bodies is None else bodies)
+        for b in bodies:
+            keys.body_index(b)  # raises ValueError naming an unknown body
+        self.bodies = bodies
+        self.decoder = PoseDecoder(bodies, stale_s)
+        nb = len(bodies)
+        self._pos = np.zeros((nb, 3))
+        self._quat = np.zeros((nb, 4))
+        self._quat[:, 0] = 1.0
+        self._t_ns = np.zeros(nb, dtype=np.int64)
+        self._seq = np.full(nb, -1, dtype=np.int64)
+        self._rx_mono_ns = np.zeros(nb, dtype=np.int64)
+        self._latency_ns = np.zeros(nb, dtype=np.int64)
+        self._received = np.zeros(nb, dtype=np.int64)
+        self._lock = threading.Lock()  # guards the arrays: held only for copies
+        self._decode_lock = threading.Lock()  # guards decoder state across callback threads
+        self._subs = []
+        try:
+            for i, b in enumerate(bodies):
+                self._subs.append(session.declare_subscriber(keys.mocap(b), self._callback(i)))
+        except Exception:
+            self.close()
+            raise
+
+    def _callback(self, i: int):
+        decode = self.decoder.decode
+        decode_lock = self._decode_lock
+        lock = self._lock
+        pos, quat, t_arr, seq_arr = self._pos, self._quat, self._t_ns, self._seq
+        rx_arr, lat_arr, received = self._rx_mono_ns, self._latency_ns, self._received
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            rx_mono = time.monotonic_ns()
+            rx_wall = time.time_ns()
+            try:
+                payload = sample.payload.to_bytes()
+            except Exception:
+                payload = b""  # counted as malformed by the decoder
+            with decode_lock:
+                s = decode(payload, rx_wall, i)
+            if s is None:
+                return
+            with lock:
+                pos[i] = s.p_m
+                quat[i] = s.q_wxyz
+                t_arr[i] = s.t_ns
+                seq_arr[i] = s.seq
+                rx_arr[i] = rx_mono
+                lat_arr[i] = rx_wall - s.t_ns
+                received[i] += 1
+
+        return on_sample
+
+    def read_into(
+        self,
+        out_pos: np.ndarray,
+        out_quat: np.ndarray,
+        out_t_ns: np.ndarray,
+        out_seq: np.ndarray,
+        *,
+        out_rx_mono_ns: np.ndarray | None = None,
+        out_latency_ns: np.ndarray | None = None,
+    ) -> None:
+        """Copy the latest valid pose of every body into caller-owned arrays.
+
+        Shapes: (nb, 3) m, (nb, 4) quaternion w, x, y, z, (nb,) source CLOCK_REALTIME ns,
+        (nb,) seq (-1 = nothing received yet). Optional: (nb,) CLOCK_MONOTONIC ns at receipt
+        (age = monotonic_ns() - rx), and (nb,) receive-minus-source wall-clock latency in ns.
+        One consistent snapshot; no allocation.
+        """
+        with self._lock:
+            np.copyto(out_pos, self._pos)
+            np.copyto(out_quat, self._quat)
+            np.copyto(out_t_ns, self._t_ns)
+            np.copyto(out_seq, self._seq)
+            if out_rx_mono_ns is not None:
+                np.copyto(out_rx_mono_ns, self._rx_mono_ns)
+            if out_latency_ns is not None:
+                np.copyto(out_latency_ns, self._latency_ns)
+
+    def received_counts(self) -> np.ndarray:
+        """Accepted samples per body since start (a fresh array; not for the control loop)."""
+        with self._lock:
+            return self._received.copy()
+
+    def close(self) -> None:
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass  # session already closed
+        self._subs = []
+
+    def __enter__(self) -> MocapSubscriber:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
