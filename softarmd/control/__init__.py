@@ -1,0 +1,21 @@
+"""Adaptive terminal sliding mode control (paper eq. 5-15), the ID benchmark, allocation."""
+
+from softarmd.control.allocation import saturate_pressures
+from softarmd.control.controller import (
+    AdaptiveGains,
+    Controller,
+    ControllerState,
+    InverseDynamicsGains,
+    StepResult,
+)
+from softarmd.control.laws import LAWS
+
+__all__ = [
+    "LAWS",
+    "AdaptiveGains",
+    "Controller",
+    "ControllerState",
+    "InverseDynamicsGains",
+    "StepResult",
+    "saturate_pressures",
+]

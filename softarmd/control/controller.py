@@ -1,0 +1,233 @@
+"""The compiled control step and its explicit adaptive state.
+
+`Controller` owns one compiled library holding every law (AC in task and curvature space, ID),
+preallocated input/output buffers, and the adaptive state (a_hat, b_hat) as plain arrays that
+can be snapshotted and restored (`state()` / `restore()`). A control cycle is `step()`: copy the
+measurement in, one compiled call (law, allocation, adaptation), copy the state back, saturate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+
+import numpy as np
+
+from softarmd.control.laws import GAIN_FIELDS, LAWS, build_law
+from softarmd.model.codegen import CompiledLibrary, FastCall
+from softarmd.model.dynamics import ArmExpressions
+from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams, CoefficientLayout
+
+# Reference payload used to scale the payload columns' adaptation gains and bounds [kg].
+PAYLOAD_REFERENCE_KG = 0.05
+PAYLOAD_MAX_KG = 0.15
+
+
+@dataclass(frozen=True)
+class AdaptiveGains:
+    """AC gains. Lambda, alpha, K_D are the paper's; the rest the paper leaves open."""
+
+    Lambda: float = 6.3
+    alpha: float = 0.75
+    K_D: float = 0.03
+    boundary: float = 0.02  # boundary-layer thickness Phi of s [rad/s]
+    Psi: float = 0.05  # b_hat adaptation gain
+    b_max: float = 0.05  # b_hat ceiling [N m]
+    sig_eps: float = 2e-3  # smoothing of sig^alpha near e = 0 [m or rad]
+    gamma_inertial: float = 5.0  # relative adaptation rates, Gamma_i = rate * a_nom_i^2
+    gamma_gravity: float = 200.0
+    gamma_stiffness: float = 200.0
+    gamma_damping: float = 20.0
+    gamma_payload: float = 200.0
+    coeff_min: float = 0.2  # projection bounds as multiples of the nominal coefficient
+    coeff_max: float = 5.0
+
+    def validate(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, int | float) and math.isfinite(v)):
+                raise ValueError(f"gains.{f.name}: must be a finite number, got {v!r}")
+        if not 0.5 < self.alpha < 1.0:
+            raise ValueError(f"gains.alpha: must be in (0.5, 1), got {self.alpha}")
+        for name in ("Lambda", "boundary", "sig_eps"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"gains.{name}: must be > 0, got {getattr(self, name)}")
+        for f in fields(self):
+            if f.name not in ("alpha",) and getattr(self, f.name) < 0:
+                raise ValueError(f"gains.{f.name}: must be >= 0, got {getattr(self, f.name)}")
+        if not 0 < self.coeff_min <= 1 <= self.coeff_max:
+            raise ValueError("gains.coeff_min/coeff_max: need 0 < coeff_min <= 1 <= coeff_max")
+
+
+@dataclass(frozen=True)
+class InverseDynamicsGains:
+    Kp: float = 12.0  # the paper's benchmark gains
+    Kd: float = 4.5
+
+    def validate(self) -> None:
+        for name in ("Kp", "Kd"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"gains.{name}: must be a finite number >= 0, got {v!r}")
+
+
+@dataclass(frozen=True)
+class ControllerState:
+    """Adaptive state: an explicit value, logged, snapshotted and restored as a whole."""
+
+    a_hat: np.ndarray
+    b_hat: np.ndarray
+
+
+@dataclass
+class StepResult:
+    """Views into the controller's output buffers, valid until the next step()."""
+
+    p_bar: np.ndarray
+    s: np.ndarray
+    tau: np.ndarray
+    x: np.ndarray
+    saturated: bool = False
+    finite: bool = True
+    error_norm: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+class Controller:
+    """AC (task or curvature space) and the ID benchmark on one compiled library."""
+
+    def __init__(self, nominal: ArmParams, *, mass_at: str = "centroid",
+                 payload_columns: bool = False, dt: float = 1 / 500,
+                 p_max_bar: float = PRESSURE_LIMIT_BAR,
+                 gains: AdaptiveGains | None = None,
+                 id_gains: InverseDynamicsGains | None = None,
+                 jac_damping: float = 0.02, act_damping: float = 0.02,
+                 p_offset_bar: float = 0.0) -> None:
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt: must be > 0, got {dt!r}")
+        self.nominal = nominal
+        self.layout = CoefficientLayout.build(nominal.n, payload_columns)
+        self.n, self.nq, self.r = nominal.n, 2 * nominal.n, self.layout.size
+        self.n_chambers = nominal.n_chambers
+        # The laws depend on the nominal kinematics and actuator gains only (a_hat carries the
+        # rest), but the nominal parameters are cheap to include in the key.
+        desc = f"laws|{nominal.key()}|{mass_at}|{payload_columns}"
+        self.library = CompiledLibrary(f"laws{self.n}{mass_at[0]}", desc,
+                                       lambda: self._build(mass_at))
+        nq, r = self.nq, self.r
+        self.q, self.dq = np.zeros(nq), np.zeros(nq)
+        self.ref_task, self.ref_q = np.zeros(9), np.zeros(3 * nq)
+        self.a_hat, self.b_hat = np.zeros(r), np.zeros(nq)
+        self._gains = {law: np.zeros(len(GAIN_FIELDS)) for law in LAWS}
+        self.adapt = np.zeros(3 * r)
+        self.p_bar = np.zeros(self.n_chambers)
+        self._a_next, self._b_next = np.zeros(r), np.zeros(nq)
+        self.s, self.tau, self.x, self.aux = np.zeros(nq), np.zeros(nq), np.zeros(3), np.zeros(3)
+        self._calls = {}
+        for law in LAWS:
+            ref = self.ref_task if law.endswith("task") else self.ref_q
+            self._calls[law] = FastCall(
+                self.library[law],
+                [self.q, self.dq, ref, self.a_hat, self.b_hat, self._gains[law], self.adapt],
+                [self.p_bar, self._a_next, self._b_next, self.s, self.tau, self.x, self.aux])
+        self.law = "ac_task"
+        self.dt = dt
+        self.p_max_bar = min(p_max_bar, PRESSURE_LIMIT_BAR)
+        self._fixed = {"dt": dt, "p_max": self.p_max_bar, "jac_damping": jac_damping,
+                       "act_damping": act_damping, "p_offset": p_offset_bar}
+        self.a_nominal = self.layout.values(nominal)
+        self.set_gains(gains or AdaptiveGains(), id_gains or InverseDynamicsGains())
+        self.reset_adaptation()
+        self.result = StepResult(self.p_bar, self.s, self.tau, self.x)
+
+    def _build(self, mass_at: str) -> list:
+        ex = ArmExpressions.build(self.nominal, "pcc", mass_at)
+        return [build_law(law, ex, self.layout) for law in LAWS]
+
+    # -- configuration (not real-time) ---------------------------------------------------------
+    def set_gains(self, gains: AdaptiveGains | None = None,
+                  id_gains: InverseDynamicsGains | None = None) -> None:
+        if gains is not None:
+            gains.validate()
+            self.gains = gains
+        if id_gains is not None:
+            id_gains.validate()
+            self.id_gains = id_gains
+        values = {**asdict(self.gains), **asdict(self.id_gains), **self._fixed, "adapt_on": 1.0}
+        for law, vec in self._gains.items():
+            for i, name in enumerate(GAIN_FIELDS):
+                vec[i] = values[name]
+            if law == "id_task":
+                vec[GAIN_FIELDS.index("adapt_on")] = 0.0
+        self._set_adaptation_bounds()
+
+    def _set_adaptation_bounds(self) -> None:
+        g, r, lay = self.gains, self.r, self.layout
+        a_ref = self.a_nominal.copy()
+        ref_payload = self.layout.values(self.nominal.with_payload(PAYLOAD_REFERENCE_KG))
+        max_payload = self.layout.values(self.nominal.with_payload(PAYLOAD_MAX_KG))
+        gamma, lo, hi = np.zeros(r), np.zeros(r), np.zeros(r)
+        n = self.n
+        for i, name in enumerate(lay.names):
+            if name.startswith("mp"):
+                a_ref[i] = ref_payload[i]
+                gamma[i], lo[i], hi[i] = g.gamma_payload, 0.0, max_payload[i]
+                continue
+            if name.startswith("ks"):
+                rate = g.gamma_stiffness
+            elif name.startswith("kd"):
+                rate = g.gamma_damping
+            elif name.count("L") == 2 or "^2" in name:
+                rate = g.gamma_inertial
+            else:
+                rate = g.gamma_gravity
+            gamma[i], lo[i], hi[i] = rate, g.coeff_min * a_ref[i], g.coeff_max * a_ref[i]
+        del n
+        self.adapt[:r] = gamma * a_ref**2
+        self.adapt[r:2 * r] = lo
+        self.adapt[2 * r:] = hi
+
+    def select(self, law: str) -> None:
+        if law not in LAWS:
+            raise ValueError(f"law: must be one of {LAWS}, got {law!r}")
+        self.law = law
+
+    def reset_adaptation(self) -> None:
+        """a_hat back to the nominal coefficients (payload columns to 0), b_hat to 0."""
+        self.a_hat[:] = self.a_nominal
+        self.b_hat[:] = 0.0
+
+    def state(self) -> ControllerState:
+        return ControllerState(self.a_hat.copy(), self.b_hat.copy())
+
+    def restore(self, state: ControllerState) -> None:
+        a, b = np.asarray(state.a_hat, float), np.asarray(state.b_hat, float)
+        if a.shape != self.a_hat.shape or b.shape != self.b_hat.shape:
+            raise ValueError(f"state: expected a_hat {self.a_hat.shape}, b_hat {self.b_hat.shape}")
+        if not (np.isfinite(a).all() and np.isfinite(b).all()):
+            raise ValueError("state: a_hat and b_hat must be finite")
+        self.a_hat[:] = a
+        self.b_hat[:] = b
+
+    def with_gains(self, **changes: float) -> AdaptiveGains:
+        return replace(self.gains, **changes)
+
+    # -- the real-time path ----------------------------------------------------------------------
+    def step(self, q: np.ndarray, dq: np.ndarray, ref: np.ndarray) -> StepResult:
+        """One control cycle. `ref` is (x_d, x_d', x_d'') [base frame] for the task-space laws,
+        (q_d, q_d', q_d'') for curvature space. Returns views valid until the next call."""
+        np.copyto(self.q, q)
+        np.copyto(self.dq, dq)
+        np.copyto(self.ref_q if self.law == "ac_curvature" else self.ref_task, ref)
+        self._calls[self.law]()
+        res = self.result
+        aux = self.aux
+        # The compiled law clips p to [0, p_max] with NaN -> 0 and flags non-finite outputs;
+        # a non-finite step must not poison the adaptive state.
+        res.finite = aux[2] > 0.5
+        if res.finite:
+            np.copyto(self.a_hat, self._a_next)
+            np.copyto(self.b_hat, self._b_next)
+        res.saturated = aux[0] > 0.5
+        res.error_norm = aux[1]
+        return res

@@ -1,0 +1,163 @@
+"""Control laws as CasADi expressions: adaptive terminal sliding mode (AC), inverse dynamics (ID).
+
+Every law has one signature, so the daemon can swap them without branching:
+    (q, dq, ref, a_hat, b_hat, gains, adapt) -> (p, a_next, b_next, s, tau, x, aux)
+with ref = (x_d, x_d', x_d'') in the base frame for task space, (q_d, q_d', q_d'') for curvature
+space; gains packed as GAIN_FIELDS; adapt = (Gamma, a_min, a_max), each r long; aux =
+(saturated, |e|, finite), finite = 1 when every output is finite. The adaptation is integrated
+inside the law (explicit Euler over dt), so a control cycle is one compiled call.
+
+Where the paper is silent or singular we decide as follows:
+- sig^alpha(e) = |e|^alpha sign(e) has an unbounded slope at e = 0, and eq. 5/14 need it
+  (|e|^(alpha-1)). We use the smooth sig_eps(e) = e (e^2 + eps^2)^((alpha-1)/2), which equals
+  sig^alpha for |e| >> eps, and its exact derivative for the q''_r term, so q''_r stays the time
+  derivative of q'_r (as the stability argument assumes) and is bounded by eps^(alpha-1).
+- Jacobian and actuation matrix lose rank at theta = 0: damped pseudo-inverses.
+- phi errors (curvature space) wrap to (-pi, pi].
+- sat(s / Phi) replaces sign(s) in the control law, and the boundary layer s_Delta drives both
+  adaptation laws (paper, after eq. 10).
+- a_hat is projected onto [a_min, a_max] after each step (physically meaningful coefficients),
+  b_hat onto [0, b_max].
+- Anti-windup: while any chamber saturates, the adaptation is frozen (rates still reported), so
+  a_hat cannot grow to explain a torque the valves could not deliver.
+- ID is the paper's benchmark: task-space PD on the nominal model (tau = Y(q, q', q', q''_cmd)
+  a_nom), with the null-space damping term -(I - J^+ J) Kd q' of the authors' implementation so
+  the redundant fourth degree of freedom does not drift.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+
+from softarmd.control.allocation import allocate, damped_pinv, is_finite
+from softarmd.model.dynamics import ArmExpressions
+from softarmd.model.params import CoefficientLayout
+
+GAIN_FIELDS = ("Lambda", "alpha", "K_D", "boundary", "Psi", "sig_eps", "dt", "p_max",
+               "jac_damping", "act_damping", "p_offset", "b_max", "Kp", "Kd", "adapt_on")
+LAWS = ("ac_task", "ac_curvature", "id_task")
+
+
+@dataclass
+class LawSymbols:
+    q: ca.SX
+    dq: ca.SX
+    ref: ca.SX
+    a_hat: ca.SX
+    b_hat: ca.SX
+    gains: ca.SX
+    adapt: ca.SX
+
+    def inputs(self) -> list[ca.SX]:
+        return [self.q, self.dq, self.ref, self.a_hat, self.b_hat, self.gains, self.adapt]
+
+
+INPUT_NAMES = ["q", "dq", "ref", "a_hat", "b_hat", "gains", "adapt"]
+OUTPUT_NAMES = ["p", "a_next", "b_next", "s", "tau", "x", "aux"]
+
+
+def _gain(gains: ca.SX, name: str) -> ca.SX:
+    return gains[GAIN_FIELDS.index(name)]
+
+
+def sig(e: ca.SX, alpha: ca.SX, eps: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """Smoothed sig^alpha(e) and its derivative, elementwise."""
+    r2 = e * e + eps * eps
+    val = e * r2 ** ((alpha - 1) / 2)
+    slope = r2 ** ((alpha - 3) / 2) * (alpha * e * e + eps * eps)
+    return val, slope
+
+
+def sat(x: ca.SX) -> ca.SX:
+    return ca.fmin(ca.fmax(x, -1), 1)
+
+
+def wrap_angle(x: ca.SX) -> ca.SX:
+    return ca.atan2(ca.sin(x), ca.cos(x))
+
+
+def _symbols(ex: ArmExpressions, nref: int, r: int) -> LawSymbols:
+    # q, dq are the model's own symbols: the regressor and kinematics are built on them.
+    return LawSymbols(ex.q, ex.dq, ca.SX.sym("ref", nref),
+                      ca.SX.sym("a_hat", r), ca.SX.sym("b_hat", 2 * ex.n),
+                      ca.SX.sym("gains", len(GAIN_FIELDS)), ca.SX.sym("adapt", 3 * r))
+
+
+def _jdot_times(ex: ArmExpressions, J: ca.SX, vec: ca.SX) -> ca.SX:
+    """J'(q, q') vec for a vector `vec` held constant: d(J vec)/dq . q'."""
+    c = ca.SX.sym("c", vec.shape[0])
+    return ca.substitute(ca.jtimes(J @ c, ex.q, ex.dq), c, vec)
+
+
+def _adaptive_tail(ex: ArmExpressions, sym: LawSymbols, layout: CoefficientLayout,
+                   dq_r: ca.SX, ddq_r: ca.SX, x: ca.SX, err_norm: ca.SX) -> list[ca.SX]:
+    g = sym.gains
+    r = layout.size
+    s = ex.dq - dq_r
+    phi_b = _gain(g, "boundary")
+    sat_s = sat(s / phi_b)
+    s_delta = s - phi_b * sat_s
+    Y = ex.regressor(dq_r, ddq_r, layout)
+    tau = Y @ sym.a_hat - _gain(g, "K_D") * s - sym.b_hat * sat_s  # eq. 9 with sat for sign
+    p, saturated = allocate(tau, ex.actuation(), [sg.chambers for sg in ex.params.segments],
+                            _gain(g, "act_damping"), _gain(g, "p_max"), _gain(g, "p_offset"))
+    gamma, a_min, a_max = sym.adapt[:r], sym.adapt[r:2 * r], sym.adapt[2 * r:]
+    a_dot = -gamma * (Y.T @ s_delta)  # eq. 10 with the boundary layer
+    b_dot = _gain(g, "Psi") * ca.fabs(s_delta)
+    run = _gain(g, "adapt_on") * (1 - saturated) * _gain(g, "dt")
+    a_next = ca.fmin(ca.fmax(sym.a_hat + run * a_dot, a_min), a_max)
+    b_next = ca.fmin(ca.fmax(sym.b_hat + run * b_dot, 0), _gain(g, "b_max"))
+    return [p, a_next, b_next, s, tau, x, _aux(saturated, err_norm, [p, a_next, b_next, tau])]
+
+
+def _aux(saturated: ca.SX, err_norm: ca.SX, checked: list[ca.SX]) -> ca.SX:
+    total = sum((ca.sum1(ca.fabs(c)) for c in checked), err_norm)
+    return ca.vertcat(saturated, err_norm, is_finite(total))
+
+
+def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout) -> ca.Function:
+    """One control law as a CasADi Function with the common signature."""
+    if name not in LAWS:
+        raise ValueError(f"law: must be one of {LAWS}, got {name!r}")
+    nq, r = 2 * ex.n, layout.size
+    task = name.endswith("task")
+    sym = _symbols(ex, 9 if task else 3 * nq, r)
+    g = sym.gains
+    q, dq = ex.q, ex.dq
+    ref = sym.ref
+    alpha, eps, lam = _gain(g, "alpha"), _gain(g, "sig_eps"), _gain(g, "Lambda")
+    x = ex.tip()
+    J = ex.tip_jacobian()
+    if task:
+        x_d, v_d, a_d = ref[0:3], ref[3:6], ref[6:9]
+        e = x_d - x
+        Jp = damped_pinv(J, _gain(g, "jac_damping"))
+        xdot = J @ dq
+        err_norm = ca.norm_2(e)
+    else:
+        q_d, v_d, a_d = ref[0:nq], ref[nq:2 * nq], ref[2 * nq:]
+        e = q_d - q
+        e = ca.vertcat(*[wrap_angle(e[i]) if i % 2 == 0 else e[i] for i in range(nq)])
+        err_norm = ca.norm_2(e)
+    if name == "id_task":
+        Kp, Kd = _gain(g, "Kp"), _gain(g, "Kd")
+        acc = a_d + Kd * (v_d - xdot) + Kp * e - _jdot_times(ex, J, dq)
+        ddq_cmd = Jp @ acc - (ca.SX.eye(nq) - Jp @ J) @ (Kd * dq)
+        tau = ex.regressor(dq, ddq_cmd, layout) @ sym.a_hat
+        p, saturated = allocate(tau, ex.actuation(), [sg.chambers for sg in ex.params.segments],
+                                _gain(g, "act_damping"), _gain(g, "p_max"), _gain(g, "p_offset"))
+        outs = [p, sym.a_hat, sym.b_hat, ca.SX.zeros(nq), tau, x,
+                _aux(saturated, err_norm, [p, tau])]
+    else:
+        s_e, ds_e = sig(e, alpha, eps)
+        if task:
+            dq_r = Jp @ (v_d + lam * s_e)  # eq. 14
+            ddq_r = Jp @ (a_d + lam * ds_e * (v_d - xdot) - _jdot_times(ex, J, dq_r))
+        else:
+            dq_r = v_d + lam * s_e  # eq. 5
+            ddq_r = a_d + lam * ds_e * (v_d - dq)
+        outs = _adaptive_tail(ex, sym, layout, dq_r, ddq_r, x, err_norm)
+    return ca.Function(name, sym.inputs(), [ca.densify(o) for o in outs], INPUT_NAMES,
+                       OUTPUT_NAMES)
