@@ -1,0 +1,350 @@
+"""python-can driver for the proportional-valve manifold node (protocol: docs/protocol.md).
+
+The daemon calls `write` once per control cycle and `poll` once per cycle with its
+monotonic clock. Both are non-blocking and never raise on bus trouble: failed sends,
+full transmit queues, bus-off, error frames, unknown or malformed frames are counted in
+`counters` (and the last exception kept in `last_error`) for telemetry to report.
+Interface and channel come from `ValveBusConfig` only (socketcan/vcan0 on Linux hosts,
+python-can "virtual" in-process).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from types import TracebackType
+
+import can
+import numpy as np
+
+from drivers import protocol
+from drivers.bus_errors import ERROR_COUNTER_NAMES, count_error_frame, tx_failure_counter
+from drivers.crc8 import data_id_seed
+from drivers.feedback_decoder import (
+    StatusFields,
+    crc_ok,
+    decode_status,
+    pressure,
+    pressures_into,
+)
+from drivers.protocol import (
+    CHANNELS_PER_BANK,
+    COUNTER_MASK,
+    FRAME_DLC,
+    PROTOCOL_VERSION,
+    VENT_FLAG,
+    Fault,
+    NodeState,
+    VentReason,
+)
+from drivers.setpoint_encoder import SetpointEncoder
+
+COUNTER_NAMES: tuple[str, ...] = (
+    "tx_ok",
+    "tx_errors",
+    "tx_queue_full",
+    "tx_bus_down",
+    "rx_frames",
+    "rx_errors",
+    "rx_backlog",  # poll stopped at MAX_FRAMES_PER_POLL with frames left
+    *ERROR_COUNTER_NAMES,
+    "unknown_frames",
+    "foreign_setpoints",  # someone else sends setpoints to our node: two masters
+    "malformed_frames",
+    "crc_errors",
+    "sequence_errors",  # node frame counter did not advance by 1: frames lost
+    "version_mismatch",
+    "feedback_frames",
+    "heartbeats",
+)
+
+MAX_FRAMES_PER_POLL = 256  # bounds poll time; ~100x the node's frames per 2 ms cycle
+
+
+@dataclass(frozen=True)
+class ValveBusConfig:
+    interface: str = "virtual"
+    channel: str = "softarm0"
+    n_chambers: int = 6
+    node_id: int = 1
+    limit_bar: float = 1.2
+    heartbeat_timeout_s: float = 0.2
+    bitrate: int | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.interface, str) or not self.interface:
+            raise ValueError(f"interface must be a python-can interface name, got "
+                             f"{self.interface!r}")
+        if not isinstance(self.channel, str) or not self.channel:
+            raise ValueError(f"channel must be a non-empty string, got {self.channel!r}")
+        protocol.n_banks(self.n_chambers)
+        protocol.base_id(self.node_id)
+        protocol.check_limit_bar(self.limit_bar)
+        t = self.heartbeat_timeout_s
+        if not isinstance(t, int | float) or not math.isfinite(t) or t <= 0:
+            raise ValueError(f"heartbeat_timeout_s must be a positive number, got {t!r}")
+        if self.bitrate is not None and (not isinstance(self.bitrate, int) or self.bitrate <= 0):
+            raise ValueError(f"bitrate must be None or a positive int, got {self.bitrate!r}")
+
+
+class _TxStream:
+    """One setpoint ID: its preallocated frame and alive counter."""
+
+    __slots__ = ("count", "counter", "msg", "seed", "start")
+
+    def __init__(self, can_id: int, start: int, count: int) -> None:
+        # python-can serialises msg.data inside send() (socketcan packs it, virtual
+        # copies it), so one Message per ID is reused every cycle.
+        self.msg = can.Message(arbitration_id=can_id, is_extended_id=False,
+                               data=bytearray(FRAME_DLC))
+        self.seed = data_id_seed(can_id)
+        self.start = start
+        self.count = count
+        self.counter = 0  # value the next frame carries; advanced only when sent
+
+
+_FEEDBACK, _GRIPPER_FEEDBACK, _STATUS = range(3)
+
+
+class _RxStream:
+    __slots__ = ("bank", "count", "kind", "last_counter", "seed", "start")
+
+    def __init__(self, kind: int, can_id: int, bank: int = 0, start: int = 0,
+                 count: int = 0) -> None:
+        self.kind = kind
+        self.seed = data_id_seed(can_id)
+        self.bank = bank
+        self.start = start
+        self.count = count
+        self.last_counter = -1
+
+
+class ValveDriver:
+    """Setpoints out, measured pressures and node status in, for one manifold node."""
+
+    def __init__(self, cfg: ValveBusConfig, bus: can.BusABC | None = None) -> None:
+        lay = protocol.layout()  # loads and checks the DBC: once, at start-up
+        self.cfg = cfg
+        self.ids = protocol.node_ids(cfg.node_id, cfg.n_chambers)
+        self._encoder = SetpointEncoder(cfg.limit_bar)
+        self._scale_bar = lay.pressure_scale_bar
+        self._n = cfg.n_chambers
+        self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
+        self.last_error: BaseException | None = None
+
+        self._banks = [
+            _TxStream(can_id, b * CHANNELS_PER_BANK,
+                      min(CHANNELS_PER_BANK, cfg.n_chambers - b * CHANNELS_PER_BANK))
+            for b, can_id in enumerate(self.ids.setpoint)
+        ]
+        self._gripper = _TxStream(self.ids.gripper_setpoint, 0, 1)
+        self._tx = (*self._banks, self._gripper)
+        self._tx_ids = frozenset(s.msg.arbitration_id for s in self._tx)
+        self._gripper_value = [0.0]
+
+        self._rx: dict[int, _RxStream] = {
+            can_id: _RxStream(_FEEDBACK, can_id, b, s.start, s.count)
+            for b, (can_id, s) in enumerate(zip(self.ids.feedback, self._banks, strict=True))
+        }
+        self._rx[self.ids.gripper_feedback] = _RxStream(_GRIPPER_FEEDBACK,
+                                                        self.ids.gripper_feedback)
+        self._rx[self.ids.status] = _RxStream(_STATUS, self.ids.status)
+
+        self.measured_bar = np.full(cfg.n_chambers, np.nan)
+        self.measured_gripper_bar = math.nan
+        self.node_reports_vented = True  # Vented flag of the latest feedback frame
+        self._feedback_ns = [-1] * len(self._banks)
+        self._heartbeat_ns = -1
+        self._status: StatusFields | None = None
+
+        self._owns_bus = bus is None
+        if bus is None:
+            kwargs = {} if cfg.bitrate is None else {"bitrate": cfg.bitrate}
+            try:
+                bus = can.Bus(interface=cfg.interface, channel=cfg.channel, **kwargs)
+            except (can.CanError, OSError, ValueError, ImportError) as exc:
+                raise can.CanInitializationError(
+                    f"cannot open CAN interface {cfg.interface!r} channel {cfg.channel!r}: {exc}"
+                ) from exc
+        self._bus = bus
+        self._closed = False
+
+    # ---- transmit -------------------------------------------------------------------
+
+    def write(self, pressures_bar: np.ndarray, gripper_bar: float = 0.0) -> None:
+        """Send one setpoint frame per bank and the gripper frame.
+
+        Values are sanitised by the setpoint encoder (NaN/inf/negative -> 0, above
+        `limit_bar` -> `limit_bar`). A wrong shape or a non-numeric value raises
+        ValueError and sends nothing (the node vents on its watchdog).
+        """
+        if isinstance(pressures_bar, np.ndarray):
+            if pressures_bar.shape != (self._n,):
+                raise ValueError(f"pressures_bar has shape {pressures_bar.shape}, expected "
+                                 f"({self._n},) for n_chambers={self._n}")
+            values = pressures_bar.tolist()
+        else:
+            try:
+                values = list(pressures_bar)
+            except TypeError:
+                raise ValueError(f"pressures_bar must be a 1-D array of {self._n} floats, got "
+                                 f"{type(pressures_bar).__name__}") from None
+            if len(values) != self._n:
+                raise ValueError(f"pressures_bar has {len(values)} values, expected {self._n}")
+        self._gripper_value[0] = gripper_bar
+        enc = self._encoder
+        try:
+            # Encode every frame before sending any, so bad input sends nothing.
+            for s in self._banks:
+                enc.encode_into(s.msg.data, values, s.start, s.count, s.counter, False, s.seed)
+            g = self._gripper
+            enc.encode_into(g.msg.data, self._gripper_value, 0, 1, g.counter, False, g.seed)
+        except TypeError:
+            raise ValueError(
+                f"setpoints must be real numbers, got pressures_bar={values!r}, "
+                f"gripper_bar={gripper_bar!r}"
+            ) from None
+        for s in self._tx:
+            self._send(s)
+
+    def vent(self) -> None:
+        """Ask the node to vent everything now (VentRequest frames, all values 0)."""
+        enc = self._encoder
+        for s in self._tx:
+            enc.encode_into(s.msg.data, (), 0, 0, s.counter, True, s.seed)
+            self._send(s)
+
+    def _send(self, s: _TxStream) -> None:
+        try:
+            self._bus.send(s.msg, timeout=0.0)  # never block the control cycle
+        except Exception as exc:  # any interface's failure is counted, never fatal
+            self.counters[tx_failure_counter(exc)] += 1
+            self.last_error = exc
+            return
+        self.counters["tx_ok"] += 1
+        s.counter = (s.counter + 1) & COUNTER_MASK
+
+    # ---- receive --------------------------------------------------------------------
+
+    def poll(self, now_ns: int) -> None:
+        """Drain received frames without blocking; `now_ns` stamps what arrived."""
+        bus = self._bus
+        rx = self._rx
+        counters = self.counters
+        for _ in range(MAX_FRAMES_PER_POLL):
+            try:
+                msg = bus.recv(0.0)
+            except Exception as exc:  # a dead interface must not stop the control loop
+                counters["rx_errors"] += 1
+                self.last_error = exc
+                return
+            if msg is None:
+                return
+            counters["rx_frames"] += 1
+            try:
+                self._handle(msg, rx, counters, now_ns)
+            except Exception as exc:  # a frame python-can built oddly: count, go on
+                counters["malformed_frames"] += 1
+                self.last_error = exc
+        counters["rx_backlog"] += 1
+
+    def _handle(self, msg: can.Message, rx: dict[int, _RxStream], counters: dict[str, int],
+                now_ns: int) -> None:
+        if msg.is_error_frame:
+            count_error_frame(counters, msg.arbitration_id)
+            return
+        stream = None if msg.is_extended_id else rx.get(msg.arbitration_id)
+        if stream is None:
+            if not msg.is_extended_id and msg.arbitration_id in self._tx_ids:
+                counters["foreign_setpoints"] += 1
+            else:
+                counters["unknown_frames"] += 1
+            return
+        data = msg.data
+        if msg.is_remote_frame or msg.is_fd or msg.dlc != FRAME_DLC or len(data) != FRAME_DLC:
+            counters["malformed_frames"] += 1
+            return
+        if not crc_ok(data, stream.seed):
+            counters["crc_errors"] += 1
+            return
+        kind = stream.kind
+        if kind == _STATUS:
+            fields = decode_status(data)
+            if fields is None:
+                counters["malformed_frames"] += 1
+                return
+            if fields.version != PROTOCOL_VERSION:
+                counters["version_mismatch"] += 1
+                return
+            self._status = fields
+            self._heartbeat_ns = now_ns
+            counters["heartbeats"] += 1
+        elif kind == _FEEDBACK:
+            pressures_into(data, self.measured_bar, stream.start, stream.count,
+                           self._scale_bar)
+            self._feedback_ns[stream.bank] = now_ns
+            self.node_reports_vented = bool(data[6] & VENT_FLAG)
+            counters["feedback_frames"] += 1
+        else:
+            self.measured_gripper_bar = pressure(data[0], self._scale_bar)
+            counters["feedback_frames"] += 1
+        counter = data[6] & COUNTER_MASK
+        last = stream.last_counter
+        if last >= 0 and counter != ((last + 1) & COUNTER_MASK):
+            counters["sequence_errors"] += 1
+        stream.last_counter = counter
+
+    # ---- node health ----------------------------------------------------------------
+
+    def heartbeat_age_s(self, now_ns: int) -> float:
+        """Seconds since the last valid NodeStatus frame; inf before the first."""
+        if self._heartbeat_ns < 0:
+            return math.inf
+        return (now_ns - self._heartbeat_ns) * 1e-9
+
+    def feedback_age_s(self, now_ns: int) -> float:
+        """Age of the stalest bank's latest feedback; inf until every bank reported."""
+        oldest = min(self._feedback_ns)
+        return math.inf if oldest < 0 else (now_ns - oldest) * 1e-9
+
+    def node_alive(self, now_ns: int) -> bool:
+        return self.heartbeat_age_s(now_ns) < self.cfg.heartbeat_timeout_s
+
+    @property
+    def node_state(self) -> NodeState | None:
+        """State from the latest heartbeat; None before the first."""
+        return None if self._status is None else self._status.state
+
+    @property
+    def node_faults(self) -> Fault:
+        return Fault(0) if self._status is None else Fault(self._status.faults)
+
+    @property
+    def node_vent_reason(self) -> VentReason | None:
+        return None if self._status is None else self._status.vent_reason
+
+    @property
+    def node_counters(self) -> dict[str, int]:
+        """The node's own wrapping (mod 256) reject counters from its latest heartbeat."""
+        s = self._status
+        if s is None:
+            return {}
+        return {"rejected": s.rejected, "crc_errors": s.crc_errors,
+                "counter_errors": s.counter_errors, "limit_errors": s.limit_errors}
+
+    # ---- lifetime -------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Shut the bus down if this driver opened it (a bus passed in stays the caller's)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._owns_bus:
+            self._bus.shutdown()
+
+    def __enter__(self) -> ValveDriver:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
