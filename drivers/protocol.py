@@ -37,6 +37,7 @@ RAW_SENSOR_INVALID = 255  # feedback raw value meaning "no valid measurement"
 RAW_FEEDBACK_MAX = 254  # largest valid measured raw value (1.27 bar)
 RECOVERY_FRAMES = 3  # consecutive valid frames per stream to leave the vented state
 DEFAULT_WATCHDOG_S = 0.05
+MAX_WIRE_LIMIT_BAR = 1.2  # chamber saturation pressure: no DBC edit may raise the limit
 
 # Byte 6 of setpoint and feedback frames: counter in bits 0..3, flags above.
 COUNTER_MASK = 0x0F
@@ -108,6 +109,16 @@ def n_banks(n_chambers: int) -> int:
     if not isinstance(n_chambers, int) or not 1 <= n_chambers <= MAX_CHAMBERS:
         raise ValueError(f"n_chambers must be an int in 1..{MAX_CHAMBERS}, got {n_chambers!r}")
     return -(-n_chambers // CHANNELS_PER_BANK)
+
+
+def limit_raw(limit_bar: float) -> int:
+    """Largest raw value whose pressure does not exceed `limit_bar` (checked first)."""
+    lay = layout()
+    scale = lay.pressure_scale_bar
+    raw = min(math.floor(check_limit_bar(limit_bar) / scale + 1e-9), lay.wire_limit_raw)
+    while raw > 0 and raw * scale > limit_bar:  # the epsilon above may round up by one
+        raw -= 1
+    return raw
 
 
 def check_limit_bar(limit_bar: float) -> float:
@@ -221,6 +232,9 @@ def check_layout(db: Database) -> Layout:
     if len(limits) != 1:
         raise ProtocolError(f"setpoint signals must share one maximum, got {limits}")
     wire_limit_bar = float(next(iter(limits)))
+    if not 0 < wire_limit_bar <= MAX_WIRE_LIMIT_BAR:
+        raise ProtocolError(f"setpoint maximum {wire_limit_bar} bar must be in "
+                            f"(0, {MAX_WIRE_LIMIT_BAR}] bar")
     wire_limit_raw = math.floor(wire_limit_bar / scale + 1e-9)
     if not 0 < wire_limit_raw < RAW_FEEDBACK_MAX:
         raise ProtocolError(f"setpoint maximum {wire_limit_bar} bar does not fit a uint8")

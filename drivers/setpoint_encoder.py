@@ -36,8 +36,7 @@ class SetpointEncoder:
             limit_bar = lay.wire_limit_bar
         self.limit_bar = protocol.check_limit_bar(limit_bar)
         self.scale_bar = lay.pressure_scale_bar
-        # Floor: the quantised limit must never exceed the configured one.
-        self.limit_raw = min(math.floor(self.limit_bar / self.scale_bar + 1e-9), lay.wire_limit_raw)
+        self.limit_raw = protocol.limit_raw(self.limit_bar)  # never above limit_bar
 
     def to_raw(self, pressure_bar: float) -> int:
         """Raw wire value of one setpoint (same rule as `encode_into`)."""

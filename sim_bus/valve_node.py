@@ -103,7 +103,7 @@ class ValveNode:
         self._max_frames = max_frames_per_step
         self._bus = bus
         self._scale_bar = lay.pressure_scale_bar
-        limit_raw = min(math.floor(self.limit_bar / self._scale_bar + 1e-9), lay.wire_limit_raw)
+        limit_raw = protocol.limit_raw(self.limit_bar)
 
         self._streams: dict[int, _SetpointStream] = {}
         bank_names = tuple(f"P{k}" for k in range(CHANNELS_PER_BANK))
