@@ -318,7 +318,12 @@ def dumps(obj: Mapping[str, Any], *, strict: bool = False) -> bytes:
 
 
 class PayloadError(ValueError):
-    """A payload that is not a valid v1 JSON object; the message says what was wrong."""
+    """A payload that is not a valid v1 JSON object; the message says what was wrong and
+    ``field`` names the offending field ("" when the payload as a whole is wrong)."""
+
+    def __init__(self, message: str, field: str = "") -> None:
+        super().__init__(message)
+        self.field = field
 
 
 def loads_object(payload: bytes | bytearray | memoryview | str, max_bytes: int) -> dict[str, Any]:
@@ -335,8 +340,10 @@ def loads_object(payload: bytes | bytearray | memoryview | str, max_bytes: int) 
     if not isinstance(obj, dict):
         raise PayloadError(f"payload must be a JSON object, got {type(obj).__name__}")
     if "v" not in obj:
-        raise PayloadError('missing field "v" (wire version)')
+        raise PayloadError('missing field "v" (wire version)', "v")
     v = obj["v"]
     if type(v) is not int or v != WIRE_VERSION:
-        raise PayloadError(f'unsupported wire version "v"={v!r}; this build speaks {WIRE_VERSION}')
+        raise PayloadError(
+            f'unsupported wire version "v"={v!r}; this build speaks {WIRE_VERSION}', "v"
+        )
     return obj

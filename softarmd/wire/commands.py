@@ -357,7 +357,7 @@ def parse_command(
         try:
             obj = loads_object(payload, MAX_COMMAND_BYTES)
         except PayloadError as e:
-            return Refusal(f"{verb}: {e}"[:MAX_REASON_CHARS], "")
+            return Refusal(f"{verb}: {e}"[:MAX_REASON_CHARS], e.field)
         return parse_fields(verb, obj)
     except Exception as e:  # hostile input must never raise into the server
         return Refusal(f"{verb!r}: invalid command ({type(e).__name__})", "")

@@ -1,0 +1,270 @@
+"""Pose codec: round trips, and hostile input rejected with a counted reason, never raising."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from softarmd.wire.codec import (
+    MAX_POSE_BYTES,
+    REJECT_REASONS,
+    PayloadError,
+    PoseDecoder,
+    dumps,
+    encode_pose,
+    loads_object,
+    to_jsonable,
+)
+
+BODIES = ("base", "seg1", "seg2")
+T0 = 1_700_000_000_000_000_000  # a CLOCK_REALTIME ns value
+RX = T0 + 1_000_000  # received 1 ms after the source timestamp
+SETTINGS = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def pose_obj(**over):
+    obj = {"v": 1, "body": "seg1", "seq": 1, "t_ns": T0, "p_m": [0.01, -0.02, -0.25]}
+    obj["q_wxyz"] = [1.0, 0.0, 0.0, 0.0]
+    obj.update(over)
+    return obj
+
+
+def raw(obj):
+    return json.dumps(obj).encode()
+
+
+def total(dec):
+    return dec.accepted + sum(dec.rejected.values())
+
+
+def test_round_trip_preserves_values_and_normalises_the_quaternion():
+    dec = PoseDecoder(BODIES)
+    q = np.array([0.9, 0.1, -0.3, 0.2])
+    q = q / np.linalg.norm(q) * 1.004  # slightly off unit, within tolerance
+    s = dec.decode(encode_pose("seg2", 7, T0, [0.1, -0.2, 0.3], q), RX, 2)
+    assert s is not None
+    assert (s.body_index, s.seq, s.t_ns) == (2, 7, T0)
+    assert s.p_m == (0.1, -0.2, 0.3)
+    assert math.isclose(sum(c * c for c in s.q_wxyz), 1.0, rel_tol=1e-12)
+    np.testing.assert_allclose(s.q_wxyz, q / np.linalg.norm(q), rtol=1e-12)
+    assert dec.accepted == 1 and sum(dec.rejected.values()) == 0
+
+
+@SETTINGS
+@given(
+    p=st.lists(st.floats(-10, 10, allow_nan=False), min_size=3, max_size=3),
+    q=st.lists(st.floats(-1, 1, allow_nan=False), min_size=4, max_size=4).filter(
+        lambda v: sum(c * c for c in v) > 0.25
+    ),
+    seq=st.integers(0, 2**63 - 1),
+    body=st.sampled_from(BODIES),
+)
+def test_round_trip_is_exact_for_any_valid_pose(p, q, seq, body):
+    n = math.sqrt(sum(c * c for c in q))
+    q = [c / n for c in q]
+    dec = PoseDecoder(BODIES)
+    s = dec.decode(encode_pose(body, seq, T0, p, q), RX)
+    assert s is not None, dec.rejected
+    assert s.p_m == tuple(p) and s.seq == seq and s.body_index == BODIES.index(body)
+    np.testing.assert_allclose(s.q_wxyz, q, atol=1e-12)
+
+
+def test_rejected_has_every_reason_at_zero_initially():
+    assert PoseDecoder(BODIES).rejected == dict.fromkeys(REJECT_REASONS, 0)
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b"", "malformed"),
+        (b"\xff\xfe\x00", "malformed"),
+        (b"{not json", "malformed"),
+        (json.dumps(pose_obj()).encode("utf-16"), "malformed"),  # only UTF-8 is valid
+        (b"[" * 200 + b"]" * 200, "schema"),
+        (b"x" * (MAX_POSE_BYTES + 1), "too_large"),
+        (b"[1, 2, 3]", "schema"),
+        (b'"pose"', "schema"),
+        (b"null", "schema"),
+        (raw({k: v for k, v in pose_obj().items() if k != "v"}), "schema"),
+        (raw(pose_obj(v=2)), "version"),
+        (raw(pose_obj(v="1")), "version"),
+        (raw(pose_obj(v=True)), "version"),
+        (raw(pose_obj(extra=1)), "schema"),
+        (raw({k: v for k, v in pose_obj().items() if k != "q_wxyz"}), "schema"),
+        (raw(pose_obj(seq=1.0)), "schema"),
+        (raw(pose_obj(seq=True)), "schema"),
+        (raw(pose_obj(seq="1")), "schema"),
+        (raw(pose_obj(t_ns=float(T0))), "schema"),
+        (raw(pose_obj(body=1)), "schema"),
+        (raw(pose_obj(p_m=[0, 0])), "schema"),
+        (raw(pose_obj(p_m=[0, 0, 0, 0])), "schema"),
+        (raw(pose_obj(p_m={"x": 0})), "schema"),
+        (raw(pose_obj(p_m=[0, "0", 0])), "schema"),
+        (raw(pose_obj(p_m=[0, None, 0])), "schema"),
+        (raw(pose_obj(p_m=[0, True, 0])), "schema"),
+        (raw(pose_obj(q_wxyz=[1, 0, 0])), "schema"),
+        (raw(pose_obj(body="seg9")), "unknown_body"),
+        (raw(pose_obj(body="base")), "body_mismatch"),  # arrived on the seg1 key
+        (raw(pose_obj(p_m=[float("nan"), 0, 0])), "non_finite"),  # the NaN token
+        (raw(pose_obj(q_wxyz=[float("inf"), 0, 0, 0])), "non_finite"),
+        (raw(pose_obj()).replace(b"0.01", b"1e999"), "non_finite"),
+        (raw(pose_obj()).replace(b"0.01", b"-Infinity"), "non_finite"),
+        (raw(pose_obj(p_m=[11.0, 0, 0])), "out_of_range"),
+        (raw(pose_obj(p_m=[10**310, 0, 0])), "out_of_range"),
+        (raw(pose_obj(seq=-1)), "out_of_range"),
+        (raw(pose_obj(seq=2**63)), "out_of_range"),
+        (raw(pose_obj(t_ns=0)), "out_of_range"),
+        (raw(pose_obj(q_wxyz=[0.5, 0, 0, 0])), "quat_norm"),
+        (raw(pose_obj(q_wxyz=[0, 0, 0, 0])), "quat_norm"),
+        (raw(pose_obj(q_wxyz=[1, 1, 0, 0])), "quat_norm"),
+        (raw(pose_obj(t_ns=RX - 60_000_000)), "stale"),  # 60 ms old, limit 50 ms
+        (raw(pose_obj(t_ns=RX + 60_000_000)), "future"),
+    ],
+)
+def test_malformed_sample_is_rejected_with_its_reason(payload, reason):
+    dec = PoseDecoder(BODIES, stale_s=0.05)
+    assert dec.decode(payload, RX, 1) is None
+    assert dec.rejected[reason] == 1
+    assert total(dec) == 1 and dec.accepted == 0
+
+
+def test_deeply_nested_payload_is_counted_not_raised():
+    dec = PoseDecoder(BODIES)
+    assert dec.decode("[" * 100_000, RX, 1) is None  # longer than the limit anyway
+    assert dec.decode(b"[" * 500, RX, 1) is None
+    assert total(dec) == 2 and dec.accepted == 0
+
+
+@SETTINGS
+@given(payload=st.binary(max_size=2 * MAX_POSE_BYTES))
+def test_random_bytes_never_raise_and_are_counted(payload):
+    dec = PoseDecoder(BODIES)
+    s = dec.decode(payload, RX, 1)
+    assert s is None
+    assert sum(dec.rejected.values()) == 1
+
+
+json_values = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**70), 2**70)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=8),
+    lambda inner: (
+        st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=6), inner, max_size=6)
+    ),
+    max_leaves=10,
+)
+
+
+@SETTINGS
+@given(
+    field=st.sampled_from(["v", "body", "seq", "t_ns", "p_m", "q_wxyz"]),
+    value=json_values,
+)
+def test_any_wrong_field_value_is_rejected_or_valid_never_raises(field, value):
+    dec = PoseDecoder(BODIES)
+    s = dec.decode(raw(pose_obj(**{field: value})), RX, 1)
+    assert total(dec) == 1
+    if s is not None:  # hypothesis found an equivalent valid value: it must really be valid
+        assert s.body_index == 1 and isinstance(s.seq, int)
+        assert all(math.isfinite(c) for c in (*s.p_m, *s.q_wxyz))
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(obj=st.dictionaries(st.text(max_size=8), json_values, max_size=6))
+def test_random_objects_never_raise(obj):
+    dec = PoseDecoder(BODIES)
+    assert dec.decode(raw(obj), RX, 1) is None
+    assert sum(dec.rejected.values()) == 1
+
+
+def test_non_bytes_payload_is_counted_not_raised():
+    dec = PoseDecoder(BODIES)
+    for junk in (None, 42, object(), [b"x"]):
+        assert dec.decode(junk, RX, 1) is None
+    assert sum(dec.rejected.values()) == 4
+
+
+@SETTINGS
+@given(seqs=st.lists(st.integers(0, 50), min_size=1, max_size=40))
+def test_seq_must_strictly_increase_per_body(seqs):
+    dec = PoseDecoder(BODIES)
+    last = -1
+    for seq in seqs:
+        s = dec.decode(encode_pose("seg1", seq, T0, [0, 0, 0], [1, 0, 0, 0]), RX, 1)
+        assert (s is not None) == (seq > last)
+        last = max(last, seq)
+    assert dec.rejected["out_of_order"] == sum(
+        1 for i, q in enumerate(seqs) if q <= max([-1, *seqs[:i]])
+    )
+
+
+def test_replayed_sample_is_rejected_and_bodies_are_independent():
+    dec = PoseDecoder(BODIES)
+    a = encode_pose("seg1", 5, T0, [0, 0, 0], [1, 0, 0, 0])
+    assert dec.decode(a, RX, 1) is not None
+    assert dec.decode(a, RX, 1) is None  # replay
+    assert dec.decode(encode_pose("seg1", 4, T0, [0, 0, 0], [1, 0, 0, 0]), RX, 1) is None
+    assert dec.rejected["out_of_order"] == 2
+    # base has its own sequence: seq 0 is fine there.
+    assert dec.decode(encode_pose("base", 0, T0, [0, 0, 0], [1, 0, 0, 0]), RX, 0) is not None
+
+
+def test_publisher_restart_with_fresh_timestamps_is_accepted_and_counted():
+    dec = PoseDecoder(BODIES, stale_s=0.05)
+    assert dec.decode(encode_pose("seg1", 900, T0, [0, 0, 0], [1, 0, 0, 0]), RX, 1)
+    later = T0 + 2_000_000_000  # 2 s later, seq restarted from 0
+    s = dec.decode(encode_pose("seg1", 0, later, [0, 0, 0], [1, 0, 0, 0]), later + 1000, 1)
+    assert s is not None and s.seq == 0
+    assert dec.seq_resets == 1 and dec.rejected["out_of_order"] == 0
+
+
+def test_stale_limit_follows_stale_s():
+    strict = PoseDecoder(BODIES, stale_s=0.001)
+    lax = PoseDecoder(BODIES, stale_s=0.5)
+    payload = encode_pose("seg1", 1, T0, [0, 0, 0], [1, 0, 0, 0])
+    rx = T0 + 10_000_000  # 10 ms old
+    assert strict.decode(payload, rx, 1) is None and strict.rejected["stale"] == 1
+    assert lax.decode(payload, rx, 1) is not None
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf")])
+def test_decoder_refuses_a_bad_stale_limit(bad):
+    with pytest.raises(ValueError, match="stale_s"):
+        PoseDecoder(BODIES, stale_s=bad)
+
+
+def test_encode_pose_refuses_non_finite():
+    with pytest.raises(ValueError):
+        encode_pose("seg1", 0, T0, [float("nan"), 0, 0], [1, 0, 0, 0])
+
+
+def test_to_jsonable_converts_numpy_and_nulls_non_finite():
+    out = to_jsonable(
+        {"a": np.array([[1.0, np.nan], [np.inf, 2.0]]), "b": (np.int64(3), np.float32(0.5))}
+    )
+    assert out == {"a": [[1.0, None], [None, 2.0]], "b": [3, 0.5]}
+    with pytest.raises(ValueError, match=r"\$\.g\[1\]"):
+        to_jsonable({"g": [1.0, float("nan")]}, strict=True)
+    with pytest.raises(TypeError, match=r"\$\.x"):
+        to_jsonable({"x": object()})
+    with pytest.raises(TypeError, match="not a string"):
+        to_jsonable({1: 2})
+
+
+def test_dumps_and_loads_object_round_trip_with_version():
+    payload = dumps({"state": "RUNNING", "x": np.zeros(3)})
+    assert loads_object(payload, 1024) == {"state": "RUNNING", "x": [0.0, 0.0, 0.0], "v": 1}
+    for bad, match in [
+        (b"[]", "JSON object"),
+        (b"{}", '"v"'),
+        (b'{"v": 2}', "version"),
+        (b"\xff", "UTF-8"),
+        (b"x" * 2000, "limit"),
+    ]:
+        with pytest.raises(PayloadError, match=match):
+            loads_object(bad, 1024)
