@@ -16,9 +16,10 @@ from functools import lru_cache
 import numpy as np
 
 CONTROLLER_NAMES = ("none", "AC", "ID")
-# Default lifecycle vocabulary; the daemon passes its own (code = index) through CycleLayout.
-STATE_NAMES = ("init", "idle", "armed", "running", "stopping", "fault")
-RUNNING_STATE = "running"
+# Default lifecycle vocabulary (the daemon's states as telemetry names them); the daemon passes
+# its own through CycleLayout (code = index). Names are matched case-insensitively.
+STATE_NAMES = ("DISARMED", "ARMED", "RUNNING", "FAULT", "ESTOP")
+RUNNING_STATE = "RUNNING"
 
 _MAX_DIM = 4096  # guards against a typo allocating gigabytes for the ring
 

@@ -11,7 +11,8 @@ from softarmd.recording.layout import RUNNING_STATE
 M_TO_CM = 100.0
 
 
-def _state_code(cycles: dict[str, np.ndarray], name: str) -> int | None:
+def state_code(cycles: dict[str, np.ndarray], name: str) -> int | None:
+    """Code of lifecycle state `name` (case-insensitive) in a read_cycles() result, or None."""
     names = [str(n).lower() for n in cycles.get("state_names", ())]
     return names.index(name.lower()) if name.lower() in names else None
 
@@ -41,7 +42,7 @@ def tracking_metrics(
         raise ValueError(f"tracking_metrics: cycles lack columns {missing}; pass read_cycles()")
     sel = np.ones(n_all, dtype=bool)
     if only_running and n_all:
-        code = _state_code(cycles, running_state)
+        code = state_code(cycles, running_state)
         sel = cycles["state"] == code if code is not None else np.zeros(n_all, dtype=bool)
     idx = np.flatnonzero(sel)
     out: dict[str, float | int | list[str]] = {

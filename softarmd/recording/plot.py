@@ -15,9 +15,10 @@ from matplotlib.figure import Figure
 
 from softarmd.model.params import PRESSURE_LIMIT_BAR
 from softarmd.recording.layout import RUNNING_STATE
-from softarmd.recording.metrics import M_TO_CM, tracking_metrics
+from softarmd.recording.metrics import M_TO_CM, state_code, tracking_metrics
 from softarmd.recording.reader import read_log
 
+_RUN = RUNNING_STATE.lower()  # as shown in labels
 _MAX_POINTS = 20_000  # per drawn line; enough for a sharp 1600 px wide figure
 _DPI = 120
 _ACTUAL, _DESIRED, _CMD, _MEAS = "#1f5fa8", "#d1495b", "#d1495b", "#1f5fa8"
@@ -56,7 +57,7 @@ def _shade(ax, spans: list[tuple[float, float]], label: bool) -> None:
             color="#2a9d8f",
             alpha=0.07,
             lw=0,
-            label=f"{RUNNING_STATE}" if label and i == 0 else None,
+            label=f"{_RUN}" if label and i == 0 else None,
         )
 
 
@@ -78,9 +79,8 @@ def plot_log(path: Path | str, out_dir: Path | str, *, title: str | None = None)
     st = _stride(n)
     t = (c["t_mono_ns"] - c["t_mono_ns"][0]).astype(np.float64) / 1e9
     ts = t[st]
-    names = [str(s).lower() for s in c["state_names"]]
-    code = names.index(RUNNING_STATE) if RUNNING_STATE in names else -1
-    running = c["state"] == code
+    code = state_code(c, RUNNING_STATE)
+    running = c["state"] == code if code is not None else np.zeros(n, dtype=bool)
     spans = _running_spans(t, running)
     x_cm, xd_cm = c["x"] * M_TO_CM, c["x_d"] * M_TO_CM
     m = tracking_metrics(c)
@@ -99,7 +99,7 @@ def plot_log(path: Path | str, out_dir: Path | str, *, title: str | None = None)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [cm]")
     ax.set_ylabel("y [cm]")
-    scope = f"{RUNNING_STATE} cycles" if running.any() else "all cycles"
+    scope = f"{_RUN} cycles" if running.any() else "all cycles"
     ax.set_title(f"Tip trajectory, top view ({scope})\n{name}", fontsize=11)
     ax.legend(loc="best", frameon=False)
     _style(ax)
@@ -126,15 +126,13 @@ def plot_log(path: Path | str, out_dir: Path | str, *, title: str | None = None)
     _shade(ax, spans, label=True)
     ax.plot(ts, err[st], color=_ACTUAL, lw=1.0, label="|x − x_d|")
     if np.isfinite(m["mean_error_cm"]):
-        ax.axhline(
-            m["mean_error_cm"], color="#555555", ls=":", lw=1.2, label=f"mean while {RUNNING_STATE}"
-        )
+        ax.axhline(m["mean_error_cm"], color="#555555", ls=":", lw=1.2, label=f"mean while {_RUN}")
         stats = (
-            f"{RUNNING_STATE}: max {m['max_error_cm']:.2f} cm, mean "
+            f"{_RUN}: max {m['max_error_cm']:.2f} cm, mean "
             f"{m['mean_error_cm']:.2f} cm, std {m['std_error_cm']:.2f} cm"
         )
     else:
-        stats = f"no {RUNNING_STATE} cycles with a reference"
+        stats = f"no {_RUN} cycles with a reference"
     ax.set_xlabel("time [s]")
     ax.set_ylabel("tracking error [cm]")
     ax.set_ylim(bottom=0)

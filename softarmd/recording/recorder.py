@@ -92,13 +92,10 @@ class Recorder:
                 raise ValueError(f"Recorder: {name} must be a number >= {lo}, got {v!r}")
         if not (
             isinstance(prefix, str)
-            and prefix
-            and all(c.isalnum() or c in "-." for c in prefix)
-            and len(prefix) <= 64
+            and 1 <= len(prefix) <= 64
+            and all(c.isascii() and (c.isalnum() or c in "-_.") for c in prefix)
         ):
-            raise ValueError(
-                f"Recorder: prefix must be 1-64 letters, digits, '-' or '.', got {prefix!r}"
-            )
+            raise ValueError(f"Recorder: prefix must be 1-64 of [A-Za-z0-9_.-], got {prefix!r}")
         if compression not in COMPRESSIONS:
             raise ValueError(
                 f"Recorder: compression must be one of {sorted(COMPRESSIONS)}, got {compression!r}"
@@ -234,6 +231,16 @@ class Recorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def writer_cpu_s(self) -> float | None:
+        """CPU time the writer thread has used so far [s]; None when it is not running."""
+        th = self._thread
+        if th is None or th.ident is None or not th.is_alive():
+            return None
+        try:
+            return time.clock_gettime(time.pthread_getcpuclockid(th.ident))
+        except (OSError, AttributeError):  # thread just ended, or a platform without it
+            return None
 
     def stats(self) -> dict[str, object]:
         return {
