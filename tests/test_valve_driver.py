@@ -107,7 +107,7 @@ class ScriptedBus(can.BusABC):
         ({"channel": ""}, "channel"),
         ({"n_chambers": 0}, "n_chambers"),
         ({"n_chambers": 49}, "n_chambers"),
-        ({"node_id": 16}, "node_id"),
+        ({"node_id": 47}, "node_id"),
         ({"limit_bar": 1.3}, "limit_bar"),
         ({"limit_bar": math.nan}, "limit_bar"),
         ({"heartbeat_timeout_s": 0.0}, "heartbeat_timeout_s"),

@@ -40,12 +40,12 @@ def test_node_ids_follow_the_base_formula() -> None:
     assert two.setpoint == (0x240, 0x241, 0x242)
     assert two.feedback == (0x250, 0x251, 0x252)
     assert protocol.node_ids(0, 48).status == 0x21F
-    assert protocol.node_ids(15, 48).setpoint[-1] == 0x3E7
+    assert protocol.node_ids(46, 48).status == 0x7DF
     db = protocol.load_database()
     assert db.get_message_by_name("NodeStatus").frame_id == one.status
 
 
-@pytest.mark.parametrize("node_id", [-1, 16, 1.0, "1"])
+@pytest.mark.parametrize("node_id", [-1, 47, 1.0, "1"])
 def test_bad_node_id_is_rejected_with_its_value(node_id: object) -> None:
     with pytest.raises(ValueError, match="node_id"):
         protocol.base_id(node_id)  # type: ignore[arg-type]
