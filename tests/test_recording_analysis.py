@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -122,3 +123,14 @@ def test_plot_log_of_an_empty_recording_is_a_clear_error(tmp_path: Path) -> None
     assert read_log(tmp_path / "log").cycles == {}
     with pytest.raises(ValueError, match="no recorded cycles"):
         plot_log(tmp_path / "log", tmp_path / "plots")
+
+
+def test_command_line_prints_metrics_as_json(tmp_path: Path, capsys) -> None:
+    from softarmd.recording.__main__ import main
+
+    log_dir = record(tmp_path, circle_run())
+    assert main(["metrics", str(log_dir), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["cycles"] == (circle_run()["state"] == RUNNING).sum()
+    assert main(["info", str(tmp_path / "nothing")]) == 1
+    assert "no recording" in capsys.readouterr().err

@@ -149,9 +149,9 @@ class Recorder:
     # ---- producer side (real-time loop): O(1), no lock, no I/O, no allocation ----
 
     def slot(self) -> np.void | None:
-        """Next free record, reset to NaN/0, to fill in place; None if the ring is full."""
-        if self._claimed:
-            return self._slots[self._head % self._n]
+        """Next free record, reset to NaN/0, to fill in place; None if the ring is full.
+        Calling it again before commit() resets and returns the same record (an aborted
+        cycle leaves nothing behind)."""
         if not self._accepting or self._head - self._tail >= self._n:
             self.dropped += 1
             return None
