@@ -343,7 +343,7 @@ def _endpoint_problem(endpoint: Any, listen: bool) -> str | None:
     if not isinstance(endpoint, str):
         return f"expected a string endpoint, got {_describe(endpoint)}"
     proto, sep, address = endpoint.partition("/")
-    if not sep or not address:
+    if not sep or not address or any(c.isspace() for c in endpoint):
         return f"must look like 'tcp/127.0.0.1:7447', got {_show(endpoint)}"
     if proto not in ZENOH_PROTOCOLS:
         hint = _suggest(proto, ZENOH_PROTOCOLS)
