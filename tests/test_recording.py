@@ -28,6 +28,7 @@ from softarmd.recording import (
     TIP_DESIRED_TOPIC,
     TIP_TOPIC,
     CycleLayout,
+    LogFormatError,
     Recorder,
     log_files,
     read_cycles,
@@ -388,6 +389,37 @@ def test_io_error_is_reported_and_the_ring_keeps_draining(
     wait_for(lambda: rec.queued == 0, "ring drained despite the error")
     rec.close()
     assert rec.lost == 10 and rec.written == 0 and "No space left" in rec.error
+
+
+def test_unexpected_writer_failure_is_reported_and_does_not_stop_draining(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def bug(self):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(Recorder, "_ensure_file", bug)
+    rec = Recorder(tmp_path, LAYOUT, queue_len=16, poll_s=0.001)
+    rec.start()
+    feed(rec, synthetic(LAYOUT, 12))
+    wait_for(lambda: rec.queued == 0, "ring drained despite the failure")
+    assert rec.writer_cpu_s() is not None  # thread still alive
+    rec.close()
+    assert rec.lost == 12 and "boom" in rec.error
+
+
+def test_foreign_mcap_on_the_cycle_topic_is_a_format_error(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    path = tmp_path / "foreign.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        ch = w.register_channel(CYCLE_TOPIC, "json", sid)
+        w.add_message(ch, log_time=1, data=b"{}", publish_time=1)
+        w.finish()
+    with pytest.raises(LogFormatError, match="record_dtype"):
+        read_cycles(path)
 
 
 def test_bad_arguments_get_clear_errors(tmp_path: Path) -> None:

@@ -15,7 +15,14 @@ from softarmd.recording.log_file import (
     TIP_DESIRED_TOPIC,
     TIP_TOPIC,
 )
-from softarmd.recording.reader import RecordedLog, log_files, read_cycles, read_events, read_log
+from softarmd.recording.reader import (
+    LogFormatError,
+    RecordedLog,
+    log_files,
+    read_cycles,
+    read_events,
+    read_log,
+)
 from softarmd.recording.recorder import Recorder
 
 __all__ = [
@@ -29,6 +36,7 @@ __all__ = [
     "TIP_DESIRED_TOPIC",
     "TIP_TOPIC",
     "CycleLayout",
+    "LogFormatError",
     "RecordedLog",
     "Recorder",
     "log_files",

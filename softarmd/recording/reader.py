@@ -34,6 +34,10 @@ _TRUNCATION_ERRORS = (
 _SEQ_RE = re.compile(r"^(?P<stem>.*)_(?P<seq>\d+)\.mcap$")
 
 
+class LogFormatError(ValueError):
+    """The file is readable but is not (or not a consistent) softarm recording."""
+
+
 @dataclass
 class RecordedLog:
     """Everything in a recording. `cycles` maps field name -> column (one row per cycle, in
@@ -98,12 +102,11 @@ def read_log(path: Path | str) -> RecordedLog:
                     elif isinstance(rec, Channel):
                         channels[rec.id] = rec
                         if rec.topic == CYCLE_TOPIC:
-                            d_this = dtype_from_json(rec.metadata["record_dtype"])
+                            d_this, l_this = _cycle_format(f, rec)
                             if dtype is None:
-                                dtype = d_this
-                                layout = CycleLayout.from_json(rec.metadata["layout"])
+                                dtype, layout = d_this, l_this
                             elif d_this != dtype:
-                                raise ValueError(
+                                raise LogFormatError(
                                     f"{f}: cycle layout differs from earlier files of this "
                                     f"recording ({d_this} vs {dtype}); read the files one by one"
                                 )
@@ -111,10 +114,10 @@ def read_log(path: Path | str) -> RecordedLog:
                     elif isinstance(rec, Metadata) and rec.name == METADATA_NAME:
                         metadata.append(dict(rec.metadata))
             except InvalidMagic as e:
-                raise ValueError(f"{f}: not an MCAP file ({e})") from None
-            except _TRUNCATION_ERRORS as e:
-                if isinstance(e, ValueError) and "cycle layout differs" in str(e):
-                    raise
+                raise LogFormatError(f"{f}: not an MCAP file ({e})") from None
+            except LogFormatError:
+                raise
+            except _TRUNCATION_ERRORS:
                 truncated.append(f)
     cycles = _columns(chunks, log_times, dtype, layout)
     return RecordedLog(cycles, events, files, truncated, layout, metadata, bad)
@@ -128,6 +131,18 @@ def read_cycles(path: Path | str) -> dict[str, np.ndarray]:
 def read_events(path: Path | str) -> list[dict]:
     """Events in recording order: dicts with t_mono_ns, log_time_ns, kind, message, data."""
     return read_log(path).events
+
+
+def _cycle_format(f: Path, ch: Channel) -> tuple[np.dtype, CycleLayout]:
+    try:
+        return dtype_from_json(ch.metadata["record_dtype"]), CycleLayout.from_json(
+            ch.metadata["layout"]
+        )
+    except (KeyError, TypeError, ValueError) as e:
+        raise LogFormatError(
+            f"{f}: channel {ch.topic} lacks a valid record_dtype/layout ({e!r}); "
+            "not written by softarmd.recording"
+        ) from None
 
 
 def _decode_event(msg: Message) -> dict:

@@ -268,7 +268,13 @@ class Recorder:
         next_flush = time.monotonic() + flush_s
         while True:
             stopping = self._stop.is_set()  # read first: everything committed before is drained
-            self._service()
+            try:
+                self._service()
+            except Exception as e:  # a bug must not kill the thread and fill the ring forever
+                self.error = f"writer: {type(e).__name__}: {e}"
+                head = self._head
+                self.lost += head - self._tail
+                self._tail = head  # skip what could not be serialized
             now = time.monotonic()
             if now >= next_flush:
                 next_flush = now + flush_s
