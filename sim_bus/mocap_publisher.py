@@ -23,14 +23,15 @@ class MocapPublisher:
         for b in self.bodies:
             keys.body_index(b)  # raises ValueError naming an unknown body
         encoding = zenoh.Encoding(MIME).with_schema(SCHEMA_POSE)
-        # A late pose is worthless: never queue behind congestion, send without batching.
+        # A late pose is worthless: top priority, dropped rather than queued under congestion.
+        # Not express: the real-time queue holds one batch, so express puts of one frame's
+        # bodies in a row can drop each other; batched, a frame's bodies share a batch.
         self._pubs = [
             session.declare_publisher(
                 keys.mocap(b),
                 encoding=encoding,
                 congestion_control=zenoh.CongestionControl.DROP,
                 priority=zenoh.Priority.REAL_TIME,
-                express=True,
             )
             for b in self.bodies
         ]
