@@ -192,7 +192,7 @@ BOUND_CASES = [
     ("can.interface", "zzzz", "unknown python-can interface"),
     ("can.channel", "", "1-64 characters"),
     ("can.channel", " vcan0", "without surrounding spaces"),
-    ("can.node_id", 48, "must be <= 47"),
+    ("can.node_id", 47, "must be <= 46"),
     ("can.node_id", -1, "must be >= 0"),
     ("can.bitrate", 5, "must be >= 10000"),
     ("can.bitrate", 2_000_000, "must be <= 1000000"),

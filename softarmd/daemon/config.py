@@ -27,6 +27,8 @@ from functools import cache
 from pathlib import Path
 from typing import Any, ClassVar
 
+from drivers.protocol import MAX_CHAMBERS as VALVE_NODE_CHAMBERS
+from drivers.protocol import MAX_NODE_ID as CAN_NODE_ID_MAX
 from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams, CoefficientLayout, SegmentParams
 
 DEFAULT_CONFIG_PATH = Path("/etc/softarm/softarm.toml")
@@ -47,10 +49,6 @@ _REFUSED_CAN_INTERFACES = {
     "udp_multicast": "multicast CAN-over-UDP is not supported; use 'socketcan' (vcan0 for a "
     "virtual bus across processes) or 'virtual' (in-process)",
 }
-# drivers/valve_manifold.dbc: node n owns CAN IDs 0x200 + 0x20 n + 0x00..0x1F, which must fit
-# in 11 bits, and drives 8 banks x 6 chambers.
-CAN_NODE_ID_MAX = 47
-VALVE_NODE_CHAMBERS = 48
 # Quaternions within this of unit norm are renormalized; further off is a typo, not rounding.
 _QUAT_NORM_TOLERANCE = 1e-3
 
@@ -632,7 +630,7 @@ class CanConfig(_Table):
     interface: str = _spec("virtual", _CanInterface())
     channel: str = _spec("softarm0", _CanChannel())
     node_id: int = _spec(1, _Int(ge=0, le=CAN_NODE_ID_MAX,
-                                 why="node n uses CAN IDs 0x200 + 0x20 n .. +0x1F, 11-bit"))
+                                 why="node n uses CAN IDs 0x200 + 0x20 n .. +0x1F"))
     bitrate: int | None = _spec(None, _Int(ge=10_000, le=1_000_000, optional=True))
 
 
