@@ -376,6 +376,17 @@ def test_events_are_their_own_channel_and_survive_odd_data(tmp_path: Path) -> No
     assert levels["[fault] tip pose lost"] == 4 and levels["[state] DISARMED -> ARMED"] == 2
 
 
+def test_event_queue_is_bounded(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path, LAYOUT, max_events=3)
+    for i in range(5):
+        rec.event("info", f"e{i}")
+    rec.close()
+    assert rec.events_dropped == 2
+    assert [e["message"] for e in read_events(tmp_path)] == ["e0", "e1", "e2"]
+    rec.event("info", "after close")
+    assert rec.events_dropped == 3
+
+
 def test_io_error_is_reported_and_the_ring_keeps_draining(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -131,11 +131,13 @@ class Recorder:
         self.dropped = 0  # producer: slot() found the ring full (or the recorder closed)
         self.written = 0  # writer: records handed to an MCAP file
         self.lost = 0  # writer: records consumed but not stored because of an I/O error
-        self.events_dropped = 0
+        self._events_refused = 0  # event(): queue full or closed (under _event_lock)
+        self._events_unwritten = 0  # writer thread: no file to put them in
         self.error: str | None = None  # last I/O error of the writer, if any
         self.files: list[Path] = []
 
         self._events: deque[tuple[int, str, str, str]] = deque()
+        self._event_lock = threading.Lock()  # event() may come from several non-RT threads
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._finished = False
@@ -175,7 +177,8 @@ class Recorder:
         encodes `data` as JSON here. Never raises; a full queue counts in events_dropped."""
         t = time.monotonic_ns()
         if not self._accepting or len(self._events) >= self._max_events:
-            self.events_dropped += 1
+            with self._event_lock:
+                self._events_refused += 1
             return
         try:
             payload = json.dumps(_jsonable(data if data is not None else {}), allow_nan=False)
@@ -183,7 +186,15 @@ class Recorder:
             payload = json.dumps({"unencodable": repr(e)})
         if not payload.startswith("{"):
             payload = json.dumps({"value": json.loads(payload)})
-        self._events.append((t, str(kind), str(message), payload))
+        with self._event_lock:
+            if len(self._events) >= self._max_events:
+                self._events_refused += 1
+            else:
+                self._events.append((t, str(kind), str(message), payload))
+
+    @property
+    def events_dropped(self) -> int:
+        return self._events_refused + self._events_unwritten
 
     @property
     def queued(self) -> int:
@@ -363,7 +374,7 @@ class Recorder:
                 self._ensure_file()
                 and self._guard(LogFile.write_event, t, log_t, kind, message, payload)
             ):
-                self.events_dropped += 1
+                self._events_unwritten += 1
         every, batch, n = self._opts["foxglove_every"], self._opts["batch"], self._n
         tail = self._tail
         while tail < self._head:
