@@ -1,0 +1,1 @@
+"""Integration tests: daemon, virtual plant and CAN over real SocketCAN (`vcan`-marked)."""
