@@ -202,6 +202,8 @@ def test_gains_accessors():
         ("set_gains", '{"v": 1, "gains": {"alpha": NaN}}', "gains.alpha"),
         ("set_gains", '{"v": 1, "gains": {"K_D": -0.001}}', "gains.K_D"),
         ("set_gains", '{"v": 1, "gains": {"boundary_layer": 0}}', "gains.boundary_layer"),
+        ("set_gains", '{"v": 1, "gains": {"Gamma_scale": 0}}', "gains.Gamma_scale"),
+        ("set_gains", '{"v": 1, "gains": {"Kp": 0}}', "gains.Kp"),
         ("set_gains", '{"v": 1, "gains": {"Kp": "10"}}', "gains.Kp"),
         ("set_gains", '{"v": 1, "gains": {"Kp": true}}', "gains.Kp"),
         ("set_gains", '{"v": 1, "gains": {"Kp": null}}', "gains.Kp"),
@@ -218,7 +220,7 @@ def test_malformed_command_is_refused_naming_the_field(verb, payload, field):
 def test_boundaries_that_are_admitted():
     assert isinstance(cmd("set_gains", gains={"K_D": 0}), SetGains)
     assert isinstance(cmd("set_gains", gains={"alpha": 0.5000001}), SetGains)
-    assert isinstance(cmd("set_gains", gains={"Gamma_scale": 0, "Psi": 0}), SetGains)
+    assert isinstance(cmd("set_gains", gains={"Psi": 0, "Kd": 0}), SetGains)
 
 
 def test_too_many_waypoints_and_too_large_payloads_are_refused():

@@ -304,3 +304,18 @@ def test_session_config_errors_say_what_was_wrong(kwargs, match):
 def test_open_session_reports_an_unreachable_endpoint():
     with pytest.raises(SessionError, match="cannot open"):
         open_session(CLIENT_CONFIG, connect=[f"tcp/127.0.0.1:{free_port()}"])
+
+
+def test_a_malformed_reply_is_reported_not_raised(sessions):
+    daemon, client = sessions
+
+    def rogue(query):
+        query.reply(query.key_expr, b"\x00 not a reply")
+        query.drop()
+
+    q = daemon.declare_queryable(KEYS.cmd("status"), rogue)
+    try:
+        r = CommandClient(client, KEYS).call("status")
+        assert not r.ok and "malformed reply" in r.reason
+    finally:
+        q.undeclare()

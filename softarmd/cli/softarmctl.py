@@ -53,7 +53,12 @@ def _gain_pair(text: str) -> tuple[str, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="softarmctl", description="Command and watch softarmd over Zenoh.")
+    p = _Parser(
+        prog="softarmctl",
+        description="Command and watch softarmd over Zenoh.",
+        epilog="exit codes: 0 accepted, 1 refused, 2 no reply/timeout/cannot connect, "
+        "64 usage error",
+    )
     p.add_argument(
         "--connect",
         metavar="ENDPOINT",

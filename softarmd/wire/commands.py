@@ -56,18 +56,20 @@ class GainSpec:
 
 # The single table of settable gains. AC = adaptive sliding-mode, ID = inverse dynamics.
 GAIN_SPECS: dict[str, GainSpec] = {
-    "Lambda": GainSpec(0.0, 1e3, True, False, "AC", "sliding-surface slope Lambda (1/s)"),
-    "alpha": GainSpec(0.5, 1.0, True, True, "AC", "reaching-law exponent alpha"),
-    "K_D": GainSpec(0.0, 1e3, False, False, "AC", "damping gain K_D on the sliding variable"),
+    "Lambda": GainSpec(
+        0.0, 1e3, True, False, "AC", "gain of the sliding surface s = e' + Lambda sig^alpha(e)"
+    ),
+    "alpha": GainSpec(0.5, 1.0, True, True, "AC", "exponent of sig^alpha(e) = |e|^alpha sign(e)"),
+    "K_D": GainSpec(0.0, 1e3, False, False, "AC", "gain on the sliding variable s in the law"),
     "Gamma_scale": GainSpec(
-        0.0, 1e3, False, False, "AC", "scale on the adaptation gain Gamma (0 freezes it)"
+        0.0, 1e3, True, False, "AC", "scale applied to every adaptation gain Gamma of a_hat"
     ),
-    "Psi": GainSpec(0.0, 1e3, False, False, "AC", "switching (robustness) gain Psi"),
+    "Psi": GainSpec(0.0, 1e3, False, False, "AC", "adaptation gain of the robust term b_hat"),
     "boundary_layer": GainSpec(
-        0.0, 10.0, True, False, "AC", "boundary-layer width replacing sign(s) by a saturation"
+        0.0, 10.0, True, False, "AC", "thickness Phi of sat(s / Phi) replacing sign(s), rad/s"
     ),
-    "Kp": GainSpec(0.0, 1e4, False, False, "ID", "proportional gain Kp (1/s^2)"),
-    "Kd": GainSpec(0.0, 1e3, False, False, "ID", "derivative gain Kd (1/s)"),
+    "Kp": GainSpec(0.0, 1e4, True, False, "ID", "proportional gain, 1/s^2"),
+    "Kd": GainSpec(0.0, 1e3, False, False, "ID", "derivative gain, 1/s"),
 }
 
 

@@ -9,7 +9,6 @@ control of the Zenoh network) surfaces on the client as NoReplyError.
 
 from __future__ import annotations
 
-import json
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -170,16 +169,16 @@ class CommandClient:
         def on_reply(r: zenoh.Reply) -> None:
             if box:
                 return  # several daemons on one prefix: the first answer wins
-            ok = r.ok
-            if ok is not None:
-                try:
+            try:
+                ok = r.ok
+                if ok is not None:
                     box.append(decode_reply(ok.payload.to_bytes()))
-                except (PayloadError, json.JSONDecodeError) as e:
-                    box.append(Reply(False, f"malformed reply: {e}"))
-            else:
-                err = r.err
-                text = err.payload.to_bytes().decode("utf-8", "replace") if err else "?"
-                box.append(Reply(False, f"error reply: {text}"[:MAX_REASON_CHARS]))
+                else:
+                    err = r.err
+                    text = err.payload.to_bytes().decode("utf-8", "replace") if err else "?"
+                    box.append(Reply(False, f"error reply: {text}"[:MAX_REASON_CHARS]))
+            except Exception as e:  # a malformed reply is an answer, just not a valid one
+                box.append(Reply(False, f"malformed reply: {e}"[:MAX_REASON_CHARS]))
             done.set()
 
         handler = zenoh.handlers.Callback(on_reply, done.set)
