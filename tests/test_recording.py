@@ -258,6 +258,29 @@ def test_stalled_writer_never_blocks_the_producer_and_drops_are_counted(
     assert rec.written == 74
 
 
+def test_producer_path_keeps_no_memory_per_cycle(tmp_path: Path) -> None:
+    """slot() + commit() reuse preallocated records: no memory grows per cycle."""
+    import tracemalloc
+
+    rec = Recorder(tmp_path, LAYOUT, queue_len=256)  # writer not started: we consume by hand
+
+    def cycles(k: int) -> None:
+        for _ in range(k):
+            rec.slot()
+            rec.commit()
+            rec._tail = rec._head
+
+    cycles(300)  # every slot touched once
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        cycles(5000)
+        now, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert now - before < 1024 and peak - before < 4096, (before, now, peak)
+
+
 def test_close_drains_everything_committed(tmp_path: Path) -> None:
     recs = synthetic(LAYOUT, 1500, seed=4)
     rec = Recorder(tmp_path, LAYOUT, poll_s=30.0)  # the writer would not wake on its own
