@@ -61,6 +61,29 @@ def _shade(ax, spans: list[tuple[float, float]], label: bool) -> None:
         )
 
 
+def _timing_hist(ax, us: np.ndarray, label: str, period_us: float | None) -> None:
+    """Histogram that stays readable with a long tail: log-spaced bins once the tail spans
+    more than a decade above the median."""
+    p50, p99 = np.percentile(us, [50, 99])
+    lo, hi = max(float(us.min()), 1.0), float(us.max())
+    if hi > 20 * max(p50, 1.0) and hi > lo:
+        ax.hist(
+            np.clip(us, lo, None), bins=np.geomspace(lo, hi * 1.01, 90), color=_ACTUAL, alpha=0.85
+        )
+        ax.set_xscale("log")
+    else:
+        ax.hist(us, bins=100 if np.ptp(us) > 0 else 1, color=_ACTUAL, alpha=0.85)
+    ax.axvline(p50, color="#555555", ls="--", lw=1, label=f"median {p50:.0f} µs")
+    ax.axvline(p99, color=_DESIRED, ls=":", lw=1.2, label=f"p99 {p99:.0f} µs")
+    if period_us is not None and (hi > 0.5 * period_us):
+        ax.axvline(period_us, color="#2a9d8f", ls="-", lw=1.2, label=f"period {period_us:.0f} µs")
+    ax.set_yscale("log")
+    ax.set_xlabel(f"{label} [µs]")
+    ax.set_ylabel("cycles")
+    ax.legend(frameon=False)
+    _style(ax)
+
+
 def _save(fig: Figure, path: Path) -> Path:
     fig.savefig(path, dpi=_DPI, facecolor="white")
     return path
@@ -177,23 +200,13 @@ def plot_log(path: Path | str, out_dir: Path | str, *, title: str | None = None)
 
     fig = _new((10, 4))
     axes = fig.subplots(1, 2)
+    steps = np.diff(c["t_mono_ns"].astype(np.int64))
+    period_us = float(np.median(steps[steps > 0])) / 1e3 if (steps > 0).any() else None
     for ax, col, lab in (
         (axes[0], "wake_latency_ns", "wake-up latency"),
         (axes[1], "work_ns", "work time per cycle"),
     ):
-        us = c[col].astype(np.float64) / 1e3
-        if us.size and np.ptp(us) > 0:
-            ax.hist(us, bins=100, color=_ACTUAL, alpha=0.85)
-        else:
-            ax.hist(us, bins=1, color=_ACTUAL, alpha=0.85)
-        p50, p99 = np.percentile(us, [50, 99])
-        ax.axvline(p50, color="#555555", ls="--", lw=1, label=f"median {p50:.0f} µs")
-        ax.axvline(p99, color=_DESIRED, ls=":", lw=1.2, label=f"p99 {p99:.0f} µs")
-        ax.set_yscale("log")
-        ax.set_xlabel(f"{lab} [µs]")
-        ax.set_ylabel("cycles")
-        ax.legend(frameon=False)
-        _style(ax)
+        _timing_hist(ax, c[col].astype(np.float64) / 1e3, lab, period_us)
     overruns = m["overruns"] if m["cycles"] else int(c["overrun_count"][-1])
     fig.suptitle(
         f"Loop timing — {n} cycles, {overruns} overruns, "
