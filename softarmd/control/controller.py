@@ -29,16 +29,23 @@ class AdaptiveGains:
 
     Lambda: float = 6.3
     alpha: float = 0.75
-    K_D: float = 0.03
+    # The paper's K_D = 0.03 N m s/rad destabilizes the sampled loop here: the arm's S-shaped
+    # mode (segments bending against each other) has ~2e-5 kg m^2 of inertia, so K_D dt / M
+    # exceeds 2 at 500 Hz and the valves chatter. 0.006 keeps it below 1 (measured in
+    # simulation: chatter 0.04 -> 0.003 bar per cycle).
+    K_D: float = 0.006
     boundary: float = 0.02  # boundary-layer thickness Phi of s [rad/s]
-    Psi: float = 0.05  # b_hat adaptation gain
-    b_max: float = 0.05  # b_hat ceiling [N m]
-    sig_eps: float = 2e-3  # smoothing of sig^alpha near e = 0 [m or rad]
-    gamma_inertial: float = 5.0  # relative adaptation rates, Gamma_i = rate * a_nom_i^2
-    gamma_gravity: float = 200.0
-    gamma_stiffness: float = 200.0
-    gamma_damping: float = 20.0
-    gamma_payload: float = 200.0
+    Psi: float = 0.01  # b_hat adaptation gain
+    # b_hat sat(s / Phi) acts as a gain b_hat / Phi inside the layer: b_max = 0.002 N m keeps
+    # that at 0.1 N m s/rad, the same order as K_D, so the switching term cannot chatter.
+    b_max: float = 0.002
+    sig_eps: float = 5e-3  # smoothing of sig^alpha near e = 0 [m or rad]
+    # Relative adaptation rates, Gamma_i = rate * a_nom_i^2 (payload columns: a at 50 g).
+    gamma_inertial: float = 0.5
+    gamma_gravity: float = 20.0
+    gamma_stiffness: float = 20.0
+    gamma_damping: float = 1.0
+    gamma_payload: float = 5.0
     coeff_min: float = 0.2  # projection bounds as multiples of the nominal coefficient
     coeff_max: float = 5.0
 
@@ -101,8 +108,8 @@ class Controller:
                  p_max_bar: float = PRESSURE_LIMIT_BAR,
                  gains: AdaptiveGains | None = None,
                  id_gains: InverseDynamicsGains | None = None,
-                 jac_damping: float = 0.02, act_damping: float = 0.02,
-                 p_offset_bar: float = 0.0) -> None:
+                 jac_damping: float = 0.01, act_damping: float = 0.005,
+                 p_offset_bar: float = 0.0, null_gain: float = 1.0) -> None:
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt: must be > 0, got {dt!r}")
         self.nominal = nominal
@@ -134,7 +141,8 @@ class Controller:
         self.dt = dt
         self.p_max_bar = min(p_max_bar, PRESSURE_LIMIT_BAR)
         self._fixed = {"dt": dt, "p_max": self.p_max_bar, "jac_damping": jac_damping,
-                       "act_damping": act_damping, "p_offset": p_offset_bar}
+                       "act_damping": act_damping, "p_offset": p_offset_bar,
+                       "null_gain": null_gain}
         self.a_nominal = self.layout.values(nominal)
         self.set_gains(gains or AdaptiveGains(), id_gains or InverseDynamicsGains())
         self.reset_adaptation()

@@ -20,6 +20,11 @@ Where the paper is silent or singular we decide as follows:
   b_hat onto [0, b_max].
 - Anti-windup: while any chamber saturates, the adaptation is frozen (rates still reported), so
   a_hat cannot grow to explain a torque the valves could not deliver.
+- Redundancy (beyond the paper): 2n curvature coordinates serve a 3D task, so the task-space
+  references leave a (2n - 3)-dimensional null space whose posture nothing holds; left alone it
+  drifts into S-shapes that cost pressure and saturate the valves. q'_r gets the null-space term
+  (I - J^+ J) z, z = -k_N grad H, with H = 1/2 sum theta_i^2 (least bending), and q''_r its
+  derivative (I - J^+ J) z' (the slowly varying J' part of the projector is neglected).
 - ID is the paper's benchmark: task-space PD on the nominal model (tau = Y(q, q', q', q''_cmd)
   a_nom), with the null-space damping term -(I - J^+ J) Kd q' of the authors' implementation so
   the redundant fourth degree of freedom does not drift.
@@ -36,7 +41,8 @@ from softarmd.model.dynamics import ArmExpressions
 from softarmd.model.params import CoefficientLayout
 
 GAIN_FIELDS = ("Lambda", "alpha", "K_D", "boundary", "Psi", "sig_eps", "dt", "p_max",
-               "jac_damping", "act_damping", "p_offset", "b_max", "Kp", "Kd", "adapt_on")
+               "jac_damping", "act_damping", "p_offset", "b_max", "Kp", "Kd", "adapt_on",
+               "null_gain")
 LAWS = ("ac_task", "ac_curvature", "id_task")
 
 
@@ -153,8 +159,13 @@ def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout) -> ca.Fu
     else:
         s_e, ds_e = sig(e, alpha, eps)
         if task:
-            dq_r = Jp @ (v_d + lam * s_e)  # eq. 14
-            ddq_r = Jp @ (a_d + lam * ds_e * (v_d - xdot) - _jdot_times(ex, J, dq_r))
+            N = ca.SX.eye(nq) - Jp @ J
+            k_n = _gain(g, "null_gain")
+            bend = ca.vertcat(*[q[i] if i % 2 else 0 for i in range(nq)])
+            dbend = ca.vertcat(*[dq[i] if i % 2 else 0 for i in range(nq)])
+            dq_r = Jp @ (v_d + lam * s_e) - N @ (k_n * bend)  # eq. 14 + null space
+            ddq_r = (Jp @ (a_d + lam * ds_e * (v_d - xdot) - _jdot_times(ex, J, dq_r))
+                     - N @ (k_n * dbend))
         else:
             dq_r = v_d + lam * s_e  # eq. 5
             ddq_r = a_d + lam * ds_e * (v_d - dq)

@@ -46,13 +46,13 @@ class SegmentParams:
             raise ValueError(f"SegmentParams.chambers: must be an int >= 3, got {self.chambers!r}")
 
 
-# Actuator gain of the paper's arm. The paper gives none. A chamber of ~1.2 cm^2 cross-section
-# whose centroid sits ~7 mm off the neutral axis gives 1e5 Pa * 1.2e-4 m^2 * 7e-3 m ~ 0.08 N m
-# per bar of moment; the net bending moment of one chamber against the other two at rest is
-# 1.5 times that (cos 0 - 2 * cos 120deg / 2). We take G = 0.12 N m / bar: it lets the arm
-# reach the paper's 12 cm circle and 14 cm star with 0.5-0.9 bar, consistent with the paper's
-# 1.2 bar ceiling and its 0.4-1.1 bar step inputs.
-PAPER_ACTUATOR_GAIN = 0.12
+# Actuator gains of the paper's arm [N m / bar]. The paper gives none. The authors' published
+# chamber geometry (chamber area times centroid distance from the neutral axis) amounts to
+# about 0.39 N m/bar for the thicker base segment and 0.14 N m/bar for the tip segment. We take
+# 0.30 and 0.15: with them the 12 cm circle and the 14 cm star need at most ~0.8 bar in statics
+# with a 25 g payload, inside the paper's 1.2 bar ceiling and in line with its 0.4-1.1 bar steps
+# (measured with the model: scipy SLSQP over the tip-position constraint, min sum p^4).
+PAPER_ACTUATOR_GAINS = (0.30, 0.15)
 
 
 @dataclass(frozen=True)
@@ -78,11 +78,11 @@ class ArmParams:
     @classmethod
     def paper(cls, payload_mass: float = 0.0) -> ArmParams:
         """Table I of the paper: two 13.5 cm segments, 154 g and 122 g."""
-        g = PAPER_ACTUATOR_GAIN
+        g1, g2 = PAPER_ACTUATOR_GAINS
         return cls(
             segments=[
-                SegmentParams(0.154, 0.135, 0.124, 0.011, g),
-                SegmentParams(0.122, 0.135, 0.083, 0.009, g),
+                SegmentParams(0.154, 0.135, 0.124, 0.011, g1),
+                SegmentParams(0.122, 0.135, 0.083, 0.009, g2),
             ],
             payload_mass=payload_mass,
         )
