@@ -55,7 +55,7 @@ class RecordedLog:
 
 def log_files(path: Path | str) -> list[Path]:
     """The MCAP files of a recording, in recording order: one file, or a directory whose
-    rotated files sort by session then sequence number."""
+    rotated files sort by recording start, then sequence number."""
     p = Path(path)
     if p.is_dir():
         files = [f for f in p.iterdir() if f.suffix == ".mcap" and f.is_file()]

@@ -145,7 +145,7 @@ class Recorder:
         self._file_opened_s = 0.0
         self._retry_at_s = 0.0
         self._seq = 0
-        self._session = ""
+        self._run_stamp = ""
         self._wall_offset_ns = 0
 
     # ---- producer side (real-time loop): O(1), no lock, no I/O, no allocation ----
@@ -212,7 +212,7 @@ class Recorder:
             raise OSError(
                 f"Recorder: cannot create recording directory {self.directory}: {e}"
             ) from e
-        self._begin_session()
+        self._begin_run()
         self._thread = threading.Thread(target=self._run, name="softarm-recorder", daemon=True)
         self._thread.start()
 
@@ -230,7 +230,7 @@ class Recorder:
                 return
         else:
             self.directory.mkdir(parents=True, exist_ok=True)
-            self._begin_session()
+            self._begin_run()
             self._service()
             self._close_file()
         self._finished = True
@@ -266,11 +266,11 @@ class Recorder:
 
     # ---- writer thread ----
 
-    def _begin_session(self) -> None:
-        if not self._session:
+    def _begin_run(self) -> None:
+        if not self._run_stamp:
             now = time.time()
             ms = int(now * 1000) % 1000
-            self._session = time.strftime("%Y%m%dT%H%M%S", time.gmtime(now)) + f".{ms:03d}Z"
+            self._run_stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(now)) + f".{ms:03d}Z"
             # log_time = CLOCK_MONOTONIC + this offset: wall-clock dates in viewers, no jumps.
             self._wall_offset_ns = time.time_ns() - time.monotonic_ns()
 
@@ -326,9 +326,9 @@ class Recorder:
     def _open_file(self) -> None:
         opts = self._opts
         for _ in range(1000):
-            path = self.directory / f"{opts['prefix']}_{self._session}_{self._seq:04d}.mcap"
+            path = self.directory / f"{opts['prefix']}_{self._run_stamp}_{self._seq:04d}.mcap"
             meta = {
-                "session": self._session,
+                "recording_start": self._run_stamp,
                 "seq": str(self._seq),
                 "file_start_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "host": socket.gethostname(),
@@ -354,7 +354,7 @@ class Recorder:
             self._file_opened_s = time.monotonic()
             self.files.append(path)
             return
-        self.error = f"no free file name for session {self._session} in {self.directory}"
+        self.error = f"no free file name for recording {self._run_stamp} in {self.directory}"
         self._retry_at_s = time.monotonic() + _RETRY_OPEN_S
 
     def _close_file(self) -> None:
