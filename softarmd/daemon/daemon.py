@@ -1,0 +1,165 @@
+"""`Daemon`: builds every part from the configuration, runs the loop thread, shuts down cleanly.
+
+Start-up order: compiled controller and kinematics (built or loaded from the cache, never in
+the loop) -> CAN driver -> Zenoh session, mocap subscriber, command server, telemetry ->
+recorder -> loop thread (real-time settings applied there) -> telemetry thread.
+Shutdown reverses it; the loop vents the valves on its way out.
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import threading
+from pathlib import Path
+
+from drivers.valve_driver import ValveBusConfig, ValveDriver
+from softarmd.control import AdaptiveGains, Controller, InverseDynamicsGains
+from softarmd.daemon.commands import CommandHandler
+from softarmd.daemon.config import DaemonConfig
+from softarmd.daemon.loop import ControlLoop
+from softarmd.daemon.notify import Notifier
+from softarmd.daemon.rt import apply_realtime
+from softarmd.daemon.states import STATE_NAMES, State
+from softarmd.daemon.telemetry_thread import TelemetryThread
+from softarmd.estimate import ConfigurationEstimator
+from softarmd.model import ArmModel
+from softarmd.recording import CycleLayout, Recorder
+from softarmd.wire.keys import WireKeys
+from softarmd.wire.mocap import MocapSubscriber
+from softarmd.wire.rpc import CommandServer
+from softarmd.wire.session import open_session
+from softarmd.wire.telemetry import TelemetryPublisher
+
+log = logging.getLogger("softarmd")
+
+
+def controller_gains(cfg: DaemonConfig) -> tuple[AdaptiveGains, InverseDynamicsGains]:
+    if hasattr(cfg, "controller_gains"):
+        return cfg.controller_gains()
+    ac, idc = cfg.controller.ac, cfg.controller.id
+    g = AdaptiveGains()
+    from dataclasses import replace
+
+    scale = ac.Gamma if isinstance(ac.Gamma, float | int) else 1.0
+    g = replace(g, Lambda=ac.Lambda, alpha=ac.alpha,
+                gamma_inertial=g.gamma_inertial * scale, gamma_gravity=g.gamma_gravity * scale,
+                gamma_stiffness=g.gamma_stiffness * scale, gamma_damping=g.gamma_damping * scale,
+                gamma_payload=g.gamma_payload * scale)
+    return g, InverseDynamicsGains(idc.Kp, idc.Kd)
+
+
+class Daemon:
+    def __init__(self, cfg: DaemonConfig, *, can_bus=None, zenoh_session=None,
+                 record_dir: Path | None = None) -> None:
+        self.cfg = cfg
+        self.notifier = Notifier()
+        params = cfg.arm.params()
+        n = params.n
+        gains, id_gains = controller_gains(cfg)
+        ac = cfg.controller.ac
+        log.info("building the compiled controller (cached after the first run)")
+        self.controller = Controller(
+            params, dt=cfg.loop.period_s, p_max_bar=cfg.limits.pressure_max_bar,
+            gains=gains, id_gains=id_gains,
+            payload_columns=bool(getattr(ac, "payload_columns", False)))
+        self.kinematics = ArmModel(params)
+        est = cfg.estimator
+        est_kw = {}
+        if hasattr(est, "meas_std_rad"):
+            est_kw = {"meas_std": est.meas_std_rad, "accel_std": est.accel_std_rad_s2}
+        self.estimator = ConfigurationEstimator(n, **est_kw)
+        self.valves = ValveDriver(ValveBusConfig(
+            interface=cfg.can.interface, channel=cfg.can.channel,
+            n_chambers=params.n_chambers, node_id=cfg.can.node_id,
+            limit_bar=cfg.limits.pressure_max_bar,
+            heartbeat_timeout_s=cfg.limits.valve_heartbeat_timeout_s,
+            bitrate=cfg.can.bitrate), bus=can_bus)
+        self._own_session = zenoh_session is None
+        z = cfg.zenoh
+        self.session = zenoh_session or open_session(
+            z.config, listen=list(z.listen) or None, connect=list(z.connect) or None,
+            mode=z.mode)
+        self.keys = WireKeys(z.prefix, n)
+        self.mocap = MocapSubscriber(self.session, self.keys, stale_s=cfg.limits.mocap_stale_s)
+        self.recorder = None
+        rc = cfg.recording
+        if rc.enabled:
+            layout = CycleLayout(n + 1, 2 * n, params.n_chambers, self.controller.r,
+                                 state_names=STATE_NAMES)
+            self.recorder = Recorder(record_dir or rc.directory, layout, queue_len=rc.queue_len,
+                                     rotate_bytes=rc.rotate_bytes, rotate_s=rc.rotate_s,
+                                     prefix=cfg.arm.name)
+        self.loop = ControlLoop(cfg, valves=self.valves, mocap_source=self.mocap,
+                                controller=self.controller, estimator=self.estimator,
+                                recorder=self.recorder, notifier=self.notifier)
+        self.handler = CommandHandler(self.loop, self.kinematics)
+        self.server = CommandServer(self.session, self.keys, self.handler)
+        self.publisher = TelemetryPublisher(self.session, self.keys)
+        self.telemetry = TelemetryThread(self.loop, self.publisher, self.handler.status,
+                                         self.notifier, cfg.telemetry.rate_hz)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.rt_notes: list[str] = []
+
+    def start(self) -> None:
+        if self.recorder is not None:
+            self.recorder.start()
+        self._thread = threading.Thread(target=self._run_loop, name="softarmd-loop",
+                                        daemon=True)
+        self._thread.start()
+        self.telemetry.start()
+
+    def _run_loop(self) -> None:
+        lc = self.cfg.loop
+        self.rt_notes = apply_realtime(sched_fifo=lc.sched_fifo, priority=lc.priority,
+                                       cpu=lc.cpu, mlockall=lc.mlockall)
+        for note in self.rt_notes:
+            log.info("real time: %s", note)
+        if lc.freeze_gc:
+            gc.collect()
+            gc.freeze()  # start-up objects leave the collector's view
+            gc.disable()  # collections run off the loop (telemetry thread, generation 0)
+        try:
+            self.loop.run(self._stop)
+        finally:
+            if lc.freeze_gc:
+                gc.enable()
+
+    @property
+    def state(self) -> State:
+        return self.loop.state
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        return self._stop.wait(timeout_s)
+
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    def stop(self) -> None:
+        """Vent, stop the loop, flush the log, close every interface."""
+        self.notifier.stopping()
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self.telemetry.stop()
+        for closer in (self.server.close, self.publisher.close, self.mocap.close):
+            try:
+                closer()
+            except Exception as e:
+                log.debug("close failed: %s", e)
+        if self.recorder is not None:
+            self.recorder.close()
+        try:
+            self.valves.vent()
+        finally:
+            self.valves.close()
+        if self._own_session:
+            self.session.close()
+
+    def __enter__(self) -> Daemon:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -1,0 +1,341 @@
+"""The fixed-rate control loop: read -> update -> write, on absolute monotonic deadlines.
+
+One cycle:
+  read    latest valve feedback (non-blocking CAN drain) and the latest complete mocap frame
+  update  estimate (phi, theta) and rates at the cycle instant, check every safety limit,
+          run the compiled control step (law, allocation, adaptation: one call)
+  write   one transmission of the setpoints (vented unless RUNNING)
+then hand the cycle to the recorder (a preallocated ring slot) and, every few cycles, refresh
+the telemetry snapshot. Commands reach the loop as requests queued by other threads and are
+applied between cycles; nothing here blocks, logs or waits on I/O.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass
+from queue import Empty, SimpleQueue
+from threading import Event, Lock
+
+import numpy as np
+
+from softarmd.control import Controller
+from softarmd.daemon.config import DaemonConfig
+from softarmd.daemon.faults import Fault, fault_names
+from softarmd.daemon.mocap_input import MocapInput
+from softarmd.daemon.rt import DeadlineSleeper
+from softarmd.daemon.states import State, check_transition
+from softarmd.estimate import ConfigurationEstimator
+from softarmd.estimate.rotations import matrix_from_quat
+from softarmd.trajectory import Trajectory
+from softarmd.wire.commands import Reply
+
+CONTROLLER_CODES = {"none": 0, "AC": 1, "ID": 2}
+LAW_OF = {"AC": "ac_task", "ID": "id_task"}
+NODE_GRACE_CYCLES = 25  # the node needs a few valid frames to leave its vented state
+E2E_RING = 1 << 16
+
+
+@dataclass
+class LoopRequest:
+    """A command for the loop thread: `apply(loop, now_ns)` returns the reply."""
+
+    apply: Callable[[ControlLoop, int], Reply]
+    future: Future
+
+
+class ControlLoop:
+    def __init__(self, cfg: DaemonConfig, *, valves, mocap_source, controller: Controller,
+                 estimator: ConfigurationEstimator, recorder=None, notifier=None,
+                 clock: Callable[[], int] = time.monotonic_ns) -> None:
+        self.cfg = cfg
+        self.valves = valves
+        self.controller = controller
+        self.estimator = estimator
+        self.recorder = recorder
+        self.notifier = notifier
+        self.clock = clock
+        self.period_ns = round(1e9 / cfg.loop.rate_hz)
+        lim = cfg.limits
+        self.stale_s = lim.mocap_stale_s
+        self.heartbeat_s = lim.valve_heartbeat_timeout_s
+        self.tol_bar = lim.pressure_tracking_tolerance_bar
+        self.tol_cycles = max(1, int(lim.pressure_tracking_time_s * cfg.loop.rate_hz))
+        self.max_overruns = cfg.loop.max_consecutive_overruns
+        n = controller.n
+        self.n_bodies = n + 1
+        self.mocap = MocapInput(mocap_source, self.n_bodies)
+        b2w = cfg.arm.base_to_world
+        self.R_wb = matrix_from_quat(np.asarray(b2w.quaternion_wxyz, float))
+        self.p_wb = np.asarray(b2w.position, float)
+        # Buffers of the real-time path: allocated once.
+        self.q, self.dq = np.zeros(2 * n), np.zeros(2 * n)
+        self.ref = np.zeros(9)
+        self.zero = np.zeros(controller.n_chambers)
+        self.p_cmd = np.zeros(controller.n_chambers)
+        self.x_w, self.xd_w = np.full(3, np.nan), np.full(3, np.nan)
+        self.e2e_ns = np.zeros(E2E_RING, dtype=np.int64)
+        self.e2e_count = 0
+        # State.
+        self.state = State.INIT
+        self.faults = Fault.NONE
+        self.controller_name = cfg.controller.default
+        controller.select(LAW_OF[self.controller_name])
+        self.trajectory: Trajectory | None = None  # base frame
+        self.trajectory_world: Trajectory | None = None
+        self.trajectory_name: str | None = None
+        self.t0_ns = 0
+        self.cycle = 0
+        self.overruns = 0
+        self.consecutive_overruns = 0
+        self.tracking_bad = 0
+        self.state_since_cycle = 0
+        self.have_estimate = False
+        self.started_ns = clock()
+        self.requests: SimpleQueue[LoopRequest] = SimpleQueue()
+        self.events: deque[tuple[int, str, str, dict]] = deque(maxlen=1024)
+        # Telemetry snapshot, refreshed by the loop, read by the telemetry thread.
+        self.tele_lock = Lock()
+        self.tele: dict = {}
+        self.window_wake_max_ns = 0
+        self.window_work_max_ns = 0
+        self.window_cycles = 0
+        self.tele_every = max(1, int(cfg.loop.rate_hz / cfg.telemetry.rate_hz))
+        self.watchdog_every = max(1, int(cfg.loop.rate_hz / 4))
+
+    # -- state machine ------------------------------------------------------------------------
+    def transition(self, dst: State, why: str, now_ns: int | None = None) -> None:
+        if dst == self.state:
+            return
+        check_transition(self.state, dst)
+        src, self.state = self.state, dst
+        self.state_since_cycle = self.cycle
+        if dst in (State.FAULT, State.ESTOP, State.IDLE, State.ARMED):
+            self.trajectory = None
+        self._event("state", f"{src.name} -> {dst.name}: {why}",
+                    {"from": src.name, "to": dst.name, "why": why,
+                     "faults": fault_names(int(self.faults))})
+
+    def fault(self, code: Fault, why: str) -> None:
+        """Enter FAULT (vented) unless already faulted; codes accumulate."""
+        new = code & ~self.faults
+        self.faults |= code
+        if new:
+            self._event("fault", why, {"fault": fault_names(int(new))})
+        if self.state not in (State.FAULT, State.ESTOP):
+            self.transition(State.FAULT, why)
+
+    def _event(self, kind: str, message: str, data: dict) -> None:
+        self.events.append((self.clock(), kind, message, data))
+        if self.recorder is not None:
+            self.recorder.event(kind, message, data)
+
+    # -- requests from other threads --------------------------------------------------------
+    def submit(self, apply: Callable[[ControlLoop, int], Reply]) -> Future:
+        fut: Future = Future()
+        self.requests.put(LoopRequest(apply, fut))
+        return fut
+
+    def _apply_requests(self, now_ns: int) -> None:
+        for _ in range(4):
+            try:
+                req = self.requests.get_nowait()
+            except Empty:
+                return
+            try:
+                reply = req.apply(self, now_ns)
+            except Exception as e:  # a handler bug must not take the loop down
+                reply = Reply(False, f"internal error: {type(e).__name__}: {e}")
+            req.future.set_result(reply)
+
+    # -- the cycle ------------------------------------------------------------------------------
+    def cycle_once(self, now_ns: int) -> None:
+        """read -> update -> write for the cycle starting at now_ns."""
+        try:
+            self._apply_requests(now_ns)
+            p = self._read_update(now_ns)
+        except Exception as e:
+            self.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} in the loop: {e}")
+            p = self.zero
+        self.valves.write(p)  # write: one transmission per cycle
+        if p is self.p_cmd and self.mocap.frames:
+            k = self.e2e_count & (E2E_RING - 1)
+            self.e2e_ns[k] = time.time_ns() - self.mocap.last_frame_t_ns
+            self.e2e_count += 1
+
+    def _read_update(self, now_ns: int) -> np.ndarray:
+        # read
+        self.valves.poll(now_ns)
+        if self.mocap.read():
+            self.estimator.add_sample(self.mocap.quat, self.mocap.last_frame_t_ns)
+        wall_ns = time.time_ns()
+        self.have_estimate = self.estimator.estimate_into(wall_ns, self.q, self.dq)
+        # update
+        st = self.state
+        if st == State.INIT:
+            return self.zero
+        if st in (State.ARMED, State.RUNNING):
+            self._check_limits(now_ns)
+            if self.state != st:
+                return self.zero
+        if st != State.RUNNING or self.trajectory is None:
+            self._tip_world()
+            return self.zero
+        t = (now_ns - self.t0_ns) * 1e-9
+        if t > self.trajectory.duration_s:
+            self._event("info", f"trajectory {self.trajectory_name} finished", {})
+            self.transition(State.ARMED, "trajectory finished")
+            return self.zero
+        self.trajectory.sample_into(t, self.ref)
+        res = self.controller.step(self.q, self.dq, self.ref)
+        if not res.finite:
+            self.fault(Fault.NON_FINITE, "the controller produced a non-finite output")
+            return self.zero
+        np.copyto(self.p_cmd, res.p_bar)
+        self._tip_world()
+        self._check_tracking()
+        return self.p_cmd
+
+    def _tip_world(self) -> None:
+        if self.have_estimate:
+            x = self.controller.x if self.state == State.RUNNING else None
+            if x is not None:
+                np.matmul(self.R_wb, x, out=self.x_w)
+                self.x_w += self.p_wb
+                np.matmul(self.R_wb, self.ref[:3], out=self.xd_w)
+                self.xd_w += self.p_wb
+            else:
+                # Outside RUNNING the measured tip is the mocap's last body.
+                np.copyto(self.x_w, self.mocap.pos[-1])
+                self.xd_w[:] = np.nan
+
+    def _check_limits(self, now_ns: int) -> None:
+        age = self.mocap.age_s(now_ns)
+        if age > self.stale_s:
+            self.fault(Fault.MOCAP_STALE, f"mocap stale: no complete frame for {age:.3f} s "
+                                          f"(limit {self.stale_s} s)")
+        elif self.mocap.frozen:
+            self.fault(Fault.MOCAP_FROZEN, "mocap frozen: identical poses in "
+                                           f"{self.mocap.identical} consecutive frames")
+        hb = self.valves.heartbeat_age_s(now_ns)
+        if hb > self.heartbeat_s:
+            self.fault(Fault.VALVE_HEARTBEAT, f"valve node heartbeat lost for {hb:.3f} s "
+                                              f"(limit {self.heartbeat_s} s)")
+        if (self.state == State.RUNNING and self.valves.node_reports_vented
+                and self.cycle - self.state_since_cycle > NODE_GRACE_CYCLES):
+            self.fault(Fault.NODE_VENTED, "the valve node vented on its own (node watchdog or "
+                                          f"rejected frames: {self.valves.node_vent_reason})")
+
+    def _check_tracking(self) -> None:
+        meas = self.valves.measured_bar
+        # NaN measured (sensor invalid) counts as far off.
+        worst = float(np.max(np.abs(meas - self.p_cmd))) if meas.size else 0.0
+        if not worst <= self.tol_bar:
+            self.tracking_bad += 1
+            if self.tracking_bad > self.tol_cycles:
+                self.fault(Fault.PRESSURE_TRACKING,
+                           f"measured pressure {worst:.2f} bar away from commanded for "
+                           f"{self.tracking_bad / self.cfg.loop.rate_hz:.2f} s "
+                           f"(tolerance {self.tol_bar} bar)")
+        else:
+            self.tracking_bad = 0
+
+    # -- recording and telemetry --------------------------------------------------------------
+    def _record(self, now_ns: int, wake_ns: int, work_ns: int, p: np.ndarray) -> None:
+        rec = self.recorder
+        slot = rec.slot() if rec is not None else None
+        if slot is None:
+            return
+        slot["t_mono_ns"] = now_ns
+        slot["cycle"] = self.cycle
+        slot["wake_latency_ns"] = wake_ns
+        slot["work_ns"] = work_ns
+        slot["overrun_count"] = self.overruns
+        slot["body_position"] = self.mocap.pos
+        quat = slot["body_quat_xyzw"]
+        quat[:, :3] = self.mocap.quat[:, 1:]
+        quat[:, 3] = self.mocap.quat[:, 0]
+        slot["q"] = self.q
+        slot["qd"] = self.dq
+        slot["x"] = self.x_w
+        slot["x_d"] = self.xd_w
+        slot["pressure_cmd_bar"] = p
+        slot["pressure_meas_bar"] = self.valves.measured_bar
+        slot["a_hat"] = self.controller.a_hat
+        slot["b_hat"] = self.controller.b_hat
+        slot["s"] = self.controller.s
+        slot["fault_mask"] = int(self.faults)
+        slot["controller"] = CONTROLLER_CODES[self.controller_name]
+        slot["state"] = int(self.state)
+        rec.commit()
+
+    def _snapshot(self, now_ns: int, p: np.ndarray) -> None:
+        err = float(np.linalg.norm(self.x_w - self.xd_w))
+        snap = {
+            "t": now_ns * 1e-9, "state": self.state.name, "controller": self.controller_name,
+            "tip_error_m": err if math.isfinite(err) else None,
+            "x": self.x_w.tolist(), "x_d": self.xd_w.tolist(), "q": self.q.tolist(),
+            "p_cmd_bar": p.tolist(), "p_meas_bar": self.valves.measured_bar.tolist(),
+            "wake_latency_us": self.window_wake_max_ns * 1e-3,
+            "work_time_us": self.window_work_max_ns * 1e-3,
+            "window_cycles": self.window_cycles, "overruns": self.overruns,
+            "faults": fault_names(int(self.faults)), "cycle": self.cycle,
+            "trajectory": self.trajectory_name if self.trajectory is not None else None,
+            "trajectory_t": ((now_ns - self.t0_ns) * 1e-9 if self.trajectory is not None
+                             else None),
+        }
+        with self.tele_lock:
+            self.tele = snap
+        self.window_wake_max_ns = self.window_work_max_ns = self.window_cycles = 0
+
+    # -- the loop -------------------------------------------------------------------------------
+    def run(self, stop: Event, sleeper: DeadlineSleeper | None = None,
+            max_cycles: int | None = None) -> None:
+        """Run until `stop` is set; vents the valves on the way out."""
+        sleeper = sleeper or DeadlineSleeper()
+        if self.state == State.INIT:
+            self.transition(State.IDLE, "loop running")
+        if self.notifier is not None:
+            self.notifier.ready()
+        deadline = self.clock()
+        period = self.period_ns
+        while not stop.is_set() and (max_cycles is None or self.cycle < max_cycles):
+            sleeper.sleep_until(deadline)
+            now = self.clock()
+            wake = now - deadline
+            self.cycle_once(now)
+            end = self.clock()
+            work = end - now
+            p = self.p_cmd if self.state == State.RUNNING else self.zero
+            self._record(now, wake, work, p)
+            if wake > self.window_wake_max_ns:
+                self.window_wake_max_ns = wake
+            if work > self.window_work_max_ns:
+                self.window_work_max_ns = work
+            self.window_cycles += 1
+            if self.cycle % self.tele_every == 0:
+                self._snapshot(now, p)
+            if self.notifier is not None and self.cycle % self.watchdog_every == 0:
+                self.notifier.watchdog()
+            self.cycle += 1
+            deadline += period
+            if end > deadline:  # this cycle ran into the next period
+                missed = (end - deadline) // period + 1
+                self.overruns += missed
+                self.consecutive_overruns += 1
+                deadline += (missed - 1) * period  # skip the periods already lost
+                if self.consecutive_overruns > self.max_overruns and \
+                        self.state in (State.ARMED, State.RUNNING):
+                    self.fault(Fault.OVERRUNS, f"{self.consecutive_overruns} consecutive "
+                                               "overruns")
+            else:
+                self.consecutive_overruns = 0
+        self.vent()
+
+    def vent(self) -> None:
+        for _ in range(3):  # a lost frame must not leave the node at the last setpoint
+            self.valves.vent()

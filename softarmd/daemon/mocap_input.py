@@ -1,0 +1,61 @@
+"""Complete mocap frames from the per-body Zenoh samples, with staleness and freeze detection.
+
+Bodies arrive as separate samples; a frame is complete when every body carries the same source
+timestamp, newer than the last frame fused. Partial frames (a dropped body sample) are skipped:
+mixing bodies from two instants would corrupt the relative rotations the estimator needs.
+A frame whose poses are bit-identical to the previous one counts toward "frozen": real mocap
+data always carries sensor noise, a frozen tracker republishes the same numbers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+FROZEN_FRAMES = 6  # identical consecutive frames before the feed counts as frozen (~50 ms)
+
+
+class MocapInput:
+    def __init__(self, source, n_bodies: int) -> None:
+        self.source = source  # has read_into(pos, quat, t_ns, seq, out_rx_mono_ns=...)
+        nb = n_bodies
+        self.pos = np.zeros((nb, 3))
+        self.quat = np.zeros((nb, 4))
+        self.t_ns = np.zeros(nb, dtype=np.int64)
+        self.seq = np.zeros(nb, dtype=np.int64)
+        self.rx_mono = np.zeros(nb, dtype=np.int64)
+        self._prev_pos = np.zeros((nb, 3))
+        self.last_frame_t_ns = 0  # source (wall) time of the last complete frame
+        self.last_frame_rx_mono_ns = 0  # when its last body arrived (monotonic)
+        self.frames = 0
+        self.partial = 0
+        self.identical = 0
+
+    def read(self) -> bool:
+        """Pull the latest samples; True when a new complete frame is in pos/quat."""
+        self.source.read_into(self.pos, self.quat, self.t_ns, self.seq,
+                              out_rx_mono_ns=self.rx_mono)
+        t = int(self.t_ns[0])
+        if t <= self.last_frame_t_ns or self.seq.min() < 0:
+            return False
+        if not (self.t_ns == t).all():
+            if int(self.t_ns.min()) > self.last_frame_t_ns:
+                self.partial += 1
+            return False
+        self.last_frame_t_ns = t
+        self.last_frame_rx_mono_ns = int(self.rx_mono.max())
+        self.frames += 1
+        if np.array_equal(self.pos, self._prev_pos):
+            self.identical += 1
+        else:
+            self.identical = 0
+        np.copyto(self._prev_pos, self.pos)
+        return True
+
+    def age_s(self, now_mono_ns: int) -> float:
+        if self.frames == 0:
+            return float("inf")
+        return (now_mono_ns - self.last_frame_rx_mono_ns) * 1e-9
+
+    @property
+    def frozen(self) -> bool:
+        return self.identical >= FROZEN_FRAMES

@@ -1,0 +1,76 @@
+"""Real-time plumbing: absolute-deadline sleeps, SCHED_FIFO, CPU pinning, mlockall.
+
+Each setting is applied only where configured and permitted; a refusal is reported in the
+returned notes (logged once by the caller at start-up) and the loop runs anyway.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import time
+
+CLOCK_MONOTONIC = 1
+TIMER_ABSTIME = 1
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+_libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+_clock_nanosleep = getattr(_libc, "clock_nanosleep", None)
+if _clock_nanosleep is not None:
+    _clock_nanosleep.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec),
+                                 ctypes.c_void_p]
+    _clock_nanosleep.restype = ctypes.c_int
+
+
+class DeadlineSleeper:
+    """Sleeps until an absolute CLOCK_MONOTONIC deadline (clock_nanosleep, TIMER_ABSTIME).
+
+    ctypes releases the GIL for the call, so other threads run while the loop waits. Where
+    clock_nanosleep is missing, falls back to time.sleep of the remaining interval.
+    """
+
+    def __init__(self) -> None:
+        self._ts = _Timespec()
+        self._ref = ctypes.byref(self._ts)
+
+    def sleep_until(self, deadline_ns: int) -> None:
+        if _clock_nanosleep is None:
+            rest = deadline_ns - time.monotonic_ns()
+            if rest > 0:
+                time.sleep(rest * 1e-9)
+            return
+        self._ts.tv_sec, self._ts.tv_nsec = divmod(deadline_ns, 1_000_000_000)
+        while _clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, self._ref, None) == 4:  # EINTR
+            pass
+
+
+def apply_realtime(*, sched_fifo: bool, priority: int, cpu: int, mlockall: bool) -> list[str]:
+    """Apply the configured real-time settings to the calling thread; returns notes."""
+    notes = []
+    if cpu >= 0:
+        try:
+            os.sched_setaffinity(0, {cpu})
+            notes.append(f"pinned to CPU {cpu}")
+        except (OSError, ValueError) as e:
+            notes.append(f"CPU affinity {cpu} not applied ({e}); the loop runs unpinned")
+    if sched_fifo:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            notes.append(f"SCHED_FIFO priority {priority}")
+        except (OSError, AttributeError) as e:
+            notes.append(f"SCHED_FIFO {priority} not permitted ({e}); running SCHED_OTHER "
+                         "(grant LimitRTPRIO or CAP_SYS_NICE)")
+    if mlockall:
+        if _libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+            err = ctypes.get_errno()
+            notes.append(f"mlockall failed ({os.strerror(err)}); memory may page "
+                         "(raise LimitMEMLOCK)")
+        else:
+            notes.append("memory locked (mlockall)")
+    return notes
