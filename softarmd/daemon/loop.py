@@ -201,17 +201,13 @@ class ControlLoop:
         return self.p_cmd
 
     def _tip_world(self) -> None:
-        if self.have_estimate:
-            x = self.controller.x if self.state == State.RUNNING else None
-            if x is not None:
-                np.matmul(self.R_wb, x, out=self.x_w)
-                self.x_w += self.p_wb
-                np.matmul(self.R_wb, self.ref[:3], out=self.xd_w)
-                self.xd_w += self.p_wb
-            else:
-                # Outside RUNNING the measured tip is the mocap's last body.
-                np.copyto(self.x_w, self.mocap.pos[-1])
-                self.xd_w[:] = np.nan
+        """Measured tip (the mocap's last body) and, while RUNNING, the desired tip (world)."""
+        np.copyto(self.x_w, self.mocap.pos[-1])
+        if self.state == State.RUNNING and self.trajectory is not None:
+            np.matmul(self.R_wb, self.ref[:3], out=self.xd_w)
+            self.xd_w += self.p_wb
+        else:
+            self.xd_w[:] = np.nan
 
     def _check_limits(self, now_ns: int) -> None:
         age = self.mocap.age_s(now_ns)
