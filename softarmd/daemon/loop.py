@@ -80,6 +80,7 @@ class ControlLoop:
         self.x_w, self.xd_w = np.full(3, np.nan), np.full(3, np.nan)
         self.e2e_ns = np.zeros(E2E_RING, dtype=np.int64)
         self.e2e_count = 0
+        self._fresh = False
         # State.
         self.state = State.INIT
         self.faults = Fault.NONE
@@ -95,6 +96,7 @@ class ControlLoop:
         self.tracking_bad = 0
         self.state_since_cycle = 0
         self.have_estimate = False
+        self.cpu_share = 0.0  # loop thread CPU time / wall time of the last run()
         self.started_ns = clock()
         self.requests: SimpleQueue[LoopRequest] = SimpleQueue()
         self.events: deque[tuple[int, str, str, dict]] = deque(maxlen=1024)
@@ -159,10 +161,11 @@ class ControlLoop:
             self._apply_requests(now_ns)
             p = self._read_update(now_ns)
         except Exception as e:
+            self._fresh = False
             self.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} in the loop: {e}")
             p = self.zero
         self.valves.write(p)  # write: one transmission per cycle
-        if p is self.p_cmd and self.mocap.frames:
+        if self._fresh:  # the frame that answers this mocap sample just went out
             k = self.e2e_count & (E2E_RING - 1)
             self.e2e_ns[k] = time.time_ns() - self.mocap.last_frame_t_ns
             self.e2e_count += 1
@@ -170,7 +173,8 @@ class ControlLoop:
     def _read_update(self, now_ns: int) -> np.ndarray:
         # read
         self.valves.poll(now_ns)
-        if self.mocap.read():
+        self._fresh = self.mocap.read()
+        if self._fresh:
             self.estimator.add_sample(self.mocap.quat, self.mocap.last_frame_t_ns)
         wall_ns = time.time_ns()
         self.have_estimate = self.estimator.estimate_into(wall_ns, self.q, self.dq)
@@ -299,6 +303,7 @@ class ControlLoop:
             self.notifier.ready()
         deadline = self.clock()
         period = self.period_ns
+        cpu0, wall0 = time.thread_time_ns(), time.monotonic_ns()
         while not stop.is_set() and (max_cycles is None or self.cycle < max_cycles):
             sleeper.sleep_until(deadline)
             now = self.clock()
@@ -330,6 +335,7 @@ class ControlLoop:
                                                "overruns")
             else:
                 self.consecutive_overruns = 0
+        self.cpu_share = (time.thread_time_ns() - cpu0) / max(1, time.monotonic_ns() - wall0)
         self.vent()
 
     def vent(self) -> None:
