@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
+import inspect
 import math
 import re
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -12,13 +15,19 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from softarmd.control import AdaptiveGains, InverseDynamicsGains
 from softarmd.daemon import config as config_module
 from softarmd.daemon.config import (
+    AC_GAIN_FIELDS,
+    GAMMA_RATE_FIELDS,
     SHIPPED_CONFIG_PATH,
+    AdaptiveControllerConfig,
     ArmConfig,
     BaseToWorldConfig,
     ConfigError,
     DaemonConfig,
+    EstimatorConfig,
+    InverseDynamicsConfig,
     LoopConfig,
     SegmentConfig,
     TelemetryConfig,
@@ -27,7 +36,8 @@ from softarmd.daemon.config import (
     parse_config,
     parse_toml,
 )
-from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams
+from softarmd.estimate import ConfigurationEstimator
+from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams, CoefficientLayout
 
 DOCS_PATH = Path(__file__).resolve().parents[1] / "docs" / "config.md"
 SEGMENT = {"mass_kg": 0.1, "length_m": 0.12, "stiffness_Nm": 0.1, "damping_Nms": 0.01,
@@ -64,6 +74,10 @@ def leaf_fields(cls: type = DaemonConfig, prefix: str = "") -> list[tuple[str, A
 
 
 LEAVES = leaf_fields()
+# Fields whose defaults belong to the controller or the estimator, not to this config.
+CODE_OWNED = ([f"controller.ac.{k}" for k in AC_GAIN_FIELDS]
+              + [f"controller.id.{f.name}" for f in dataclasses.fields(InverseDynamicsConfig)]
+              + [f"estimator.{f.name}" for f in dataclasses.fields(EstimatorConfig)])
 
 
 # --- defaults and the shipped file -----------------------------------------------------------
@@ -77,6 +91,7 @@ def test_defaults_match_the_documented_values() -> None:
     assert cfg.can.bitrate is None and cfg.zenoh.config is None
     assert cfg.zenoh.listen == ("tcp/127.0.0.1:7447",)
     assert cfg.controller.default == "AC" and cfg.controller.ac.Gamma == 1.0
+    assert cfg.controller.ac.payload_columns is False and cfg.gamma_override() is None
     assert cfg.recording.rotate_bytes == 256 * 2**20
     assert hash(cfg) == hash(DaemonConfig.default())  # frozen, all-tuple: usable as a key
 
@@ -114,8 +129,9 @@ def _documented_keys(text: str) -> set[str]:
         line = raw_line.strip()
         body = line.lstrip("#").strip() if line.startswith("#") else line
         header = re.fullmatch(r"\[\[?([A-Za-z0-9_.]+)\]\]?", body)
-        # Commented-out examples are written "key = value"; prose like "LimitMEMLOCK=x" is not.
-        pattern = r"([A-Za-z0-9_]+) = " if line.startswith("#") else r"([A-Za-z0-9_]+)\s*="
+        # Commented-out keys are written "key = value", or "key =" where the default belongs to
+        # the code; prose like "LimitMEMLOCK=x" is neither.
+        pattern = r"([A-Za-z0-9_]+) =( |$)" if line.startswith("#") else r"([A-Za-z0-9_]+)\s*="
         assignment = re.match(pattern, body)
         if header:
             table = header.group(1) + ("[]" if body.startswith("[[") else "")
@@ -222,10 +238,12 @@ BOUND_CASES = [
     ("controller.ac.Psi", -1, "must be >= 0"),
     ("controller.ac.boundary_layer", 0, "must be > 0"),
     ("controller.ac.b_hat_max", -0.5, "must be >= 0"),
+    ("controller.ac.sig_eps", 0, "must be > 0"),
+    ("controller.ac.payload_columns", "no", "expected true or false"),
     ("controller.id.Kp", 0, "must be > 0"),
     ("controller.id.Kd", -1, "must be >= 0"),
-    ("estimator.cutoff_hz", 0, "must be > 0"),
-    ("estimator.pose_cutoff_hz", -1, "must be > 0"),
+    ("estimator.meas_std_rad", 0, "must be > 0"),
+    ("estimator.accel_std_rad_s2", -1, "must be > 0"),
     ("recording.directory", "", "non-empty path"),
     ("recording.rotate_mb", 0, "must be >= 1"),
     ("recording.rotate_s", 0, "must be > 0"),
@@ -289,9 +307,6 @@ def test_segment_errors_name_the_segment(segments: list[Any], expected: str) -> 
     ({"arm": {"model": "custom"}}, "arm.segments: arm.model = 'custom' needs at least one"),
     ({"arm": {"model": "paper", "segments": [SEGMENT]}},
      "arm.segments: not used by the preset arm.model = 'paper'"),
-    ({"loop": {"rate_hz": 100}, "estimator": {"cutoff_hz": 50}},
-     "estimator.cutoff_hz: must be below the Nyquist frequency loop.rate_hz / 2 = 50 Hz"),
-    ({"estimator": {"pose_cutoff_hz": 300}}, "estimator.pose_cutoff_hz: must be below"),
     ({"telemetry": {"rate_hz": 600}}, "telemetry.rate_hz: must be <= loop.rate_hz (500)"),
     ({"limits": {"mocap_stale_s": 0.001}},
      "limits.mocap_stale_s: must be longer than one loop period, 0.002 s"),
@@ -302,9 +317,16 @@ def test_segment_errors_name_the_segment(segments: list[Any], expected: str) -> 
     ({"zenoh": {"mode": "client"}}, "zenoh.connect: mode 'client' needs at least one endpoint"),
     ({"zenoh": {"listen": []}}, "zenoh.listen: zenoh.connect is empty too"),
     ({"controller": {"ac": {"Gamma": [1.0] * 5}}},
-     "controller.ac.Gamma: per-coefficient list needs 11 or 16 entries"),
+     "controller.ac.Gamma: per-coefficient list needs 11 entries (dynamic coefficients of a "
+     "2-segment arm without payload columns; 16 with controller.ac.payload_columns = true), "
+     "got 5"),
+    ({"controller": {"ac": {"Gamma": [1.0] * 16}}},
+     "controller.ac.Gamma: per-coefficient list needs 11 entries"),
+    ({"controller": {"ac": {"Gamma": [1.0] * 11, "payload_columns": True}}},
+     "controller.ac.Gamma: per-coefficient list needs 16 entries (dynamic coefficients of a "
+     "2-segment arm with payload columns; 11 with controller.ac.payload_columns = false)"),
     ({"arm": {"segments": [SEGMENT] * 3}, "controller": {"ac": {"Gamma": [1.0] * 11}}},
-     "controller.ac.Gamma: per-coefficient list needs 22 or 31 entries"),
+     "controller.ac.Gamma: per-coefficient list needs 22 entries"),
 ])
 def test_cross_field_rules(data: dict[str, Any], expected: str) -> None:
     errors = errors_of(data)
@@ -412,6 +434,165 @@ def test_with_overrides_validates() -> None:
         cfg.with_overrides({"loop": {"priority": 0}})
 
 
+# --- controller and estimator: the code's defaults, mapped onto the code's dataclasses ---------
+
+
+def test_controller_and_estimator_defaults_are_the_codes() -> None:
+    cfg = DaemonConfig.default()
+    assert cfg.controller_gains() == (AdaptiveGains(), InverseDynamicsGains())
+    base = AdaptiveGains()
+    assert cfg.controller.ac.boundary_layer == base.boundary
+    assert cfg.controller.ac.b_hat_max == base.b_max
+    assert cfg.controller.ac.sig_eps == base.sig_eps
+    signature = inspect.signature(ConfigurationEstimator).parameters
+    assert cfg.estimator.meas_std_rad == signature["meas_std"].default
+    assert cfg.estimator.accel_std_rad_s2 == signature["accel_std"].default
+
+
+def test_gamma_scale_multiplies_every_relative_rate() -> None:
+    cfg = DaemonConfig.default().with_overrides({
+        "controller": {"ac": {"Lambda": 5, "alpha": 0.8, "K_D": 0.01, "Psi": 0.02,
+                              "boundary_layer": 0.1, "b_hat_max": 0.003, "sig_eps": 0.01,
+                              "Gamma": 2.5},
+                       "id": {"Kp": 10, "Kd": 3}}})
+    gains, id_gains = cfg.controller_gains()
+    base = AdaptiveGains()
+    assert (gains.Lambda, gains.alpha, gains.K_D, gains.Psi) == (5.0, 0.8, 0.01, 0.02)
+    assert (gains.boundary, gains.b_max, gains.sig_eps) == (0.1, 0.003, 0.01)
+    assert set(GAMMA_RATE_FIELDS) >= {"gamma_inertial", "gamma_gravity", "gamma_stiffness",
+                                      "gamma_damping", "gamma_payload"}
+    for name in GAMMA_RATE_FIELDS:
+        assert getattr(gains, name) == 2.5 * getattr(base, name), name
+    assert (gains.coeff_min, gains.coeff_max) == (base.coeff_min, base.coeff_max)
+    assert id_gains == InverseDynamicsGains(Kp=10.0, Kd=3.0)
+    assert cfg.gamma_override() is None
+    gains.validate()
+    id_gains.validate()
+
+
+@pytest.mark.parametrize(("payload_columns", "size"), [(False, 11), (True, 16)])
+def test_gamma_list_is_returned_separately(payload_columns: bool, size: int) -> None:
+    gamma = [0.1 * (i + 1) for i in range(size)]
+    cfg = DaemonConfig.default().with_overrides(
+        {"controller": {"ac": {"Gamma": gamma, "payload_columns": payload_columns}}})
+    assert cfg.gamma_override() == tuple(gamma)
+    gains, _ = cfg.controller_gains()
+    assert all(getattr(gains, f) == getattr(AdaptiveGains(), f) for f in GAMMA_RATE_FIELDS)
+    assert parse_toml(cfg.to_toml()) == cfg
+
+
+@pytest.mark.parametrize(("key", "value"), [
+    ("Lambda", 0.0), ("Lambda", 1e-9), ("alpha", 0.5), ("alpha", 0.51), ("alpha", 1.0),
+    ("K_D", 0.0), ("K_D", -1e-9), ("Psi", 0.0), ("Psi", -1e-9), ("boundary_layer", 0.0),
+    ("boundary_layer", 1e-9), ("b_hat_max", 0.0), ("b_hat_max", -1e-9), ("sig_eps", 0.0),
+    ("sig_eps", 1e-9),
+])
+def test_ac_bounds_are_the_controllers(key: str, value: float) -> None:
+    try:
+        dataclasses.replace(AdaptiveGains(), **{AC_GAIN_FIELDS[key]: value}).validate()
+        controller_accepts = True
+    except ValueError:
+        controller_accepts = False
+    path = f"controller.ac.{key}"
+    if controller_accepts:
+        assert parse_config(nested(path, value)).controller.ac.gains().validate() is None
+    else:  # refused by the field's own bound, not only by the catch-all rule
+        assert errors_of(nested(path, value))[0].startswith(f"{path}: must be")
+
+
+def test_gains_the_controller_refuses_are_a_config_error(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    class Stricter(AdaptiveGains):
+        def validate(self) -> None:
+            if self.K_D > 0.05:
+                raise ValueError(f"gains.K_D: must be <= 0.05, got {self.K_D}")
+
+    monkeypatch.setattr(config_module, "AdaptiveGains", Stricter)
+    assert errors_of({"controller": {"ac": {"K_D": 0.1}}}) == (
+        "controller.ac: refused by the controller: gains.K_D: must be <= 0.05, got 0.1",)
+    assert parse_config({"controller": {"ac": {"K_D": 0.01}}}).controller.ac.K_D == 0.01
+
+
+@dataclasses.dataclass(frozen=True)
+class RetunedGains(AdaptiveGains):
+    K_D: float = 0.004
+    boundary: float = 0.03
+    b_max: float = 0.001
+    sig_eps: float = 1e-3
+    gamma_gravity: float = 7.0
+
+
+@dataclasses.dataclass(frozen=True)
+class RetunedIdGains(InverseDynamicsGains):
+    Kp: float = 9.0
+
+
+class RetunedEstimator(ConfigurationEstimator):
+    def __init__(self, n_segments: int, *, meas_std: float = 1e-3,
+                 accel_std: float = 12.0) -> None:
+        super().__init__(n_segments, meas_std=meas_std, accel_std=accel_std)
+
+
+def test_retuned_code_defaults_need_no_edit(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A fresh copy of the config module, imported while the controller's and estimator's
+    # defaults are different: the defaults and the shipped file must follow them.
+    import softarmd.control
+    import softarmd.estimate
+
+    monkeypatch.setattr(softarmd.control, "AdaptiveGains", RetunedGains)
+    monkeypatch.setattr(softarmd.control, "InverseDynamicsGains", RetunedIdGains)
+    monkeypatch.setattr(softarmd.estimate, "ConfigurationEstimator", RetunedEstimator)
+    spec = importlib.util.spec_from_file_location("softarmd.daemon._config_retuned",
+                                                  config_module.__file__)
+    assert spec is not None and spec.loader is not None
+    retuned = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, retuned)
+    spec.loader.exec_module(retuned)
+
+    cfg = retuned.DaemonConfig.default()
+    assert cfg.controller_gains() == (RetunedGains(), RetunedIdGains())
+    assert (cfg.controller.ac.K_D, cfg.controller.ac.boundary_layer) == (0.004, 0.03)
+    assert (cfg.estimator.meas_std_rad, cfg.estimator.accel_std_rad_s2) == (1e-3, 12.0)
+    assert retuned.load_config(SHIPPED_CONFIG_PATH) == cfg
+
+
+def test_code_owned_defaults_are_not_copied_as_numbers() -> None:
+    # The shipped file and the reference name where these defaults come from instead of
+    # repeating numbers that would go stale when the code is retuned.
+    text = SHIPPED_CONFIG_PATH.read_text()
+    docs = DOCS_PATH.read_text()
+    for path in CODE_OWNED:
+        key = path.rsplit(".", 1)[1]
+        assert re.search(rf"^# {key} =$", text, re.M), path
+        row = next(line for line in docs.splitlines() if line.startswith(f"| `{path}` |"))
+        default_cell = row.split("|")[2]
+        assert not re.search(r"\d", default_cell), (path, default_cell)
+
+
+def test_documented_gamma_list_lengths_are_the_layouts() -> None:
+    sizes = {(n, p): CoefficientLayout.build(n, p).size for n in (2, 3) for p in (False, True)}
+    expected = (f"{sizes[2, False]} entries for the two-segment arm, {sizes[2, True]} with "
+                f"payload columns; {sizes[3, False]} ({sizes[3, True]}) for three")
+    assert expected in " ".join(DOCS_PATH.read_text().split())
+
+
+def test_estimator_has_no_low_pass_fields() -> None:
+    assert [f.name for f in dataclasses.fields(EstimatorConfig)] == ["meas_std_rad",
+                                                                     "accel_std_rad_s2"]
+    assert errors_of({"estimator": {"cutoff_hz": 20.0}}) == (
+        "estimator.cutoff_hz: unknown key (expected one of: meas_std_rad, accel_std_rad_s2)",)
+    # No Nyquist rule: the filter has no cut-off to compare with the loop rate.
+    assert parse_config({"loop": {"rate_hz": 10}, "telemetry": {"rate_hz": 5},
+                         "limits": {"mocap_stale_s": 0.5, "valve_heartbeat_timeout_s": 0.5,
+                                    "pressure_tracking_time_s": 1.0},
+                         "estimator": {"accel_std_rad_s2": 1e4}}).loop.rate_hz == 10.0
+
+
+def test_ac_section_built_directly_is_validated() -> None:
+    with pytest.raises(ConfigError, match=r"^controller\.ac\.sig_eps: must be > 0, got 0$"):
+        AdaptiveControllerConfig(sig_eps=0)
+
+
 # --- files ------------------------------------------------------------------------------------
 
 
@@ -473,6 +654,12 @@ def test_no_path_uses_default_file_or_defaults(tmp_path: Path,
 def test_check_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main([str(SHIPPED_CONFIG_PATH)]) == 0
     assert parse_toml(capsys.readouterr().out) == DaemonConfig.default()
+    assert main(["--defaults"]) == 0
+    out = capsys.readouterr().out
+    assert parse_toml(out) == DaemonConfig.default() and "sig_eps = " in out
+    with pytest.raises(SystemExit) as info:
+        main(["--defaults", str(SHIPPED_CONFIG_PATH)])
+    assert info.value.code == 2 and "--defaults reads no file" in capsys.readouterr().err
     bad = tmp_path / "bad.toml"
     bad.write_text("[loop]\nrate_hz = -3\n")
     assert main([str(bad)]) == 1

@@ -9,13 +9,19 @@ Errors name the field by its TOML path and say what was wrong, e.g.
 `ConfigError`; unknown keys are errors (a typo must not silently fall back to a default) with a
 did-you-mean suggestion.
 
-Run ``python -m softarmd.daemon.config [PATH]`` to check a file and print the effective config.
+The controller's and the estimator's parameters take their defaults from the code that uses
+them (`softarmd.control.AdaptiveGains`, `InverseDynamicsGains`, `ConfigurationEstimator`), read
+at import time, so that retuning those defaults needs no edit here or in the shipped file.
+
+Run ``python -m softarmd.daemon.config [PATH]`` to check a file and print the effective config,
+``--defaults`` to print the built-in defaults.
 """
 
 from __future__ import annotations
 
 import argparse
 import difflib
+import inspect
 import math
 import re
 import reprlib
@@ -29,6 +35,8 @@ from typing import Any, ClassVar
 
 from drivers.protocol import MAX_CHAMBERS as VALVE_NODE_CHAMBERS
 from drivers.protocol import MAX_NODE_ID as CAN_NODE_ID_MAX
+from softarmd.control import AdaptiveGains, InverseDynamicsGains
+from softarmd.estimate import ConfigurationEstimator
 from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams, CoefficientLayout, SegmentParams
 
 DEFAULT_CONFIG_PATH = Path("/etc/softarm/softarm.toml")
@@ -51,6 +59,13 @@ _REFUSED_CAN_INTERFACES = {
 }
 # Quaternions within this of unit norm are renormalized; further off is a typo, not rounding.
 _QUAT_NORM_TOLERANCE = 1e-3
+
+# [controller.ac] keys -> fields of softarmd.control.AdaptiveGains (the paper's names in the
+# file, the controller's in code). Gamma and payload_columns are not AdaptiveGains fields.
+AC_GAIN_FIELDS = {"Lambda": "Lambda", "alpha": "alpha", "K_D": "K_D", "Psi": "Psi",
+                  "boundary_layer": "boundary", "b_hat_max": "b_max", "sig_eps": "sig_eps"}
+# The relative adaptation rates a scalar Gamma multiplies: every gamma_* of AdaptiveGains.
+GAMMA_RATE_FIELDS = tuple(f.name for f in fields(AdaptiveGains) if f.name.startswith("gamma_"))
 
 
 class ConfigError(ValueError):
@@ -426,6 +441,22 @@ def _required(spec: _Spec) -> Any:
     return field(metadata={"spec": spec})
 
 
+def _ac_default(key: str) -> float:
+    return float(getattr(_AC_DEFAULTS, AC_GAIN_FIELDS[key]))
+
+
+def _estimator_default(name: str) -> float:
+    default = inspect.signature(ConfigurationEstimator).parameters[name].default
+    if not isinstance(default, int | float):  # a signature change must fail loudly, here
+        raise TypeError(f"ConfigurationEstimator({name}=) has no numeric default: {default!r}")
+    return float(default)
+
+
+# Read once, at import: the config's defaults are whatever the code's defaults are.
+_AC_DEFAULTS = AdaptiveGains()
+_ID_DEFAULTS = InverseDynamicsGains()
+
+
 def _is_required(f: Any) -> bool:
     return f.default is MISSING and f.default_factory is MISSING
 
@@ -648,24 +679,48 @@ class ZenohConfig(_Table):
 
 @dataclass(frozen=True)
 class AdaptiveControllerConfig(_Table):
+    """[controller.ac]: the paper's names for the fields of softarmd.control.AdaptiveGains,
+    whose defaults these are. Bounds are those of AdaptiveGains.validate()."""
+
     _path: ClassVar[str] = "controller.ac"
 
-    Lambda: float = _spec(6.3, _Float(gt=0))
-    # sig^alpha of the terminal sliding surface; the bounds of softarmd.control.AdaptiveGains.
-    alpha: float = _spec(0.75, _Float(gt=0.5, lt=1))
-    K_D: float = _spec(0.03, _Float(ge=0))
+    Lambda: float = _spec(_ac_default("Lambda"), _Float(gt=0))
+    alpha: float = _spec(_ac_default("alpha"), _Float(gt=0.5, lt=1))  # sig^alpha exponent
+    K_D: float = _spec(_ac_default("K_D"), _Float(ge=0))
+    # A scale on every relative rate gamma_* of AdaptiveGains, or the absolute adaptation gains
+    # Gamma_i themselves, one per coefficient (see gamma_override()).
     Gamma: float | tuple[float, ...] = _spec(1.0, _Gains())
-    Psi: float = _spec(0.01, _Float(ge=0))  # adaptation gain of b_hat
-    boundary_layer: float = _spec(0.05, _Float(gt=0))  # thickness Phi of s [rad/s]
-    b_hat_max: float = _spec(0.5, _Float(ge=0))  # ceiling of b_hat [N m]
+    Psi: float = _spec(_ac_default("Psi"), _Float(ge=0))  # adaptation gain of b_hat
+    boundary_layer: float = _spec(_ac_default("boundary_layer"), _Float(gt=0))  # Phi [rad/s]
+    b_hat_max: float = _spec(_ac_default("b_hat_max"), _Float(ge=0))  # ceiling of b_hat [N m]
+    sig_eps: float = _spec(_ac_default("sig_eps"), _Float(gt=0))  # smoothing of sig^alpha
+    # Extra regressor columns that adapt to an unknown tip payload.
+    payload_columns: bool = _spec(False, _Bool())
+
+    def gains(self) -> AdaptiveGains:
+        """These values on AdaptiveGains' defaults (fields not in the file keep theirs)."""
+        base = AdaptiveGains()
+        changes: dict[str, float] = {g: getattr(self, k) for k, g in AC_GAIN_FIELDS.items()}
+        if not isinstance(self.Gamma, tuple):
+            changes.update({f: getattr(base, f) * self.Gamma for f in GAMMA_RATE_FIELDS})
+        return replace(base, **changes)
+
+    def gamma_override(self) -> tuple[float, ...] | None:
+        """Absolute per-coefficient adaptation gains, in CoefficientLayout order, or None."""
+        return self.Gamma if isinstance(self.Gamma, tuple) else None
 
 
 @dataclass(frozen=True)
 class InverseDynamicsConfig(_Table):
+    """[controller.id]: softarmd.control.InverseDynamicsGains, whose defaults these are."""
+
     _path: ClassVar[str] = "controller.id"
 
-    Kp: float = _spec(12.0, _Float(gt=0))
-    Kd: float = _spec(4.5, _Float(ge=0))
+    Kp: float = _spec(float(_ID_DEFAULTS.Kp), _Float(gt=0))  # [1/s^2]
+    Kd: float = _spec(float(_ID_DEFAULTS.Kd), _Float(ge=0))  # [1/s]
+
+    def gains(self) -> InverseDynamicsGains:
+        return replace(InverseDynamicsGains(), Kp=self.Kp, Kd=self.Kd)
 
 
 @dataclass(frozen=True)
@@ -681,10 +736,16 @@ class ControllerConfig(_Table):
 
 @dataclass(frozen=True)
 class EstimatorConfig(_Table):
+    """[estimator]: the constant-velocity Kalman filter of softarmd.estimate, on the bending
+    vectors (u, v) = theta (cos phi, sin phi) of each segment; defaults are its own."""
+
     _path: ClassVar[str] = "estimator"
 
-    cutoff_hz: float = _spec(20.0, _Float(gt=0))
-    pose_cutoff_hz: float = _spec(40.0, _Float(gt=0))
+    # Noise of one mocap-derived bending vector sample [rad].
+    meas_std_rad: float = _spec(_estimator_default("meas_std"), _Float(gt=0))
+    # White-noise acceleration of the constant-velocity model [rad/s^2]: larger follows faster
+    # motion, smaller smooths the rates more.
+    accel_std_rad_s2: float = _spec(_estimator_default("accel_std"), _Float(gt=0))
 
 
 @dataclass(frozen=True)
@@ -734,6 +795,16 @@ class DaemonConfig(_Table):
     def default(cls) -> DaemonConfig:
         return cls()
 
+    def controller_gains(self) -> tuple[AdaptiveGains, InverseDynamicsGains]:
+        """The controller's gain dataclasses for this configuration. A scalar Gamma is folded
+        into the gamma_* rates; a per-coefficient Gamma list comes from gamma_override()."""
+        return self.controller.ac.gains(), self.controller.id.gains()
+
+    def gamma_override(self) -> tuple[float, ...] | None:
+        """controller.ac.Gamma when it is a per-coefficient list of absolute adaptation gains
+        (CoefficientLayout order, payload columns included when enabled), else None."""
+        return self.controller.ac.gamma_override()
+
     def with_overrides(self, overrides: Mapping[str, Any]) -> DaemonConfig:
         """Copy with a (partial, TOML-shaped) table merged in, validated like a file."""
         return parse_config(_merge(self.to_dict(), overrides))
@@ -780,12 +851,6 @@ def _relations(s: Any) -> list[tuple[tuple[str, ...], str, str]]:
          f"must be < limits.pressure_max_bar ({_fmt(limits.pressure_max_bar)}), got "
          f"{_fmt(limits.pressure_tracking_tolerance_bar)}", "limits.pressure_max_bar")
 
-    nyquist_hz = loop.rate_hz / 2
-    for name in ("cutoff_hz", "pose_cutoff_hz"):
-        value = getattr(s.estimator, name)
-        rule(value < nyquist_hz, f"estimator.{name}",
-             f"must be below the Nyquist frequency loop.rate_hz / 2 = {_fmt(nyquist_hz)} Hz, "
-             f"got {_fmt(value)}", "loop.rate_hz")
     rule(s.telemetry.rate_hz <= loop.rate_hz, "telemetry.rate_hz",
          f"must be <= loop.rate_hz ({_fmt(loop.rate_hz)}), got {_fmt(s.telemetry.rate_hz)}",
          "loop.rate_hz")
@@ -797,7 +862,16 @@ def _relations(s: Any) -> list[tuple[tuple[str, ...], str, str]]:
          "zenoh.connect is empty too: with multicast scouting off no node could ever reach "
          "this one", "zenoh.connect")
 
-    gamma = s.controller.ac.Gamma
+    ac, idc = s.controller.ac, s.controller.id
+    # The controller's own checks are the last word: a config that passes must build gains it
+    # accepts (the bounds above mirror AdaptiveGains.validate(); this catches any drift).
+    for section, gains in (("controller.ac", ac.gains), ("controller.id", idc.gains)):
+        try:
+            gains().validate()
+        except ValueError as e:
+            rule(False, section, f"refused by the controller: {e}")
+
+    gamma = ac.Gamma
     arm_ok = not any(blame.startswith("arm") for _, blame, _ in out)
     if isinstance(gamma, tuple) and arm_ok:  # needs a valid arm to count coefficients
         try:
@@ -805,11 +879,14 @@ def _relations(s: Any) -> list[tuple[tuple[str, ...], str, str]]:
         except ValueError as e:  # the model's own checks are the last word
             out.append((("arm",), "arm", str(e)))
             return out
-        sizes = sorted({CoefficientLayout.build(n, p).size for p in (False, True)})
-        rule(len(gamma) in sizes, "controller.ac.Gamma",
-             f"per-coefficient list needs {' or '.join(map(str, sizes))} entries (dynamic "
-             f"coefficients of a {n}-segment arm, without or with payload), got {len(gamma)}",
-             "arm")
+        size = CoefficientLayout.build(n, ac.payload_columns).size
+        other = CoefficientLayout.build(n, not ac.payload_columns).size
+        columns = "with" if ac.payload_columns else "without"
+        rule(len(gamma) == size, "controller.ac.Gamma",
+             f"per-coefficient list needs {size} entries (dynamic coefficients of a {n}-segment "
+             f"arm {columns} payload columns; {other} with controller.ac.payload_columns = "
+             f"{_show(not ac.payload_columns)}), got {len(gamma)}",
+             "arm", "controller.ac.payload_columns")
     return out
 
 
@@ -968,7 +1045,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help=f"TOML file (default: {DEFAULT_CONFIG_PATH}, or built-in defaults "
                              "if it does not exist)")
     parser.add_argument("-q", "--quiet", action="store_true", help="only report errors")
+    parser.add_argument("--defaults", action="store_true",
+                        help="print the built-in defaults (no file is read)")
     args = parser.parse_args(argv)
+    if args.defaults:
+        if args.path is not None:
+            parser.error("--defaults reads no file; give either PATH or --defaults")
+        print(DaemonConfig.default().to_toml(), end="")
+        return 0
     try:
         cfg = load_config(args.path)
     except ConfigError as e:
