@@ -37,11 +37,13 @@ GAMMA_FIELDS = ("gamma_inertial", "gamma_gravity", "gamma_stiffness", "gamma_dam
 
 
 class CommandHandler:
-    def __init__(self, loop: ControlLoop, kinematics: ArmModel) -> None:
+    def __init__(self, loop: ControlLoop, kinematics: ArmModel, gamma_scale: float = 1.0) -> None:
         self.loop = loop
         self.kinematics = kinematics  # for reachability checks (not the loop's objects)
-        self.base_gammas = {f: getattr(loop.controller.gains, f) for f in GAMMA_FIELDS}
-        self.gamma_scale = 1.0
+        # Gamma_scale on the wire is absolute: it multiplies the controller's default rates.
+        defaults = AdaptiveGains()
+        self.base_gammas = {f: getattr(defaults, f) for f in GAMMA_FIELDS}
+        self.gamma_scale = gamma_scale
 
     def __call__(self, cmd: wc.Command) -> wc.Reply:
         if isinstance(cmd, wc.Status):

@@ -14,7 +14,7 @@ import threading
 from pathlib import Path
 
 from drivers.valve_driver import ValveBusConfig, ValveDriver
-from softarmd.control import AdaptiveGains, Controller, InverseDynamicsGains
+from softarmd.control import Controller
 from softarmd.daemon.commands import CommandHandler
 from softarmd.daemon.config import DaemonConfig
 from softarmd.daemon.loop import ControlLoop
@@ -34,21 +34,6 @@ from softarmd.wire.telemetry import TelemetryPublisher
 log = logging.getLogger("softarmd")
 
 
-def controller_gains(cfg: DaemonConfig) -> tuple[AdaptiveGains, InverseDynamicsGains]:
-    if hasattr(cfg, "controller_gains"):
-        return cfg.controller_gains()
-    ac, idc = cfg.controller.ac, cfg.controller.id
-    g = AdaptiveGains()
-    from dataclasses import replace
-
-    scale = ac.Gamma if isinstance(ac.Gamma, float | int) else 1.0
-    g = replace(g, Lambda=ac.Lambda, alpha=ac.alpha,
-                gamma_inertial=g.gamma_inertial * scale, gamma_gravity=g.gamma_gravity * scale,
-                gamma_stiffness=g.gamma_stiffness * scale, gamma_damping=g.gamma_damping * scale,
-                gamma_payload=g.gamma_payload * scale)
-    return g, InverseDynamicsGains(idc.Kp, idc.Kd)
-
-
 class Daemon:
     def __init__(self, cfg: DaemonConfig, *, can_bus=None, zenoh_session=None,
                  record_dir: Path | None = None) -> None:
@@ -56,19 +41,20 @@ class Daemon:
         self.notifier = Notifier()
         params = cfg.arm.params()
         n = params.n
-        gains, id_gains = controller_gains(cfg)
+        gains, id_gains = cfg.controller_gains()
+        if cfg.gamma_override() is not None:
+            raise ValueError("controller.ac.Gamma: per-coefficient lists are not applied by the "
+                             "controller yet; give a scale (a number)")
         ac = cfg.controller.ac
         log.info("building the compiled controller (cached after the first run)")
         self.controller = Controller(
             params, dt=cfg.loop.period_s, p_max_bar=cfg.limits.pressure_max_bar,
             gains=gains, id_gains=id_gains,
-            payload_columns=bool(getattr(ac, "payload_columns", False)))
+            payload_columns=ac.payload_columns)
         self.kinematics = ArmModel(params)
         est = cfg.estimator
-        est_kw = {}
-        if hasattr(est, "meas_std_rad"):
-            est_kw = {"meas_std": est.meas_std_rad, "accel_std": est.accel_std_rad_s2}
-        self.estimator = ConfigurationEstimator(n, **est_kw)
+        self.estimator = ConfigurationEstimator(n, meas_std=est.meas_std_rad,
+                                                accel_std=est.accel_std_rad_s2)
         self.valves = ValveDriver(ValveBusConfig(
             interface=cfg.can.interface, channel=cfg.can.channel,
             n_chambers=params.n_chambers, node_id=cfg.can.node_id,
@@ -93,7 +79,8 @@ class Daemon:
         self.loop = ControlLoop(cfg, valves=self.valves, mocap_source=self.mocap,
                                 controller=self.controller, estimator=self.estimator,
                                 recorder=self.recorder, notifier=self.notifier)
-        self.handler = CommandHandler(self.loop, self.kinematics)
+        gamma = ac.Gamma if isinstance(ac.Gamma, int | float) else 1.0
+        self.handler = CommandHandler(self.loop, self.kinematics, gamma_scale=float(gamma))
         self.server = CommandServer(self.session, self.keys, self.handler)
         self.publisher = TelemetryPublisher(self.session, self.keys)
         self.telemetry = TelemetryThread(self.loop, self.publisher, self.handler.status,
