@@ -1,0 +1,297 @@
+"""Fault injection for the virtual plant: typed fault commands, their JSON form, a queryable.
+
+A fault command is a Zenoh query on ``{prefix}/sim/{fault}`` whose payload is a v1 JSON object
+(``{"v": 1, ...fields}``; an empty payload means ``{"v": 1}``), answered with one reply in the
+command reply schema ``{"v": 1, "ok": bool, "reason": str, "data": {...}}`` (docs/zenoh.md,
+section 5). The same dataclasses are what the plant's methods build, so a fault is validated
+by one set of rules whether it comes from a method, the sim configuration or the wire.
+
+Faults and their fields (docs/sim_bus.md has the full table):
+
+    mocap_dropout  on: bool, bodies: [str] (default all)   stop / resume publishing bodies
+    mocap_freeze   on: bool                                 republish the last pose, new stamps
+    node_silence   on: bool                                 node sends nothing, ignores frames
+    can_noise      error_frames_hz, unknown_frames_hz       error frames / unknown IDs on CAN
+    payload        kg in [0, 1]                             change the true tip payload now
+    clear          -                                        end every fault but the payload
+    status         -                                        reply data describes the plant
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import MISSING, dataclass, fields
+from typing import Any, ClassVar
+
+import zenoh
+
+from softarmd.wire.codec import MIME, SCHEMA_REPLY, PayloadError, dumps, loads_object
+from softarmd.wire.commands import MAX_REASON_CHARS, Refusal, Reply
+from softarmd.wire.keys import WireKeys, check_chunk, check_prefix
+from softarmd.wire.rpc import CommandClient, encode_reply
+
+MAX_FAULT_BYTES = 4096
+# A 1 Mbit/s bus carries at most ~8000 frames/s; above that a flood is only a CPU burner.
+MAX_NOISE_HZ = 20_000.0
+MAX_PAYLOAD_KG = 1.0  # ArmPlant's bound: beyond it the hanging arm model is meaningless
+
+
+def _flag(value: Any, what: str) -> bool:
+    if type(value) is not bool:
+        raise ValueError(f"{what}: must be true or false, got {value!r}")
+    return value
+
+
+def is_number(value: Any) -> bool:
+    """A finite int or float (not a bool)."""
+    # bool is an int subclass, but true is not a rate; numpy floats are float subclasses.
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an integer beyond float range
+        return False
+
+
+def _rate(value: Any, what: str) -> float:
+    if not is_number(value):
+        raise ValueError(f"{what}: must be a finite number of frames/s, got {value!r}")
+    if not 0 <= value <= MAX_NOISE_HZ:
+        raise ValueError(f"{what}: must be in [0, {MAX_NOISE_HZ:g}] frames/s, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class MocapDropout:
+    """Stop publishing ``bodies`` (``on``), or resume them; ``()`` means every body."""
+
+    name: ClassVar[str] = "mocap_dropout"
+    on: bool
+    bodies: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        _flag(self.on, "mocap_dropout.on")
+        if not isinstance(self.bodies, list | tuple) or len(self.bodies) > 64:
+            raise ValueError(f"mocap_dropout.bodies: must be a list of up to 64 body names, "
+                             f"got {self.bodies!r}")
+        for i, b in enumerate(self.bodies):
+            check_chunk(b, f"mocap_dropout.bodies[{i}]: body")
+        object.__setattr__(self, "bodies", tuple(self.bodies))
+
+
+@dataclass(frozen=True)
+class MocapFreeze:
+    """Republish the last published pose (new timestamps and seq) while ``on``."""
+
+    name: ClassVar[str] = "mocap_freeze"
+    on: bool
+
+    def __post_init__(self) -> None:
+        _flag(self.on, "mocap_freeze.on")
+
+
+@dataclass(frozen=True)
+class NodeSilence:
+    """The valve node sends nothing (no feedback, no heartbeat) and ignores every frame."""
+
+    name: ClassVar[str] = "node_silence"
+    on: bool
+
+    def __post_init__(self) -> None:
+        _flag(self.on, "node_silence.on")
+
+
+@dataclass(frozen=True)
+class CanNoise:
+    """Error frames and frames on IDs nobody owns, at these rates (0 = off)."""
+
+    name: ClassVar[str] = "can_noise"
+    error_frames_hz: float = 0.0
+    unknown_frames_hz: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "error_frames_hz",
+                           _rate(self.error_frames_hz, "can_noise.error_frames_hz"))
+        object.__setattr__(self, "unknown_frames_hz",
+                           _rate(self.unknown_frames_hz, "can_noise.unknown_frames_hz"))
+
+
+@dataclass(frozen=True)
+class Payload:
+    """Set the true tip payload [kg] now (the controller's model is not told)."""
+
+    name: ClassVar[str] = "payload"
+    kg: float
+
+    def __post_init__(self) -> None:
+        kg = self.kg
+        if not is_number(kg):
+            raise ValueError(f"payload.kg: must be a finite number, got {kg!r}")
+        if not 0 <= kg <= MAX_PAYLOAD_KG:
+            raise ValueError(f"payload.kg: must be in [0, {MAX_PAYLOAD_KG:g}] kg, got {kg!r}")
+        object.__setattr__(self, "kg", float(kg))
+
+
+@dataclass(frozen=True)
+class Clear:
+    """End mocap dropout and freeze, node silence and CAN noise (the payload stays)."""
+
+    name: ClassVar[str] = "clear"
+
+
+@dataclass(frozen=True)
+class Status:
+    """Change nothing; the reply data describes the plant."""
+
+    name: ClassVar[str] = "status"
+
+
+FaultCommand = MocapDropout | MocapFreeze | NodeSilence | CanNoise | Payload | Clear | Status
+FAULT_TYPES: dict[str, type] = {
+    c.name: c for c in (MocapDropout, MocapFreeze, NodeSilence, CanNoise, Payload, Clear, Status)
+}
+FAULT_NAMES = tuple(FAULT_TYPES)
+
+
+def fault_from_fields(name: Any, obj: dict[str, Any]) -> FaultCommand:
+    """Build the fault ``name`` from its fields (no ``"v"``); raises ValueError saying why."""
+    if not isinstance(name, str) or name not in FAULT_TYPES:
+        raise ValueError(f"unknown fault {name!r}; expected one of {', '.join(FAULT_NAMES)}")
+    cls = FAULT_TYPES[name]
+    known = [f.name for f in fields(cls)]
+    unknown = sorted(str(k) for k in obj if k not in known)
+    if unknown:
+        allowed = ", ".join(known) or "none"
+        raise ValueError(f"{name}: unknown field(s) {', '.join(unknown)} (allowed: {allowed})")
+    missing = [f.name for f in fields(cls)
+               if f.default is MISSING and f.default_factory is MISSING and f.name not in obj]
+    if missing:
+        raise ValueError(f"{name}: missing field(s) {', '.join(missing)}")
+    return cls(**obj)
+
+
+def parse_fault(name: str, payload: bytes | bytearray | memoryview | str | None
+                ) -> FaultCommand | Refusal:
+    """Parse a query payload for fault ``name``. Never raises: the fault or a Refusal."""
+    try:
+        if payload is None or len(payload) == 0:
+            obj: dict[str, Any] = {"v": 1}
+        else:
+            try:
+                obj = loads_object(payload, MAX_FAULT_BYTES)
+            except PayloadError as e:
+                return Refusal(f"{name}: {e}"[:MAX_REASON_CHARS], e.field)
+        obj = {k: v for k, v in obj.items() if k != "v"}
+        return fault_from_fields(name, obj)
+    except ValueError as e:
+        return Refusal(str(e)[:MAX_REASON_CHARS])
+    except Exception as e:  # hostile input must never raise into the Zenoh callback
+        return Refusal(f"{name!r}: invalid fault command ({type(e).__name__})")
+
+
+def fault_fields(cmd: FaultCommand) -> dict[str, Any]:
+    """The JSON fields (without ``"v"``) that :func:`parse_fault` turns back into ``cmd``."""
+    return {f.name: (list(v) if isinstance(v := getattr(cmd, f.name), tuple) else v)
+            for f in fields(cmd)}
+
+
+def sim_key(prefix: str, fault: str) -> str:
+    """``{prefix}/sim/{fault}``: the key of one fault command."""
+    check_prefix(prefix)
+    if fault not in FAULT_TYPES:
+        raise ValueError(f"unknown fault {fault!r}; expected one of {', '.join(FAULT_NAMES)}")
+    return f"{prefix}/sim/{fault}"
+
+
+def sim_key_all(prefix: str) -> str:
+    return f"{check_prefix(prefix)}/sim/*"
+
+
+_REPLY_ENCODING = zenoh.Encoding(MIME).with_schema(SCHEMA_REPLY)
+
+FaultHandler = Callable[[FaultCommand], Reply]
+
+
+class FaultServer:
+    """Declares ``{prefix}/sim/*`` and answers every query with one reply.
+
+    Invalid fault commands are refused here (the handler never sees them); ``handler`` runs
+    in the Zenoh callback thread, serialised, and its exceptions become refusals.
+    """
+
+    def __init__(self, session: zenoh.Session, prefix: str, handler: FaultHandler) -> None:
+        self._base = f"{check_prefix(prefix)}/sim/"
+        self._handler = handler
+        self._lock = threading.Lock()
+        self.counts = {"accepted": 0, "refused": 0, "invalid": 0, "errors": 0}
+        self._queryable = session.declare_queryable(sim_key_all(prefix), self._on_query)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            key = str(query.key_expr)
+            name = key[len(self._base):] if key.startswith(self._base) else ""
+            if not name or any(c in name for c in "*$/"):
+                with self._lock:
+                    self.counts["invalid"] += 1
+                query.reply_err(f"fault keys must be concrete, got {key!r}".encode())
+                return
+            payload = query.payload
+            cmd = parse_fault(name, None if payload is None else payload.to_bytes())
+            reply = self._dispatch(cmd)
+            query.reply(key, encode_reply(reply), encoding=_REPLY_ENCODING)
+        except Exception as e:  # a reply failure must not kill the Zenoh callback thread
+            with self._lock:
+                self.counts["errors"] += 1
+            try:
+                query.reply_err(f"server error: {type(e).__name__}: {e}"[:MAX_REASON_CHARS])
+            except Exception:
+                pass
+        finally:
+            try:
+                query.drop()  # finalise now, so the querier is not left waiting
+            except Exception:
+                pass
+
+    def _dispatch(self, cmd: FaultCommand | Refusal) -> Reply:
+        with self._lock:
+            if isinstance(cmd, Refusal):
+                self.counts["invalid"] += 1
+                return Reply(False, cmd.reason)
+            try:
+                reply = self._handler(cmd)
+                if not isinstance(reply, Reply):
+                    raise TypeError(f"handler returned {type(reply).__name__}, expected Reply")
+            except Exception as e:
+                self.counts["errors"] += 1
+                return Reply(False, f"{cmd.name}: {type(e).__name__}: {e}"[:MAX_REASON_CHARS])
+            self.counts["accepted" if reply.ok else "refused"] += 1
+            return reply
+
+    def close(self) -> None:
+        try:
+            self._queryable.undeclare()
+        except Exception:
+            pass  # session already closed
+
+    def __enter__(self) -> FaultServer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def call_fault(session: zenoh.Session, prefix: str, fault: str, /, *, timeout_s: float = 2.0,
+               **fields_: Any) -> Reply:
+    """Send one fault command and wait (bounded) for the reply.
+
+    Raises softarmd.wire.NoReplyError when nothing answers (no plant on that prefix) and
+    ValueError for an unknown fault or fields without a strict JSON form (nothing is sent).
+    """
+    key = sim_key(prefix, fault)
+    try:
+        payload = dumps(fields_, strict=True)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{fault}: {e}") from None
+    return CommandClient(session, WireKeys(prefix)).call_raw(key, payload, timeout_s=timeout_s)
