@@ -109,7 +109,8 @@ class Controller:
                  gains: AdaptiveGains | None = None,
                  id_gains: InverseDynamicsGains | None = None,
                  jac_damping: float = 0.01, act_damping: float = 0.005,
-                 p_offset_bar: float = 0.0, null_gain: float = 1.0) -> None:
+                 p_offset_bar: float = 0.0, null_gain: float = 1.0,
+                 coords: str = "pcc") -> None:
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt: must be > 0, got {dt!r}")
         self.nominal = nominal
@@ -118,8 +119,9 @@ class Controller:
         self.n_chambers = nominal.n_chambers
         # The laws depend on the nominal kinematics and actuator gains only (a_hat carries the
         # rest), but the nominal parameters are cheap to include in the key.
-        desc = f"laws|{nominal.key()}|{mass_at}|{payload_columns}"
-        self.library = CompiledLibrary(f"laws{self.n}{mass_at[0]}", desc,
+        self.coords = coords
+        desc = f"laws|{nominal.key()}|{mass_at}|{payload_columns}|{coords}"
+        self.library = CompiledLibrary(f"laws{self.n}{mass_at[0]}{coords}", desc,
                                        lambda: self._build(mass_at))
         nq, r = self.nq, self.r
         self.q, self.dq = np.zeros(nq), np.zeros(nq)
@@ -149,8 +151,8 @@ class Controller:
         self.result = StepResult(self.p_bar, self.s, self.tau, self.x)
 
     def _build(self, mass_at: str) -> list:
-        ex = ArmExpressions.build(self.nominal, "pcc", mass_at)
-        return [build_law(law, ex, self.layout) for law in LAWS]
+        ex = ArmExpressions.build(self.nominal, "uv", mass_at)
+        return [build_law(law, ex, self.layout, self.coords) for law in LAWS]
 
     # -- configuration (not real-time) ---------------------------------------------------------
     def set_gains(self, gains: AdaptiveGains | None = None,

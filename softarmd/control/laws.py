@@ -80,10 +80,6 @@ def sat(x: ca.SX) -> ca.SX:
     return ca.fmin(ca.fmax(x, -1), 1)
 
 
-def wrap_angle(x: ca.SX) -> ca.SX:
-    return ca.atan2(ca.sin(x), ca.cos(x))
-
-
 def _symbols(ex: ArmExpressions, nref: int, r: int) -> LawSymbols:
     # q, dq are the model's own symbols: the regressor and kinematics are built on them.
     return LawSymbols(ex.q, ex.dq, ca.SX.sym("ref", nref),
@@ -97,6 +93,20 @@ def _jdot_times(ex: ArmExpressions, J: ca.SX, vec: ca.SX) -> ca.SX:
     return ca.substitute(ca.jtimes(J @ c, ex.q, ex.dq), c, vec)
 
 
+def _regressor_at(ex: ArmExpressions, layout: CoefficientLayout, dq_r: ca.SX,
+                  ddq_r: ca.SX) -> ca.SX:
+    """Y(q, q', q'_r, q''_r) for reference rates that are expressions of q and q'.
+
+    The regressor's Coriolis part differentiates V(q) q'_r along q'; built on the expressions
+    directly, that derivative would also hit q'_r(q) and add V (dq'_r/dq) q', a spurious
+    velocity feedback (about M Lambda sig'(e) q', i.e. a drag the adaptation then tries to
+    cancel). Free symbols, substituted afterwards, keep Y exactly the paper's eq. 8.
+    """
+    c1, c2 = ca.SX.sym("dq_r", dq_r.shape[0]), ca.SX.sym("ddq_r", ddq_r.shape[0])
+    return ca.substitute(ex.regressor(c1, c2, layout), ca.vertcat(c1, c2),
+                         ca.vertcat(dq_r, ddq_r))
+
+
 def _adaptive_tail(ex: ArmExpressions, sym: LawSymbols, layout: CoefficientLayout,
                    dq_r: ca.SX, ddq_r: ca.SX, x: ca.SX, err_norm: ca.SX) -> list[ca.SX]:
     g = sym.gains
@@ -105,7 +115,7 @@ def _adaptive_tail(ex: ArmExpressions, sym: LawSymbols, layout: CoefficientLayou
     phi_b = _gain(g, "boundary")
     sat_s = sat(s / phi_b)
     s_delta = s - phi_b * sat_s
-    Y = ex.regressor(dq_r, ddq_r, layout)
+    Y = _regressor_at(ex, layout, dq_r, ddq_r)
     tau = Y @ sym.a_hat - _gain(g, "K_D") * s - sym.b_hat * sat_s  # eq. 9 with sat for sign
     p, saturated = allocate(tau, ex.actuation(), [sg.chambers for sg in ex.params.segments],
                             _gain(g, "act_damping"), _gain(g, "p_max"), _gain(g, "p_offset"))
@@ -123,16 +133,52 @@ def _aux(saturated: ca.SX, err_norm: ca.SX, checked: list[ca.SX]) -> ca.SX:
     return ca.vertcat(saturated, err_norm, is_finite(total))
 
 
-def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout) -> ca.Function:
-    """One control law as a CasADi Function with the common signature."""
+COORDS = ("pcc", "uv")
+
+
+def _pcc_to_uv(qp: ca.SX, dqp: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """(phi_i, theta_i) and rates -> bending vectors (u_i, v_i) and rates."""
+    uv, duv = [], []
+    for i in range(qp.shape[0] // 2):
+        phi, th, dphi, dth = qp[2 * i], qp[2 * i + 1], dqp[2 * i], dqp[2 * i + 1]
+        c, sn = ca.cos(phi), ca.sin(phi)
+        uv += [th * c, th * sn]
+        duv += [dth * c - th * sn * dphi, dth * sn + th * c * dphi]
+    return ca.vertcat(*uv), ca.vertcat(*duv)
+
+
+def _ref_to_uv(ref: ca.SX, nq: int) -> ca.SX:
+    """A curvature-space reference (q_d, q_d', q_d'') in (phi, theta) -> bending vectors."""
+    q_d, v_d, a_d = ref[0:nq], ref[nq:2 * nq], ref[2 * nq:]
+    uv, duv = _pcc_to_uv(q_d, v_d)
+    c = ca.SX.sym("c", nq)  # q_d'' enters linearly: d(duv)/d(v_d) a_d + d(duv)/d(q_d) v_d
+    dduv = ca.jacobian(duv, v_d) @ a_d + ca.substitute(ca.jtimes(
+        ca.substitute(duv, v_d, c), q_d, v_d), c, v_d)
+    return ca.vertcat(uv, duv, dduv)
+
+
+def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout,
+              input_coords: str = "pcc") -> ca.Function:
+    """One control law as a CasADi Function with the common signature.
+
+    `ex` must be built in the bending-vector coordinates ("uv"): the law is computed there.
+    `input_coords` is the convention of q, dq (and of a curvature-space reference): "pcc"
+    inputs are mapped to (u, v) inside the same compiled function.
+    """
     if name not in LAWS:
         raise ValueError(f"law: must be one of {LAWS}, got {name!r}")
+    if ex.coords != "uv":
+        raise ValueError(f"build_law: needs expressions in 'uv' coordinates, got {ex.coords!r}")
+    if input_coords not in COORDS:
+        raise ValueError(f"input_coords: must be one of {COORDS}, got {input_coords!r}")
     nq, r = 2 * ex.n, layout.size
     task = name.endswith("task")
     sym = _symbols(ex, 9 if task else 3 * nq, r)
     g = sym.gains
     q, dq = ex.q, ex.dq
     ref = sym.ref
+    if not task and input_coords == "pcc":
+        ref = _ref_to_uv(ref, nq)
     alpha, eps, lam = _gain(g, "alpha"), _gain(g, "sig_eps"), _gain(g, "Lambda")
     x = ex.tip()
     J = ex.tip_jacobian()
@@ -141,17 +187,15 @@ def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout) -> ca.Fu
         e = x_d - x
         Jp = damped_pinv(J, _gain(g, "jac_damping"))
         xdot = J @ dq
-        err_norm = ca.norm_2(e)
     else:
         q_d, v_d, a_d = ref[0:nq], ref[nq:2 * nq], ref[2 * nq:]
         e = q_d - q
-        e = ca.vertcat(*[wrap_angle(e[i]) if i % 2 == 0 else e[i] for i in range(nq)])
-        err_norm = ca.norm_2(e)
+    err_norm = ca.norm_2(e)
     if name == "id_task":
         Kp, Kd = _gain(g, "Kp"), _gain(g, "Kd")
         acc = a_d + Kd * (v_d - xdot) + Kp * e - _jdot_times(ex, J, dq)
         ddq_cmd = Jp @ acc - (ca.SX.eye(nq) - Jp @ J) @ (Kd * dq)
-        tau = ex.regressor(dq, ddq_cmd, layout) @ sym.a_hat
+        tau = _regressor_at(ex, layout, dq, ddq_cmd) @ sym.a_hat
         p, saturated = allocate(tau, ex.actuation(), [sg.chambers for sg in ex.params.segments],
                                 _gain(g, "act_damping"), _gain(g, "p_max"), _gain(g, "p_offset"))
         outs = [p, sym.a_hat, sym.b_hat, ca.SX.zeros(nq), tau, x,
@@ -161,8 +205,8 @@ def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout) -> ca.Fu
         if task:
             N = ca.SX.eye(nq) - Jp @ J
             k_n = _gain(g, "null_gain")
-            bend = ca.vertcat(*[q[i] if i % 2 else 0 for i in range(nq)])
-            dbend = ca.vertcat(*[dq[i] if i % 2 else 0 for i in range(nq)])
+            bend = ca.gradient(0.5 * sum(w for _, _, w in ex.bending), q)  # grad H = q in (u, v)
+            dbend = ca.jtimes(bend, q, dq)
             dq_r = Jp @ (v_d + lam * s_e) - N @ (k_n * bend)  # eq. 14 + null space
             ddq_r = (Jp @ (a_d + lam * ds_e * (v_d - xdot) - _jdot_times(ex, J, dq_r))
                      - N @ (k_n * dbend))
@@ -170,5 +214,10 @@ def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout) -> ca.Fu
             dq_r = v_d + lam * s_e  # eq. 5
             ddq_r = a_d + lam * ds_e * (v_d - dq)
         outs = _adaptive_tail(ex, sym, layout, dq_r, ddq_r, x, err_norm)
-    return ca.Function(name, sym.inputs(), [ca.densify(o) for o in outs], INPUT_NAMES,
-                       OUTPUT_NAMES)
+    inputs = sym.inputs()
+    if input_coords == "pcc":
+        q_in, dq_in = ca.SX.sym("q_pcc", nq), ca.SX.sym("dq_pcc", nq)
+        q_uv, dq_uv = _pcc_to_uv(q_in, dq_in)
+        outs = ca.substitute(outs, [q, dq], [q_uv, dq_uv])
+        inputs = [q_in, dq_in, *inputs[2:]]
+    return ca.Function(name, inputs, [ca.densify(o) for o in outs], INPUT_NAMES, OUTPUT_NAMES)

@@ -43,6 +43,17 @@ class ConfigurationEstimator:
         self.samples = 0
         self.last_source_ns = None
 
+    def estimate_bending_into(self, t_ns: int, uv_out: np.ndarray, duv_out: np.ndarray) -> bool:
+        """Bending vectors (u_i, v_i) and their rates predicted to t_ns; False until a sample.
+
+        The filter's own coordinates: exact and smooth through the straight pose (no phi to
+        hold, no rate regularization). This is what `Controller(coords="uv")` takes.
+        """
+        if self.samples == 0:
+            return False
+        self.filter.predict_into(t_ns, uv_out, duv_out)
+        return True
+
     def estimate_into(self, t_ns: int, q_out: np.ndarray, dq_out: np.ndarray) -> bool:
         """(phi, theta, ...) and rates predicted to t_ns; False until a sample arrived."""
         if self.samples == 0:
