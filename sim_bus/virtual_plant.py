@@ -124,7 +124,7 @@ class NodeView:
 class PlantSnapshot:
     """One consistent copy of the plant state, taken between two steps."""
 
-    t_s: float  # simulated time since start()
+    t_s: float  # time since start() on the step clock (monotonic deadlines) [s]
     q: np.ndarray  # (2n,) bending vectors (u_i, v_i) [rad]
     dq: np.ndarray
     pressures_bar: np.ndarray  # chamber pressures (what feedback frames report)
@@ -132,7 +132,7 @@ class PlantSnapshot:
     payload_kg: float
     node_state: NodeState
     vent_reason: VentReason
-    last_rx_t_s: float  # simulated time of the last step in which the node received a frame
+    last_rx_t_s: float  # t_s of the last step in which the node received a frame (-1: none)
 
 
 def _noise_frames(node_id: int) -> tuple[can.Message, list[can.Message]]:
@@ -472,7 +472,9 @@ class VirtualPlant:
             self._vent()
 
     def _tick(self, t_ns: int) -> None:
-        t_s = self._ticks * self.step_s
+        # Time on the deadline clock, like every stamp the node and mocap make: after a
+        # resync it includes the skipped interval (the arm itself did not move then).
+        t_s = (t_ns - self._t0_ns) * 1e-9
         if self._pending:
             self._apply_pending()
         sched = self._schedule
@@ -597,7 +599,7 @@ class VirtualPlant:
                         dict(node.counters))
 
     def node_transitions(self) -> list[tuple[float, NodeState, VentReason]]:
-        """(simulated time s, new state, vent reason) of each node state change, oldest first."""
+        """(t_s, new state, vent reason) of each node state change (last 256), oldest first."""
         return list(self._transitions)
 
     def stats(self) -> dict[str, Any]:
