@@ -173,6 +173,9 @@ def run_main(argv: Sequence[str]) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, on_signal)
 
+    if cfg.can.interface == "virtual":
+        print("softarm-sim: note: can.interface 'virtual' only reaches buses inside this "
+              "process; for a separate softarmd use --can socketcan:vcan0", file=sys.stderr)
     try:
         plant = VirtualPlant(cfg)
     except (can.CanError, SessionError) as e:

@@ -752,6 +752,16 @@ def test_process_publishes_answers_faults_and_exits_0_on_signal(tmp_path: Path, 
         reply = call_fault(router, keys.prefix, "status")
         assert reply.ok and reply.data["payload_kg"] == 0.025
         assert not call_fault(router, keys.prefix, "payload", kg=-1).ok
+        if sig == signal.SIGTERM:  # the command-line client, once
+            tool = [sys.executable, "-m", "sim_bus.main", "fault", "--config", str(daemon_toml),
+                    "--connect", ep]
+            done = subprocess.run([*tool, "mocap_freeze", '{"on": true}'], cwd=REPO,
+                                  capture_output=True, text=True, timeout=60)
+            assert done.returncode == 0, done.stderr
+            assert json.loads(done.stdout)["data"]["mocap_freeze"] is True
+            done = subprocess.run([*tool, "payload", '{"kg": 5}'], cwd=REPO,
+                                  capture_output=True, text=True, timeout=60)
+            assert done.returncode == 1 and "payload.kg" in json.loads(done.stdout)["reason"]
         proc.send_signal(sig)
         assert proc.wait(timeout=15) == 0, proc.stderr.read()
         out = _next_json(lines, "exit")
@@ -771,6 +781,9 @@ def test_process_publishes_answers_faults_and_exits_0_on_signal(tmp_path: Path, 
     (["--connect", "nowhere"], "zenoh.connect[0]"),
     (["--duration", "-1"], "--duration: must be a positive number"),
     (["--config", "/nonexistent/softarm.toml"], "cannot read"),
+    (["fault", "payload", "{nope"], "fields: not JSON"),
+    (["fault", "payload", "[1]"], "fields: expected a JSON object"),
+    (["fault", "status", "--connect", "tcp/127.0.0.1:1"], "cannot open zenoh session"),
 ])
 def test_process_refuses_bad_arguments_with_exit_2(args: list[str], message: str,
                                                    capsys) -> None:
