@@ -625,6 +625,8 @@ class VirtualPlant:
             "can_noise_sent": self._noise_sent,
             "can_noise_errors": self._noise_errors,
             "node_ignored_frames": self._node_bus.ignored_frames,
+            # Highest chamber pressure ever reached: above 1.2 bar the chambers would burst.
+            "peak_pressure_bar": self._valves.peak_bar,
         }
 
     def status(self) -> dict[str, Any]:

@@ -308,6 +308,27 @@ def test_stop_vents_and_close_releases_the_plant(make_rig) -> None:
         r.plant.start()
 
 
+def test_a_failing_arm_stops_the_loop_vented_and_says_why(make_rig, monkeypatch) -> None:
+    r = make_rig(start=False, node=TOLERANT)
+    w = r.writer(pressurize(0))
+    arm = r.plant._plant
+    step = arm.step
+
+    def failing_step(p, dt):
+        if p[0] > 0.3:  # once pressurised
+            raise FloatingPointError("plant state became non-finite")
+        step(p, dt)
+
+    monkeypatch.setattr(arm, "step", failing_step)
+    r.plant.start()
+    assert wait_until(lambda: not r.plant.running)
+    assert isinstance(r.plant.error, FloatingPointError)
+    assert r.plant.stats()["peak_pressure_bar"] > 0.3  # it was pressurised before failing
+    np.testing.assert_array_equal(r.plant.chamber_pressures_bar(), 0.0)
+    assert "FloatingPointError" in r.plant.status()["error"]
+    w.stop()
+
+
 def test_caller_owned_bus_and_session_stay_open_and_faults_apply_before_start() -> None:
     import can
 
