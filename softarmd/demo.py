@@ -33,11 +33,18 @@ def _progress(frac: float, text: str) -> None:
         print(line.strip(), flush=True)
 
 
+# The in-process demo shares one interpreter (and, here, a 2-core VM whose own scheduling
+# stalls reach 50-70 ms) between the daemon and the whole simulated hardware, so it runs with
+# 0.2 s staleness and node-watchdog limits; a lab machine keeps the 50 ms defaults.
+DEMO_STALE_S = 0.2
+
+
 def demo_config(args: argparse.Namespace, out: Path) -> DaemonConfig:
     iface, _, channel = args.can.partition(":")
     cfg = DaemonConfig.default()
     return replace(
         cfg,
+        limits=replace(cfg.limits, mocap_stale_s=DEMO_STALE_S),
         can=replace(cfg.can, interface=iface, channel=channel or "softarm-demo"),
         zenoh=replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{args.port}",), connect=()),
         recording=replace(cfg.recording, enabled=True, directory=out),
@@ -105,10 +112,11 @@ def run_demo(args: argparse.Namespace) -> int:
              "--connect", endpoint, "--payload-g", str(args.payload_g)],
             stdin=subprocess.DEVNULL)
     else:
+        from sim_bus.config import NodeSettings, SimConfig
         from sim_bus.virtual_plant import VirtualPlant
 
-        plant = VirtualPlant(cfg, payload_kg=args.payload_g / 1000.0,
-                             zenoh_connect=endpoint)
+        plant = VirtualPlant(SimConfig.from_daemon(cfg, payload_kg=args.payload_g / 1000.0,
+                                                   node=NodeSettings(watchdog_s=DEMO_STALE_S)))
     daemon.start()
     if plant is not None:
         plant.start()
@@ -161,7 +169,7 @@ def run_demo(args: argparse.Namespace) -> int:
         client_session.close()
         daemon.stop()
         if plant is not None:
-            plant.stop()
+            plant.close()
         if proc is not None:
             proc.terminate()
             proc.wait(timeout=10)

@@ -200,6 +200,7 @@ def _reset(lp: ControlLoop, now: int) -> wc.Reply:
     lp.faults = Fault.NONE
     lp.consecutive_overruns = 0
     lp.tracking_bad = 0
+    lp.estimator.reset()  # a fault may have left the filter with a bad state
     lp.transition(State.IDLE, f"reset (cleared {', '.join(cleared) or 'nothing'})")
     return wc.Reply(True, "", {"state": lp.state.name, "cleared": cleared})
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import sys
 import threading
 from pathlib import Path
 
@@ -32,6 +33,7 @@ from softarmd.wire.session import open_session
 from softarmd.wire.telemetry import TelemetryPublisher
 
 log = logging.getLogger("softarmd")
+SWITCH_INTERVAL_S = 2e-4
 
 
 class Daemon:
@@ -75,7 +77,7 @@ class Daemon:
                                  state_names=STATE_NAMES)
             self.recorder = Recorder(record_dir or rc.directory, layout, queue_len=rc.queue_len,
                                      rotate_bytes=rc.rotate_bytes, rotate_s=rc.rotate_s,
-                                     prefix=cfg.arm.name)
+                                     prefix=cfg.arm.name, foxglove_every=5)
         self.loop = ControlLoop(cfg, valves=self.valves, mocap_source=self.mocap,
                                 controller=self.controller, estimator=self.estimator,
                                 recorder=self.recorder, notifier=self.notifier)
@@ -90,6 +92,10 @@ class Daemon:
         self.rt_notes: list[str] = []
 
     def start(self) -> None:
+        # The loop thread must get the interpreter lock back promptly when its deadline
+        # comes; with the default 5 ms switch interval a busy thread (Zenoh callbacks, the
+        # recorder, an in-process plant) could hold it for a whole 5 ms.
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         if self.recorder is not None:
             self.recorder.start()
         self._thread = threading.Thread(target=self._run_loop, name="softarmd-loop",

@@ -196,7 +196,7 @@ class ControlLoop:
             return self.zero
         self.trajectory.sample_into(t, self.ref)
         res = self.controller.step(self.q, self.dq, self.ref)
-        if not res.finite:
+        if not (res.finite and math.isfinite(float(np.add.reduce(res.p_bar)))):
             self.fault(Fault.NON_FINITE, "the controller produced a non-finite output")
             return self.zero
         np.copyto(self.p_cmd, res.p_bar)
@@ -304,39 +304,47 @@ class ControlLoop:
         deadline = self.clock()
         period = self.period_ns
         cpu0, wall0 = time.thread_time_ns(), time.monotonic_ns()
-        while not stop.is_set() and (max_cycles is None or self.cycle < max_cycles):
-            sleeper.sleep_until(deadline)
-            now = self.clock()
-            wake = now - deadline
-            self.cycle_once(now)
-            end = self.clock()
-            work = end - now
-            p = self.p_cmd if self.state == State.RUNNING else self.zero
-            self._record(now, wake, work, p)
-            if wake > self.window_wake_max_ns:
-                self.window_wake_max_ns = wake
-            if work > self.window_work_max_ns:
-                self.window_work_max_ns = work
-            self.window_cycles += 1
-            if self.cycle % self.tele_every == 0:
-                self._snapshot(now, p)
-            if self.notifier is not None and self.cycle % self.watchdog_every == 0:
-                self.notifier.watchdog()
-            self.cycle += 1
-            deadline += period
-            if end > deadline:  # this cycle ran into the next period
-                missed = (end - deadline) // period + 1
-                self.overruns += missed
-                self.consecutive_overruns += 1
-                deadline += (missed - 1) * period  # skip the periods already lost
-                if self.consecutive_overruns > self.max_overruns and \
-                        self.state in (State.ARMED, State.RUNNING):
-                    self.fault(Fault.OVERRUNS, f"{self.consecutive_overruns} consecutive "
-                                               "overruns")
-            else:
-                self.consecutive_overruns = 0
-        self.cpu_share = (time.thread_time_ns() - cpu0) / max(1, time.monotonic_ns() - wall0)
-        self.vent()
+        try:
+            while not stop.is_set() and (max_cycles is None or self.cycle < max_cycles):
+                sleeper.sleep_until(deadline)
+                now = self.clock()
+                wake = now - deadline
+                self.cycle_once(now)
+                end = self.clock()
+                try:
+                    self._after_cycle(now, wake, end - now)
+                except Exception as e:  # telemetry/recording must never stop the loop
+                    self.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} after the "
+                                                f"cycle: {e}")
+                self.cycle += 1
+                deadline += period
+                if end > deadline:  # this cycle ran into the next period
+                    missed = (end - deadline) // period + 1
+                    self.overruns += missed
+                    self.consecutive_overruns += 1
+                    deadline += (missed - 1) * period  # skip the periods already lost
+                    if self.consecutive_overruns > self.max_overruns and \
+                            self.state in (State.ARMED, State.RUNNING):
+                        self.fault(Fault.OVERRUNS, f"{self.consecutive_overruns} consecutive "
+                                                   "overruns")
+                else:
+                    self.consecutive_overruns = 0
+        finally:
+            self.cpu_share = (time.thread_time_ns() - cpu0) / max(1, time.monotonic_ns() - wall0)
+            self.vent()
+
+    def _after_cycle(self, now: int, wake: int, work: int) -> None:
+        p = self.p_cmd if self.state == State.RUNNING else self.zero
+        self._record(now, wake, work, p)
+        if wake > self.window_wake_max_ns:
+            self.window_wake_max_ns = wake
+        if work > self.window_work_max_ns:
+            self.window_work_max_ns = work
+        self.window_cycles += 1
+        if self.cycle % self.tele_every == 0:
+            self._snapshot(now, p)
+        if self.notifier is not None and self.cycle % self.watchdog_every == 0:
+            self.notifier.watchdog()
 
     def vent(self) -> None:
         for _ in range(3):  # a lost frame must not leave the node at the last setpoint

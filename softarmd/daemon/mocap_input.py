@@ -24,6 +24,7 @@ class MocapInput:
         self.seq = np.zeros(nb, dtype=np.int64)
         self.rx_mono = np.zeros(nb, dtype=np.int64)
         self._prev_pos = np.zeros((nb, 3))
+        self._prev_quat = np.zeros((nb, 4))
         self.last_frame_t_ns = 0  # source (wall) time of the last complete frame
         self.last_frame_rx_mono_ns = 0  # when its last body arrived (monotonic)
         self.frames = 0
@@ -44,11 +45,12 @@ class MocapInput:
         self.last_frame_t_ns = t
         self.last_frame_rx_mono_ns = int(self.rx_mono.max())
         self.frames += 1
-        if np.array_equal(self.pos, self._prev_pos):
+        if np.array_equal(self.pos, self._prev_pos) and np.array_equal(self.quat, self._prev_quat):
             self.identical += 1
         else:
             self.identical = 0
         np.copyto(self._prev_pos, self.pos)
+        np.copyto(self._prev_quat, self.quat)
         return True
 
     def age_s(self, now_mono_ns: int) -> float:
