@@ -11,6 +11,8 @@ cannot disturb the next one's timings. Arguments after `--` go to every selected
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -25,6 +27,37 @@ SHORT_ARGS: dict[str, list[str]] = {
     "bench_recording": ["--duration-s", "5", "--baseline-s", "2"],
     "bench_model": ["--max-n", "4", "--n", "5000"],
 }
+
+
+TIMED_OUT = -1
+
+
+def run_one(cmd: list[str], timeout_s: float) -> int:
+    """Exit code of the benchmark; TIMED_OUT after killing its whole process group (a
+    benchmark may start daemons or plants of its own), 130 on Ctrl-C."""
+    proc = subprocess.Popen(cmd, cwd=HERE.parent, start_new_session=True)
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        print(f"\n(no exit after {timeout_s:.0f} s: stopping it)", flush=True)
+        _kill_group(proc)
+        return TIMED_OUT
+    except KeyboardInterrupt:
+        _kill_group(proc)
+        return 130
+
+
+def _kill_group(proc: subprocess.Popen) -> None:
+    for sig, wait_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=wait_s)
+            return
+        except subprocess.TimeoutExpired:
+            continue
 
 
 def discover() -> list[str]:
@@ -47,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="run only this benchmark (repeatable), e.g. model or bench_wire")
     ap.add_argument("--full", action="store_true", help="use each script's own defaults")
     ap.add_argument("--list", action="store_true", help="list the benchmarks and exit")
+    ap.add_argument("--timeout-s", type=float, default=900.0,
+                    help="stop a benchmark (and its children) after this long [s]")
     args = ap.parse_args(argv)
 
     available = discover()
@@ -69,16 +104,16 @@ def main(argv: list[str] | None = None) -> int:
                *([] if args.full else SHORT_ARGS.get(name, [])), *extra]
         print(f"\n=== {name}  ({' '.join(cmd[2:]) or 'defaults'})", flush=True)
         t0 = time.monotonic()
-        try:
-            rc = subprocess.run(cmd, cwd=HERE.parent, check=False).returncode
-        except KeyboardInterrupt:
+        rc = run_one(cmd, args.timeout_s)
+        if rc == 130:
             print(f"\n{name}: interrupted", file=sys.stderr)
             return 130
         results.append((name, rc, time.monotonic() - t0))
 
     print("\n=== summary")
     for name, rc, dur in results:
-        print(f"{name:24s} {'ok' if rc == 0 else f'FAILED (exit {rc})':18s} {dur:7.1f} s")
+        status = {0: "ok", TIMED_OUT: "TIMED OUT"}.get(rc, f"FAILED (exit {rc})")
+        print(f"{name:24s} {status:18s} {dur:7.1f} s")
     return 0 if all(rc == 0 for _, rc, _ in results) else 1
 
 
