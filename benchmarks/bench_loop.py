@@ -55,6 +55,8 @@ def bare_loop(duration_s: float, rate_hz: float) -> dict:
 
 
 def daemon_run(duration_s: float, rate_hz: float, port: int) -> dict:
+    from sim_bus.config import SimConfig
+    from sim_bus.plant import MocapConfig
     from sim_bus.virtual_plant import VirtualPlant
     from softarmd.daemon.config import DaemonConfig
     from softarmd.daemon.daemon import Daemon
@@ -71,7 +73,9 @@ def daemon_run(duration_s: float, rate_hz: float, port: int) -> dict:
                   recording=replace(cfg.recording, directory=tmp))
     endpoint = f"tcp/127.0.0.1:{port}"
     daemon = Daemon(cfg)
-    plant = VirtualPlant(cfg, payload_kg=0.025, zenoh_connect=endpoint)
+    # Mocap latency 0: publication = capture, so write time - source time is end-to-end.
+    plant = VirtualPlant(SimConfig.from_daemon(cfg, payload_kg=0.025,
+                                               mocap=MocapConfig(latency_s=0.0)))
     daemon.start()
     plant.start()
     sess = open_session(connect=[endpoint], mode="client")
