@@ -327,23 +327,15 @@ class FailingRecorder:
         pass
 
 
-@pytest.mark.xfail(strict=True, reason="ControlLoop.run (softarmd/daemon/loop.py) has "
-                   "no try/finally and _record/_snapshot/notifier run outside cycle_once's "
-                   "except: an exception there escapes run(), the loop thread dies without "
-                   "FAULT or vent, and the valves hold the last setpoint until the node's own "
-                   "50 ms watchdog")
 def test_exception_outside_the_cycle_still_faults_and_vents(rig: Rig) -> None:
     rig.to_running()
     recorder = FailingRecorder()
     rig.loop.recorder = recorder
     recorder.broken = True
-    try:
-        rig.run(5)
-    except MemoryError:
-        pass  # propagating is acceptable once the valves are vented
-    frames = rig.spy.drain()[2:]  # after the frames of the cycle that had just been written
-    assert frames, "nothing was sent after the exception"
+    frames = rig.run(5)  # the loop survives the broken recorder and vents on its way out
+    assert frames, "nothing was sent when the loop stopped"
     assert all(f.vent_request or not any(f.raw) for f in frames)
+    assert rig.loop.cycle >= 5  # it kept cycling after the first exception
     assert rig.loop.state == State.FAULT
     assert "EXCEPTION" in fault_names(int(rig.loop.faults))
 
@@ -367,9 +359,6 @@ def test_nan_state_faults_non_finite_within_two_cycles(rig: Rig) -> None:
     assert_vented_from(rig, index + 1, faults={"NON_FINITE"})
 
 
-@pytest.mark.xfail(strict=True, reason="reset does not reset the estimator: one NaN pose "
-                   "leaves its filter state NaN (x += k * (z - x)), so every run after the "
-                   "reset faults NON_FINITE again until a 0.5 s mocap gap restarts the filter")
 def test_after_a_nan_state_reset_allows_running_again(rig: Rig) -> None:
     rig.to_running()
     rig.mocap_live = False
@@ -388,10 +377,6 @@ def test_after_a_nan_state_reset_allows_running_again(rig: Rig) -> None:
 
 
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
-@pytest.mark.xfail(strict=True, reason="ControlLoop._read_update (softarmd/daemon/loop.py, "
-                   "`if not res.finite`) trusts the controller's finite flag and never checks "
-                   "res.p_bar: a non-finite pressure with the flag set goes to the valves "
-                   "(sanitised to 0 bar by the encoder) without a NON_FINITE fault")
 def test_non_finite_pressure_faults_even_if_flagged_finite(rig: Rig, monkeypatch,
                                                            value: float) -> None:
     rig.to_running()
@@ -441,10 +426,11 @@ def test_no_controller_output_puts_more_than_1_2_bar_on_the_bus(steps) -> None:
             ctrl.p_next[:] = values
             ctrl.finite_next = finite
             rec = rig.cycle()
-            if was_running and finite:  # what the controller asked for, within the limits
-                expect = [min(v, LIMIT_BAR) if 0 < v < math.inf else 0.0 for v in values]
+            all_finite = finite and all(math.isfinite(v) for v in values)
+            if was_running and all_finite:  # what the controller asked for, within the limits
+                expect = [min(v, LIMIT_BAR) if v > 0 else 0.0 for v in values]
                 np.testing.assert_allclose(rec.wire_bar, expect, atol=_SCALE / 2 + 1e-12)
-            elif was_running:
+            elif was_running:  # any non-finite output is a fault: vented, whatever the flag
                 assert rec.state == State.FAULT and rec.vented
         rig.node.step(rig.now_ns)
         assert rig.spy.all_frames
@@ -465,7 +451,7 @@ def test_running_outputs_never_exceed_the_configured_limit(fresh_controller) -> 
     try:
         rig.to_armed()
         assert rig.submit(start_trajectory(hold_trajectory(rig.loop))).ok
-        ctrl.p_next[:] = [1.2, 0.7, 0.5, 0.49, 1e9, math.inf]
+        ctrl.p_next[:] = [1.2, 0.7, 0.5, 0.49, 1e9, -3.0]
         rec = rig.cycle()
         np.testing.assert_allclose(rec.wire_bar, [0.5, 0.5, 0.5, 0.49, 0.5, 0.0])
     finally:

@@ -134,7 +134,10 @@ class ControlLoop:
     def _event(self, kind: str, message: str, data: dict) -> None:
         self.events.append((self.clock(), kind, message, data))
         if self.recorder is not None:
-            self.recorder.event(kind, message, data)
+            try:
+                self.recorder.event(kind, message, data)
+            except Exception:  # a broken recorder must not stop a transition to safety
+                pass
 
     # -- requests from other threads --------------------------------------------------------
     def submit(self, apply: Callable[[ControlLoop, int], Reply]) -> Future:
@@ -196,7 +199,7 @@ class ControlLoop:
             return self.zero
         self.trajectory.sample_into(t, self.ref)
         res = self.controller.step(self.q, self.dq, self.ref)
-        if not (res.finite and math.isfinite(float(np.add.reduce(res.p_bar)))):
+        if not (res.finite and np.isfinite(res.p_bar).all()):
             self.fault(Fault.NON_FINITE, "the controller produced a non-finite output")
             return self.zero
         np.copyto(self.p_cmd, res.p_bar)
