@@ -153,7 +153,8 @@ def identify_from_arrays(t: np.ndarray, q: np.ndarray, p_meas: np.ndarray,
                          f"{t.size} times, got {q.shape} and {p.shape}")
     ok = np.isfinite(t) & np.isfinite(q).all(axis=1) & np.isfinite(p).all(axis=1)
     t, q, p = t[ok], q[ok], p[ok]
-    model = model or ArmModel(params)
+    # A known payload belongs to the known part: its columns join Y1.
+    model = model or ArmModel(params, payload_columns=params.payload_mass > 0)
     names = model.layout.names
     i2 = [names.index(f"ks{i + 1}") for i in range(n)] + [names.index(f"kd{i + 1}")
                                                            for i in range(n)]
