@@ -354,7 +354,8 @@ def format_table(ident: Identification, truth: ArmParams | None,
         ref = [s.stiffness for s in truth.segments] + [s.damping for s in truth.segments]
     head = f"{'coefficient':12s} {'identified':>12s}"
     if ref is not None:
-        head += f" {reference_label:>12s} {'error %':>8s}"
+        diff = "error %" if reference_label == "true" else "diff %"
+        head += f" {reference_label:>12s} {diff:>8s}"
     lines = [head, "-" * len(head)]
     units = {"ks": "N m/rad", "kd": "N m s/rad"}
     for k, name in enumerate(ident.names):
