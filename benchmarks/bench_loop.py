@@ -85,9 +85,15 @@ def daemon_run(duration_s: float, rate_hz: float, port: int) -> dict:
         while not client.call("arm").ok and time.monotonic() < t_end:
             time.sleep(0.2)
         t_stop = time.monotonic() + duration_s
+        faults = 0
         while time.monotonic() < t_stop:
-            if client.call("status").data["state"] == "ARMED":
+            state = client.call("status").data["state"]
+            if state == "ARMED":
                 client.call("run", trajectory="circle", speed="high", timeout_s=5.0)
+            elif state in ("FAULT", "ESTOP"):  # count it, then carry on measuring
+                faults += 1
+                client.call("reset")
+                client.call("arm")
             time.sleep(0.5)
     finally:
         sess.close()
@@ -98,7 +104,7 @@ def daemon_run(duration_s: float, rate_hz: float, port: int) -> dict:
     k = min(lp.e2e_count, len(lp.e2e_ns))
     return {"wake_ns": cyc["wake_latency_ns"], "work_ns": cyc["work_ns"],
             "overruns": int(lp.overruns), "e2e_ns": lp.e2e_ns[:k].copy(),
-            "cpu_share": lp.cpu_share, "cycles": len(cyc["cycle"])}
+            "cpu_share": lp.cpu_share, "cycles": len(cyc["cycle"]), "faults": faults}
 
 
 def stats_us(ns: np.ndarray) -> str:
@@ -125,7 +131,7 @@ def main() -> None:
     if d["e2e_ns"].size:
         print(f"  end-to-end   mocap publication -> CAN frame: {stats_us(d['e2e_ns'])}")
     print(f"  loop thread CPU share {100 * d['cpu_share']:.1f} % of one core; "
-          f"{d['cycles']} cycles recorded")
+          f"{d['cycles']} cycles recorded; {d['faults']} faults (reset and re-armed)")
     p99_ratio = np.percentile(d["wake_ns"], 99) / max(1.0, np.percentile(bare["wake_ns"], 99))
     print(f"  p99 ratio daemon/bare {p99_ratio:.2f} (target <= 1.5); overruns "
           f"{d['overruns']} vs bare missed {bare['missed']} (target <= 2x)")
