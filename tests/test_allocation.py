@@ -95,12 +95,19 @@ def test_controller_step_pressures_stay_in_range_for_any_input(
 
 def test_controller_with_lower_limit_respects_it() -> None:
     c = Controller(ArmParams.paper(), p_max_bar=0.5)
-    c.select("ac_curvature")
-    ref = np.zeros(12)
-    ref[:4] = [0.0, 1.5, 2.0, 1.5]  # far away: large forces
-    res = c.step(np.array([0.0, 0.2, 0.0, 0.2]), np.zeros(4), ref)
-    assert res.saturated
-    assert res.p_bar.max() == pytest.approx(0.5)
+    rng = np.random.default_rng(3)
+    hit = False
+    for law in LAWS:
+        c.select(law)
+        for _ in range(50):
+            c.reset_adaptation()
+            q = np.array([rng.uniform(-3, 3), rng.uniform(0.05, 1.0),
+                          rng.uniform(-3, 3), rng.uniform(0.05, 1.0)])
+            ref = rng.normal(0, 1.0, 12)  # mostly far away: large forces
+            res = c.step(q, rng.normal(0, 1.0, 4), ref[:9] if law.endswith("task") else ref)
+            assert (res.p_bar >= 0.0).all() and (res.p_bar <= 0.5).all()
+            hit |= bool(res.saturated) and res.p_bar.max() == pytest.approx(0.5)
+    assert hit  # the limit was reached, so the bound above was tested
 
 
 def _random_bent(rng: np.random.Generator) -> np.ndarray:

@@ -32,7 +32,8 @@ def test_pcc_mass_matrix_is_singular_at_theta_zero_and_uv_is_not(n: int) -> None
     # At theta_i = 0, phi_i does not move anything: its row and column of M vanish. That is
     # the nature of (phi, theta), not a defect; the plant integrates in (u, v) instead.
     rng = np.random.default_rng(100 + n)
-    m_pcc, m_uv = model(n), model(n, coords="uv")
+    # (The payload variants: the same compiled models as the tests above, fewer builds.)
+    m_pcc, m_uv = model(n, payload_kg=0.025), model(n, payload_kg=0.025, coords="uv")
     for straight in range(n):
         q = random_pcc(rng, n)
         q[2 * straight + 1] = 0.0
@@ -80,9 +81,10 @@ def test_coriolis_force_equals_the_christoffel_form(n: int) -> None:
                                    atol=1e-6 * np.abs(expected).max())
 
 
-@pytest.mark.parametrize(("payload_columns", "payload_kg"),
-                         [(False, 0.0), (True, 0.0), (True, 0.025)])
-@pytest.mark.parametrize("n", [1, 2, 3])
+@pytest.mark.parametrize(("n", "payload_columns", "payload_kg"), [
+    (n, cols, kg) for n in (1, 2, 3) for cols, kg in ((False, 0.0), (True, 0.0), (True, 0.025))
+    if not (n == 3 and cols and kg == 0.0)  # one n = 3 build fewer; n = 1, 2 cover it
+])
 def test_regressor_identity(n: int, payload_columns: bool, payload_kg: float) -> None:
     # Y(q, q', q'_r, q''_r) a = M q''_r + C q'_r + D q' + g + k  (paper eq. 4 and 8)
     rng = np.random.default_rng(400 + n)

@@ -124,18 +124,19 @@ def test_frames_match_the_model() -> None:
 
 
 @pytest.mark.parametrize("chamber", [0, 1, 2])
-def test_one_pressurized_chamber_bends_the_hanging_segment_toward_psi_plus_pi(
-        chamber: int) -> None:
-    # The full plant (rotational inertia, gravity): the convention holds in simulation too.
-    plant = ArmPlant(true_params(nominal=ArmParams([ArmParams.paper().segments[0]])))
-    p = np.zeros(3)
-    p[chamber] = 0.8
+def test_one_pressurized_chamber_bends_the_hanging_arm_toward_psi_plus_pi(chamber: int) -> None:
+    # The convention holds in simulation, under gravity: chamber j of both segments at 0.6 bar.
+    plant = bare_plant()
+    p = np.zeros(6)
+    p[[chamber, 3 + chamber]] = 0.6
     plant.step(p, 3.0)
     x = plant.tip_base()
     psi = chamber_angles(3)[chamber]
     assert math.hypot(x[0], x[1]) > 0.02
     assert math.atan2(x[1], x[0]) == pytest.approx(math.remainder(psi + math.pi, 2 * math.pi),
                                                    abs=1e-6)
+    q = to_pcc(plant.q)
+    np.testing.assert_allclose(np.remainder(q[0::2] - psi, 2 * math.pi), math.pi, atol=1e-6)
 
 
 def test_bad_inputs_are_refused() -> None:
