@@ -98,7 +98,7 @@ def daemon_run(duration_s: float, rate_hz: float, port: int) -> dict:
     finally:
         sess.close()
         daemon.stop()
-        plant.stop()
+        plant.close()
     cyc = read_cycles(tmp)
     lp = daemon.loop
     k = min(lp.e2e_count, len(lp.e2e_ns))

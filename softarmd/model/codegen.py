@@ -40,15 +40,26 @@ def compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
 
 
+def _sources_digest() -> bytes:
+    h = hashlib.sha256()
+    for rel in _DERIVATION_SOURCES:
+        path = _SOURCE_ROOT / rel
+        if path.exists():
+            h.update(path.read_bytes())
+    return h.digest()
+
+
+# Taken once at import: the code this process runs is the code it was loaded with, even if the
+# files change on disk later (a newer library would not match this process's signatures).
+_SOURCES = _sources_digest()
+
+
 def content_hash(description: str) -> str:
     h = hashlib.sha256()
     h.update(ca.__version__.encode())
     h.update(" ".join(CFLAGS).encode())
     h.update(description.encode())
-    for rel in _DERIVATION_SOURCES:
-        path = _SOURCE_ROOT / rel
-        if path.exists():
-            h.update(path.read_bytes())
+    h.update(_SOURCES)
     return h.hexdigest()[:20]
 
 
