@@ -33,10 +33,11 @@ def _progress(frac: float, text: str) -> None:
         print(line.strip(), flush=True)
 
 
-# The in-process demo shares one interpreter (and, here, a 2-core VM whose own scheduling
-# stalls reach 50-70 ms) between the daemon and the whole simulated hardware, so it runs with
-# 0.2 s staleness and node-watchdog limits; a lab machine keeps the 50 ms defaults.
-DEMO_STALE_S = 0.2
+# The in-process demo shares one interpreter between the daemon and the whole simulated
+# hardware, on machines (2-core VMs) whose own scheduling stalls were measured at up to 170 ms
+# under load; so the demo runs with 0.5 s staleness, heartbeat and node-watchdog limits.
+# A lab machine keeps the 50 ms defaults (limits.mocap_stale_s, the node's 50 ms watchdog).
+DEMO_STALE_S = 0.5
 
 
 def demo_config(args: argparse.Namespace, out: Path) -> DaemonConfig:
@@ -44,7 +45,8 @@ def demo_config(args: argparse.Namespace, out: Path) -> DaemonConfig:
     cfg = DaemonConfig.default()
     return replace(
         cfg,
-        limits=replace(cfg.limits, mocap_stale_s=DEMO_STALE_S),
+        limits=replace(cfg.limits, mocap_stale_s=DEMO_STALE_S,
+                       valve_heartbeat_timeout_s=DEMO_STALE_S),
         can=replace(cfg.can, interface=iface, channel=channel or "softarm-demo"),
         zenoh=replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{args.port}",), connect=()),
         recording=replace(cfg.recording, enabled=True, directory=out),
