@@ -13,7 +13,6 @@ import math
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from support import free_port, wait_until
 
 from drivers.protocol import NodeState, VentReason
 from drivers.valve_driver import ValveBusConfig, ValveDriver
@@ -66,19 +66,6 @@ TIP_STRAIGHT = np.array([0.0, 0.0, -0.27])  # two segments of 0.135 m
 TOLERANT = NodeSettings(watchdog_s=1.0)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(pred: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return pred()
 
 
 def channel() -> str:

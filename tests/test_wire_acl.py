@@ -1,10 +1,10 @@
 """The shipped access-control example, live: only named users may command the daemon."""
 
-import socket
 import threading
 import time
 
 import pytest
+from support import free_port, wait_until
 
 from softarmd.wire.commands import Arm, Reply, Status
 from softarmd.wire.keys import WireKeys
@@ -17,19 +17,6 @@ USERS = {"operator": "op-secret", "viewer": "view-secret", "mocap": "mocap-secre
 WAIT_S = 5.0
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(pred, timeout_s=WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return pred()
 
 
 @pytest.fixture

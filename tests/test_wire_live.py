@@ -1,13 +1,13 @@
 """Live loopback tests: two Zenoh sessions on tcp/127.0.0.1:<free port>, bounded waits."""
 
 import json
-import socket
 import threading
 import time
 import tracemalloc
 
 import numpy as np
 import pytest
+from support import free_port, wait_until
 
 from sim_bus.mocap_publisher import MocapPublisher
 from softarmd.wire.commands import Arm, Reply, RunStar, SetGains
@@ -27,19 +27,6 @@ KEYS = WireKeys()
 WAIT_S = 5.0
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(pred, timeout_s=WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return pred()
 
 
 @pytest.fixture
