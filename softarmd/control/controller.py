@@ -33,7 +33,7 @@ class AdaptiveGains:
     # mode (segments bending against each other) has ~2e-5 kg m^2 of inertia, so K_D dt / M
     # exceeds 2 at 500 Hz and the valves chatter. 0.006 keeps it below 1 (measured in
     # simulation: chatter 0.04 -> 0.003 bar per cycle).
-    K_D: float = 0.006
+    K_D: float = 0.015
     boundary: float = 0.02  # boundary-layer thickness Phi of s [rad/s]
     Psi: float = 0.01  # b_hat adaptation gain
     # b_hat sat(s / Phi) acts as a gain b_hat / Phi inside the layer: b_max = 0.002 N m keeps
@@ -46,6 +46,7 @@ class AdaptiveGains:
     gamma_stiffness: float = 20.0
     gamma_damping: float = 1.0
     gamma_payload: float = 5.0
+    leakage: float = 1 / 30  # sigma [1/s]: a_hat' gets -sigma (a_hat - a_nominal)
     coeff_min: float = 0.2  # projection bounds as multiples of the nominal coefficient
     coeff_max: float = 5.0
 
@@ -109,7 +110,7 @@ class Controller:
                  gains: AdaptiveGains | None = None,
                  id_gains: InverseDynamicsGains | None = None,
                  jac_damping: float = 0.01, act_damping: float = 0.005,
-                 p_offset_bar: float = 0.0, null_gain: float = 1.0,
+                 p_offset_bar: float = 0.0, null_gain: float = 3.0,
                  coords: str = "pcc") -> None:
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt: must be > 0, got {dt!r}")
@@ -128,7 +129,7 @@ class Controller:
         self.ref_task, self.ref_q = np.zeros(9), np.zeros(3 * nq)
         self.a_hat, self.b_hat = np.zeros(r), np.zeros(nq)
         self._gains = {law: np.zeros(len(GAIN_FIELDS)) for law in LAWS}
-        self.adapt = np.zeros(3 * r)
+        self.adapt = np.zeros(4 * r)
         self.p_bar = np.zeros(self.n_chambers)
         self._a_next, self._b_next = np.zeros(r), np.zeros(nq)
         self.s, self.tau, self.x, self.aux = np.zeros(nq), np.zeros(nq), np.zeros(3), np.zeros(3)
@@ -195,7 +196,8 @@ class Controller:
         del n
         self.adapt[:r] = gamma * a_ref**2
         self.adapt[r:2 * r] = lo
-        self.adapt[2 * r:] = hi
+        self.adapt[2 * r:3 * r] = hi
+        self.adapt[3 * r:] = self.a_nominal
 
     def select(self, law: str) -> None:
         if law not in LAWS:

@@ -42,7 +42,7 @@ from softarmd.model.params import CoefficientLayout
 
 GAIN_FIELDS = ("Lambda", "alpha", "K_D", "boundary", "Psi", "sig_eps", "dt", "p_max",
                "jac_damping", "act_damping", "p_offset", "b_max", "Kp", "Kd", "adapt_on",
-               "null_gain")
+               "null_gain", "leakage")
 LAWS = ("ac_task", "ac_curvature", "id_task")
 
 
@@ -84,7 +84,7 @@ def _symbols(ex: ArmExpressions, nref: int, r: int) -> LawSymbols:
     # q, dq are the model's own symbols: the regressor and kinematics are built on them.
     return LawSymbols(ex.q, ex.dq, ca.SX.sym("ref", nref),
                       ca.SX.sym("a_hat", r), ca.SX.sym("b_hat", 2 * ex.n),
-                      ca.SX.sym("gains", len(GAIN_FIELDS)), ca.SX.sym("adapt", 3 * r))
+                      ca.SX.sym("gains", len(GAIN_FIELDS)), ca.SX.sym("adapt", 4 * r))
 
 
 def _jdot_times(ex: ArmExpressions, J: ca.SX, vec: ca.SX) -> ca.SX:
@@ -119,8 +119,9 @@ def _adaptive_tail(ex: ArmExpressions, sym: LawSymbols, layout: CoefficientLayou
     tau = Y @ sym.a_hat - _gain(g, "K_D") * s - sym.b_hat * sat_s  # eq. 9 with sat for sign
     p, saturated = allocate(tau, ex.actuation(), [sg.chambers for sg in ex.params.segments],
                             _gain(g, "act_damping"), _gain(g, "p_max"), _gain(g, "p_offset"))
-    gamma, a_min, a_max = sym.adapt[:r], sym.adapt[r:2 * r], sym.adapt[2 * r:]
-    a_dot = -gamma * (Y.T @ s_delta)  # eq. 10 with the boundary layer
+    gamma, a_min, a_max, a_0 = (sym.adapt[k * r:(k + 1) * r] for k in range(4))
+    # eq. 10 with the boundary layer, plus leakage toward the nominal a_0 (sigma-modification)
+    a_dot = -gamma * (Y.T @ s_delta) - _gain(g, "leakage") * (sym.a_hat - a_0)
     b_dot = _gain(g, "Psi") * ca.fabs(s_delta)
     run = _gain(g, "adapt_on") * (1 - saturated) * _gain(g, "dt")
     a_next = ca.fmin(ca.fmax(sym.a_hat + run * a_dot, a_min), a_max)
@@ -134,6 +135,7 @@ def _aux(saturated: ca.SX, err_norm: ca.SX, checked: list[ca.SX]) -> ca.SX:
 
 
 COORDS = ("pcc", "uv")
+PHI_RATE_EPS = 1e-3  # [rad] regularizes the phi component of a reported s at theta -> 0
 
 
 def _pcc_to_uv(qp: ca.SX, dqp: ca.SX) -> tuple[ca.SX, ca.SX]:
@@ -145,6 +147,19 @@ def _pcc_to_uv(qp: ca.SX, dqp: ca.SX) -> tuple[ca.SX, ca.SX]:
         uv += [th * c, th * sn]
         duv += [dth * c - th * sn * dphi, dth * sn + th * c * dphi]
     return ca.vertcat(*uv), ca.vertcat(*duv)
+
+
+def _uv_to_pcc_rate_force(qp: ca.SX, s_uv: ca.SX, tau_uv: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """s and tau reported in (phi, theta): tau exactly (J_b^T tau), s with phi' = tangential
+    rate / theta regularized by PHI_RATE_EPS at the straight pose (s is for telemetry only)."""
+    s_out, t_out = [], []
+    for i in range(qp.shape[0] // 2):
+        phi, th = qp[2 * i], qp[2 * i + 1]
+        c, sn = ca.cos(phi), ca.sin(phi)
+        su, sv, tu, tv = s_uv[2 * i], s_uv[2 * i + 1], tau_uv[2 * i], tau_uv[2 * i + 1]
+        s_out += [(c * sv - sn * su) * th / (th * th + PHI_RATE_EPS**2), c * su + sn * sv]
+        t_out += [th * (c * tv - sn * tu), c * tu + sn * tv]
+    return ca.vertcat(*s_out), ca.vertcat(*t_out)
 
 
 def _ref_to_uv(ref: ca.SX, nq: int) -> ca.SX:
@@ -217,6 +232,7 @@ def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout,
     inputs = sym.inputs()
     if input_coords == "pcc":
         q_in, dq_in = ca.SX.sym("q_pcc", nq), ca.SX.sym("dq_pcc", nq)
+        outs[3], outs[4] = _uv_to_pcc_rate_force(q_in, outs[3], outs[4])
         q_uv, dq_uv = _pcc_to_uv(q_in, dq_in)
         outs = ca.substitute(outs, [q, dq], [q_uv, dq_uv])
         inputs = [q_in, dq_in, *inputs[2:]]
