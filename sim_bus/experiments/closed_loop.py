@@ -3,6 +3,11 @@
 The same pieces the daemon runs (estimator, compiled controller) close the loop around the plant
 (true parameters, payload, valves, mocap); only the wire is left out, so runs are deterministic
 and fast. Used by `softarm table2`, the tests and the benchmarks.
+
+`Scenario.state` chooses what the controller sees: "mocap" (the daemon's path: mocap frames ->
+estimator -> (phi, theta)), "mocap_uv" (the estimator's bending vectors, `Controller(coords=
+"uv")`), or "truth" (the plant's exact state, for ablations that separate sensing from
+actuation effects).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from softarmd.trajectory import Trajectory
 BASE_ROTATION = np.diag([1.0, -1.0, -1.0])
 BASE_POSITION = np.zeros(3)
 LAWS = {"AC": "ac_task", "ID": "id_task"}
+STATE_SOURCES = {"mocap": "pcc", "mocap_uv": "uv", "truth": "uv"}  # -> controller coordinates
 
 
 @dataclass
@@ -33,13 +39,15 @@ class RunLog:
     a_hat: np.ndarray
     path_start_s: float
     extra: dict = field(default_factory=dict)
+    saturated: np.ndarray | None = None  # 0/1 per logged cycle: some chamber at p_max
 
     def tracking(self) -> dict[str, float]:
         sel = self.t >= self.path_start_s
         err = np.linalg.norm(self.x[sel] - self.x_d[sel], axis=1) * 100.0
+        sat = 0.0 if self.saturated is None else float(self.saturated[sel].mean())
         return {"max_error_cm": float(err.max()), "mean_error_cm": float(err.mean()),
                 "std_error_cm": float(err.std()),
-                "max_pressure_bar": float(self.p_cmd.max())}
+                "max_pressure_bar": float(self.p_cmd.max()), "saturated_fraction": sat}
 
 
 @dataclass
@@ -54,13 +62,21 @@ class Scenario:
     payload_columns: bool = False
     payload_change: tuple[float, float] | None = None  # (time s, new payload kg)
     log_every: int = 5
+    state: str = "mocap"  # what the controller sees: "mocap", "mocap_uv" or "truth"
 
 
 def run(sc: Scenario, nominal: ArmParams | None = None, plant_params: ArmParams | None = None,
         controller: Controller | None = None) -> RunLog:
     nominal = nominal or ArmParams.paper()
+    if sc.state not in STATE_SOURCES:
+        raise ValueError(f"Scenario.state: must be one of {tuple(STATE_SOURCES)}, "
+                         f"got {sc.state!r}")
     dt = 1.0 / sc.rate_hz
-    ctrl = controller or Controller(nominal, dt=dt, payload_columns=sc.payload_columns)
+    ctrl = controller or Controller(nominal, dt=dt, payload_columns=sc.payload_columns,
+                                    coords=STATE_SOURCES[sc.state])
+    if ctrl.coords != STATE_SOURCES[sc.state]:
+        raise ValueError(f"Scenario.state {sc.state!r} needs Controller(coords="
+                         f"{STATE_SOURCES[sc.state]!r}), the controller has {ctrl.coords!r}")
     ctrl.select(LAWS[sc.controller])
     ctrl.reset_adaptation()
     plant = ArmPlant(plant_params or true_params(sc.payload_kg, nominal))
@@ -77,6 +93,8 @@ def run(sc: Scenario, nominal: ArmParams | None = None, plant_params: ArmParams 
     log_t, log_x, log_xd = np.zeros(rows), np.zeros((rows, 3)), np.zeros((rows, 3))
     log_p, log_pm = np.zeros((rows, nominal.n_chambers)), np.zeros((rows, nominal.n_chambers))
     log_a = np.zeros((rows, ctrl.r))
+    log_sat = np.zeros(rows)
+    saturated = 0.0
     r = 0
     for k in range(steps):
         t = k * dt
@@ -87,10 +105,19 @@ def run(sc: Scenario, nominal: ArmParams | None = None, plant_params: ArmParams 
             mocap.capture(t_ns, plant.frames_base())
         for fr in mocap.deliver(t_ns):
             est.add_sample(fr.quats_wxyz, fr.t_capture_ns)
-        if est.estimate_into(t_ns, q, dq):
+        if sc.state == "truth":
+            np.copyto(q, plant.q)
+            np.copyto(dq, plant.dq)
+            have = True
+        elif sc.state == "mocap_uv":
+            have = est.estimate_bending_into(t_ns, q, dq)
+        else:
+            have = est.estimate_into(t_ns, q, dq)
+        if have:
             traj.sample_into(t, ref)
             res = ctrl.step(q, dq, ref)
             p_cmd[:] = res.p_bar if res.finite else 0.0
+            saturated = float(res.saturated)
         p_meas = valves.step(p_cmd)
         plant.step(p_meas, dt)
         if k % sc.log_every == 0:
@@ -98,6 +125,7 @@ def run(sc: Scenario, nominal: ArmParams | None = None, plant_params: ArmParams 
             log_x[r] = BASE_ROTATION @ plant.tip_base() + BASE_POSITION
             log_xd[r] = sc.trajectory.sample(t)[:3]
             log_p[r], log_pm[r], log_a[r] = p_cmd, p_meas, ctrl.a_hat
+            log_sat[r] = saturated
             r += 1
     return RunLog(log_t[:r], log_x[:r], log_xd[:r], log_p[:r], log_pm[:r], log_a[:r],
-                  sc.trajectory.path_start_s)
+                  sc.trajectory.path_start_s, saturated=log_sat[:r])

@@ -12,6 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
+# Reproduction targets: AC's mean error at most 0.62 x ID's in every cell (the paper's 38 %),
+# at most 0.5 cm on the circle and 1.5 cm on the star, never above the 1.2 bar ceiling.
+AC_TO_ID_MAX = 0.62
+AC_MEAN_MAX_CM = {"circle": 0.5, "star": 1.5}
+
 TRAJECTORIES = ("circle", "star")
 CONTROLLERS = ("ID", "AC")
 LOADS_G = (0, 12, 25)
@@ -63,6 +68,30 @@ def format_table(rows: list[dict]) -> str:
             f"{lo['std_error_cm']:6.2f} | {hi['max_error_cm']:8.2f} {hi['mean_error_cm']:6.2f} "
             f"{hi['std_error_cm']:6.2f} | {p_max:5.2f}")
     return "\n".join(lines)
+
+
+def check_targets(rows: list[dict]) -> list[str]:
+    """One line per violated reproduction target (empty when all hold), plus a summary."""
+    by = {(r["trajectory"], r["controller"], r["load_g"], r["speed"]): r for r in rows}
+    bad, ratios = [], []
+    for traj, load, speed in itertools.product(TRAJECTORIES, LOADS_G, SPEEDS):
+        ac, idc = by.get((traj, "AC", load, speed)), by.get((traj, "ID", load, speed))
+        if ac is None:
+            continue
+        cell = f"{traj} {load} g {speed}"
+        if ac["mean_error_cm"] > AC_MEAN_MAX_CM[traj]:
+            bad.append(f"{cell}: AC mean {ac['mean_error_cm']:.2f} cm > "
+                       f"{AC_MEAN_MAX_CM[traj]} cm")
+        if ac["max_pressure_bar"] > 1.2 + 1e-9:
+            bad.append(f"{cell}: AC pressure {ac['max_pressure_bar']:.3f} bar > 1.2 bar")
+        if idc is not None:
+            ratio = ac["mean_error_cm"] / idc["mean_error_cm"]
+            ratios.append(ratio)
+            if ratio > AC_TO_ID_MAX:
+                bad.append(f"{cell}: AC/ID mean error {ratio:.2f} > {AC_TO_ID_MAX}")
+    summary = (f"targets: {'all met' if not bad else f'{len(bad)} missed'}; "
+               f"worst AC/ID ratio {max(ratios, default=float('nan')):.3f}")
+    return [*bad, summary]
 
 
 def plot_figures(traces: dict, out_dir: Path) -> list[Path]:
@@ -122,5 +151,6 @@ def main(as_json: bool = False, out_dir: Path = Path("runs/table2")) -> int:
         print(json.dumps({"rows": rows}))
     else:
         print(format_table(rows))
+        print("\n".join(check_targets(rows)))
         print("figures: " + ", ".join(str(p) for p in figs))
     return 0

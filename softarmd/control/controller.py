@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
-from softarmd.control.laws import GAIN_FIELDS, LAWS, build_law
+from softarmd.control.laws import COORDS, GAIN_FIELDS, LAWS, build_law
 from softarmd.model.codegen import CompiledLibrary, FastCall
 from softarmd.model.dynamics import ArmExpressions
 from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams, CoefficientLayout
@@ -114,6 +114,8 @@ class Controller:
                  coords: str = "pcc") -> None:
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt: must be > 0, got {dt!r}")
+        if coords not in COORDS:
+            raise ValueError(f"coords: must be one of {COORDS}, got {coords!r}")
         self.nominal = nominal
         self.layout = CoefficientLayout.build(nominal.n, payload_columns)
         self.n, self.nq, self.r = nominal.n, 2 * nominal.n, self.layout.size
