@@ -178,7 +178,7 @@ def identify_from_arrays(t: np.ndarray, q: np.ndarray, p_meas: np.ndarray,
         runs += 1
         qs, dq, ddq, ps = prep
         N = qs.shape[0]
-        Y = _batch(model.library["regressor"], qs, dq, dq, ddq)[0].reshape(nq, N, -1)
+        Y = _batch(model.regressor_function, qs, dq, dq, ddq)[0].reshape(nq, N, -1)
         A = _batch(model.library["dyn"], qs, dq)[5].reshape(nq, N, nc)
         tau = np.einsum("enc,nc->en", A, ps)  # (equation, sample)
         rhs = tau - Y[:, :, i1] @ a1

@@ -33,9 +33,12 @@ class ArmModel:
         self.n_chambers = params.n_chambers
         self.layout = CoefficientLayout.build(params.n, payload_columns)
         self.r = self.layout.size
-        desc = f"arm|{params.key()}|{mass_at}|{coords}|{payload_columns}"
-        tag = f"arm{self.n}{mass_at[0]}{coords}"
-        self.library = CompiledLibrary(tag, desc, self._build_functions)
+        self._desc = f"arm|{params.key()}|{mass_at}|{coords}|{payload_columns}"
+        self._tag = f"arm{self.n}{mass_at[0]}{coords}"
+        # The per-cycle dynamics and the kinematics are built now; the regressor (the largest
+        # code, ~60 % of the compile time at n = 8, and not needed by update()) on first use.
+        self.library = CompiledLibrary(self._tag, self._desc, self._build_functions)
+        self._regressor_library: CompiledLibrary | None = None
         nq, nc = self.nq, self.n_chambers
         # Workspace for update(): column-major so CasADi writes straight into it.
         self._q = np.zeros(nq)
@@ -49,11 +52,12 @@ class ArmModel:
         self._update = FastCall(self.library["dyn"], [self._q, self._dq],
                                 [self.M, self.C, self.D, self.g, self.k, self.A])
 
+    def _expressions(self) -> ArmExpressions:
+        return ArmExpressions.build(self.params, self.coords, self.mass_at)
+
     def _build_functions(self) -> list[ca.Function]:
-        ex = ArmExpressions.build(self.params, self.coords, self.mass_at)
+        ex = self._expressions()
         q, dq = ex.q, ex.dq
-        dq_r = ca.SX.sym("dq_r", self.nq)
-        ddq_r = ca.SX.sym("ddq_r", self.nq)
         dyn = ex.dynamics()
         outs = [_dense(dyn[k]) for k in ("M", "C", "D", "g", "k", "A")]
         J = ex.tip_jacobian()
@@ -61,10 +65,23 @@ class ArmModel:
             ca.Function("dyn", [q, dq], outs, ["q", "dq"], ["M", "C", "D", "g", "k", "A"]),
             ca.Function("kin", [q], [_dense(ex.frames()), _dense(ex.tip()), _dense(J)],
                         ["q"], ["frames", "x", "J"]),
-            ca.Function("regressor", [q, dq, dq_r, ddq_r],
-                        [_dense(ex.regressor(dq_r, ddq_r, self.layout))],
-                        ["q", "dq", "dq_r", "ddq_r"], ["Y"]),
         ]
+
+    def _build_regressor(self) -> list[ca.Function]:
+        ex = self._expressions()
+        dq_r = ca.SX.sym("dq_r", self.nq)
+        ddq_r = ca.SX.sym("ddq_r", self.nq)
+        return [ca.Function("regressor", [ex.q, ex.dq, dq_r, ddq_r],
+                            [_dense(ex.regressor(dq_r, ddq_r, self.layout))],
+                            ["q", "dq", "dq_r", "ddq_r"], ["Y"])]
+
+    @property
+    def regressor_function(self) -> ca.Function:
+        """Y(q, dq, dq_r, ddq_r) as a CasADi function (compiled on first use, then cached)."""
+        if self._regressor_library is None:
+            self._regressor_library = CompiledLibrary(self._tag + "y", self._desc + "|Y",
+                                                      self._build_regressor)
+        return self._regressor_library["regressor"]
 
     # -- the per-cycle path -------------------------------------------------------------------
     def update(self, q: np.ndarray, dq: np.ndarray) -> None:
@@ -115,7 +132,7 @@ class ArmModel:
 
     def regressor(self, q: np.ndarray, dq: np.ndarray, dq_r: np.ndarray,
                   ddq_r: np.ndarray) -> np.ndarray:
-        return np.asarray(self.library["regressor"](
+        return np.asarray(self.regressor_function(
             self._vec(q, "q"), self._vec(dq, "dq"), self._vec(dq_r, "dq_r"),
             self._vec(ddq_r, "ddq_r")))
 
