@@ -89,7 +89,7 @@ def test_regressor_sees_reference_rates_as_given(uv_model: ArmModel) -> None:
     # Curvature-space AC in (u, v): q'_r and q''_r have closed forms, so tau (with K_D = 0 and
     # b_hat = 0) must equal the model's Y(q, q', q'_r, q''_r) a exactly. Differentiating
     # q'_r(q) inside the regressor (the old bug) broke this by ~10 % of tau.
-    g = AdaptiveGains(K_D=0.0, Psi=0.0)
+    g = AdaptiveGains(K_D=0.0, Psi=0.0, preview=0.0)
     c = Controller(ArmParams.paper(), coords="uv", gains=g)
     c.select("ac_curvature")
     rng = np.random.default_rng(3)
@@ -178,3 +178,19 @@ def test_curvature_space_reference_in_pcc_tracks_through_phi_wrap() -> None:
             e[0::2] = np.remainder(e[0::2] + math.pi, 2 * math.pi) - math.pi
             errs.append(np.abs(e))
     assert np.max(errs) < 0.05
+
+
+def test_preview_equals_the_extrapolated_reference() -> None:
+    h = 0.02
+    ahead = Controller(ArmParams.paper(), gains=AdaptiveGains(preview=h))
+    plain = Controller(ArmParams.paper(), gains=AdaptiveGains(preview=0.0))
+    q, dq = np.array([0.4, 0.5, -0.3, 0.4]), np.array([0.1, -0.2, 0.05, 0.1])
+    x, v, a = np.array([0.06, -0.04, 0.23]), np.array([0.05, 0.02, -0.01]), np.array([0.1, 0, 0])
+    p1 = ahead.step(q, dq, np.concatenate([x, v, a])).p_bar.copy()
+    p2 = plain.step(q, dq, np.concatenate([x + h * v + h * h / 2 * a, v + h * a, a])).p_bar
+    np.testing.assert_allclose(p1, p2, atol=1e-12)
+    # The ID benchmark ignores it.
+    ahead.select("id_task")
+    plain.select("id_task")
+    ref = np.concatenate([x, v, a])
+    np.testing.assert_array_equal(ahead.step(q, dq, ref).p_bar, plain.step(q, dq, ref).p_bar)

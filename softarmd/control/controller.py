@@ -25,28 +25,41 @@ PAYLOAD_MAX_KG = 0.15
 
 @dataclass(frozen=True)
 class AdaptiveGains:
-    """AC gains. Lambda, alpha, K_D are the paper's; the rest the paper leaves open."""
+    """AC gains. Lambda and alpha are the paper's; K_D deviates (below); the rest the paper
+    leaves open. Figures: Table II cases in simulation (docs/control.md), worst mean error
+    circle / star."""
 
-    Lambda: float = 6.3
+    Lambda: float = 6.3  # 4.0: 0.29 / 0.25 cm instead of 0.19 / 0.14
     alpha: float = 0.75
-    # The paper's K_D = 0.03 N m s/rad destabilizes the sampled loop here: the arm's S-shaped
-    # mode (segments bending against each other) has ~2e-5 kg m^2 of inertia, so K_D dt / M
-    # exceeds 2 at 500 Hz and the valves chatter. 0.006 keeps it below 1 (measured in
-    # simulation: chatter 0.04 -> 0.003 bar per cycle).
+    # K_D [N m s/rad] on s in the (u, v) coordinates the law runs in. The paper's 0.03 works
+    # with the plant's exact state (0.01 cm), but with 120 Hz mocap, its 8 ms latency and the
+    # valves' 10 ms + 30 ms lag the light bending mode of segment 2 (inertia ~2e-5 kg m^2, set
+    # by its own damping kd2 ~0.01) oscillates at ~10 Hz once K_D exceeds ~0.02: a velocity
+    # feedback larger than the mode's own damping, through ~50 ms of delay. 0.015 leaves a 1.3x
+    # margin (0.021: star 0.75 cm, 28 % saturated; 0.01: 0.27 / 0.19 cm).
     K_D: float = 0.015
-    boundary: float = 0.02  # boundary-layer thickness Phi of s [rad/s]
-    Psi: float = 0.01  # b_hat adaptation gain
-    # b_hat sat(s / Phi) acts as a gain b_hat / Phi inside the layer: b_max = 0.002 N m keeps
-    # that at 0.1 N m s/rad, the same order as K_D, so the switching term cannot chatter.
+    boundary: float = 0.02  # boundary-layer thickness Phi of s [rad/s]; 0.2: +10 % error
+    Psi: float = 0.01  # b_hat adaptation gain (0: 0.26 / 0.21 cm)
+    # b_hat sat(s / Phi) acts as a gain b_hat / Phi inside the layer and as a relay of height
+    # b_hat outside it (where mocap noise keeps s most of the time); b_max = 0.002 N m keeps
+    # that relay at ~0.01 bar of chamber pressure.
     b_max: float = 0.002
-    sig_eps: float = 5e-3  # smoothing of sig^alpha near e = 0 [m or rad]
-    # Relative adaptation rates, Gamma_i = rate * a_nom_i^2 (payload columns: a at 50 g).
+    sig_eps: float = 5e-3  # smoothing of sig^alpha near e = 0 [m or rad]; caps its slope
+    # Relative adaptation rates, Gamma_i = rate * a_nom_i^2 (payload columns: a at 50 g). With
+    # the valve and mocap delays the gravity/stiffness rates have a ~3x margin (x3: star 0.34
+    # cm, x4: 0.7 cm); x0.5 costs ~10 % error and slows the response to a payload change.
     gamma_inertial: float = 0.5
     gamma_gravity: float = 20.0
     gamma_stiffness: float = 20.0
     gamma_damping: float = 1.0
     gamma_payload: float = 5.0
-    leakage: float = 1 / 30  # sigma [1/s]: a_hat' gets -sigma (a_hat - a_nominal)
+    # sigma [1/s]: a_hat' gets -sigma (a_hat - a_nominal), see laws.py (beyond the paper).
+    leakage: float = 1 / 30
+    # [s] the reference is extrapolated this far ahead (AC laws only), feeding the valves' lag
+    # forward (beyond the paper). The valves delay a ramp by 40 ms (10 ms dead time + 30 ms
+    # lag); the circle's optimum is ~40 ms (0.19 -> 0.05 cm), the star's rest-to-rest corners
+    # want ~15 ms (0.14 -> 0.12, 0.15 at 30 ms). 20 ms: circle 0.07, star 0.13 cm.
+    preview: float = 0.02
     coeff_min: float = 0.2  # projection bounds as multiples of the nominal coefficient
     coeff_max: float = 5.0
 
@@ -102,7 +115,16 @@ class StepResult:
 
 
 class Controller:
-    """AC (task or curvature space) and the ID benchmark on one compiled library."""
+    """AC (task or curvature space) and the ID benchmark on one compiled library.
+
+    `coords` is the convention of the q, dq given to `step()` (and of its s, tau): "pcc" =
+    (phi_i, theta_i) as `ConfigurationEstimator.estimate_into` gives them, "uv" = bending
+    vectors as `estimate_bending_into` gives them. The laws run in (u, v) either way and both
+    inputs give the same pressures (Table II identical to 3 decimals). `null_gain` k_N [1/s]
+    pulls the redundant posture toward least bending (1: S-shapes at high speed once the
+    adaptation is faster; 3 triples the Gamma margin; 10: +15 % error). `jac_damping` [m]
+    damps the tip-Jacobian inverse (0.03: +50 % error on the star; 0.003: no change).
+    """
 
     def __init__(self, nominal: ArmParams, *, mass_at: str = "centroid",
                  payload_columns: bool = False, dt: float = 1 / 500,
@@ -170,8 +192,9 @@ class Controller:
         for law, vec in self._gains.items():
             for i, name in enumerate(GAIN_FIELDS):
                 vec[i] = values[name]
-            if law == "id_task":
+            if law == "id_task":  # the benchmark stays the paper's: no adaptation, no preview
                 vec[GAIN_FIELDS.index("adapt_on")] = 0.0
+                vec[GAIN_FIELDS.index("preview")] = 0.0
         self._set_adaptation_bounds()
 
     def _set_adaptation_bounds(self) -> None:

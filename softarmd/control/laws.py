@@ -3,23 +3,44 @@
 Every law has one signature, so the daemon can swap them without branching:
     (q, dq, ref, a_hat, b_hat, gains, adapt) -> (p, a_next, b_next, s, tau, x, aux)
 with ref = (x_d, x_d', x_d'') in the base frame for task space, (q_d, q_d', q_d'') for curvature
-space; gains packed as GAIN_FIELDS; adapt = (Gamma, a_min, a_max), each r long; aux =
+space; gains packed as GAIN_FIELDS; adapt = (Gamma, a_min, a_max, a_0), each r long; aux =
 (saturated, |e|, finite), finite = 1 when every output is finite. The adaptation is integrated
-inside the law (explicit Euler over dt), so a control cycle is one compiled call.
+inside the law (explicit Euler over dt), so a control cycle is one compiled call. q, dq (and a
+curvature-space reference) are in the controller's input coordinates ("pcc": (phi_i, theta_i),
+or "uv": bending vectors); s and tau come back in the same coordinates.
 
-Where the paper is silent or singular we decide as follows:
+Where the paper is silent or singular we decide as follows (figures: docs/control.md, Table II
+cases in simulation with realistic valves and mocap):
+- Coordinates: every law is computed in the bending vectors (u_i, v_i) = theta_i (cos, sin)
+  phi_i, the same Lagrangian and the same coefficient vector a as the paper's (phi, theta) (the
+  Slotine-Li argument holds in any coordinates). In (phi, theta) the phi row's physical scale is
+  theta^2 (M, D and A all carry it), so a constant K_D, boundary layer and pseudo-inverse act
+  1/theta^2 too strongly on phi near the straight pose, where mocap noise in phi' is also
+  amplified by 1/theta: the valves chattered at 1.2 bar 58 % of the time on the slow circle.
+  In (u, v), A is constant and full rank, M is regular at theta = 0, and nothing wraps.
+- The regressor receives q'_r and q''_r as given values (`_regressor_at`). Differentiating the
+  expression q'_r(q) inside it (its Coriolis part takes d(V q'_r)/dq . q') added a drag of about
+  M Lambda sig'(e) q': a 0.55 cm steady lag with exact parameters and ideal sensing, and the
+  adaptation drove kd_hat to its lower bound trying to cancel it.
 - sig^alpha(e) = |e|^alpha sign(e) has an unbounded slope at e = 0, and eq. 5/14 need it
   (|e|^(alpha-1)). We use the smooth sig_eps(e) = e (e^2 + eps^2)^((alpha-1)/2), which equals
   sig^alpha for |e| >> eps, and its exact derivative for the q''_r term, so q''_r stays the time
   derivative of q'_r (as the stability argument assumes) and is bounded by eps^(alpha-1).
-- Jacobian and actuation matrix lose rank at theta = 0: damped pseudo-inverses.
-- phi errors (curvature space) wrap to (-pi, pi].
+- The tip Jacobian loses rank at the straight pose (no vertical motion): damped pseudo-inverse.
+  The allocation keeps its damped inverse too (irrelevant in (u, v): A_i A_i^T = 1.5 G^2 I).
 - sat(s / Phi) replaces sign(s) in the control law, and the boundary layer s_Delta drives both
   adaptation laws (paper, after eq. 10).
+- Leakage (beyond the paper, sigma-modification): a_hat' gets -sigma (a_hat - a_0), a_0 the
+  nominal coefficients. Mocap noise enters both Y (through q' in the damping and Coriolis
+  columns and through q''_r) and s, so E[Y^T s] has a noise-variance bias, and at a fixed pose
+  the stiffness and gravity columns are collinear; without leakage a_hat drifts slowly along
+  that unexcited direction (200 s static hold: ks1 1.09 -> 0.81 of nominal, kd 0.98 -> 0.75).
+  sigma = 1/30 s bounds it (ks1 1.06) and costs nothing where the path excites the parameters.
 - a_hat is projected onto [a_min, a_max] after each step (physically meaningful coefficients),
   b_hat onto [0, b_max].
 - Anti-windup: while any chamber saturates, the adaptation is frozen (rates still reported), so
-  a_hat cannot grow to explain a torque the valves could not deliver.
+  a_hat cannot grow to explain a torque the valves could not deliver (without it the star's
+  mean error at a 0.9 bar ceiling rises from 0.74 to 1.56 cm).
 - Redundancy (beyond the paper): 2n curvature coordinates serve a 3D task, so the task-space
   references leave a (2n - 3)-dimensional null space whose posture nothing holds; left alone it
   drifts into S-shapes that cost pressure and saturate the valves. q'_r gets the null-space term
@@ -42,7 +63,7 @@ from softarmd.model.params import CoefficientLayout
 
 GAIN_FIELDS = ("Lambda", "alpha", "K_D", "boundary", "Psi", "sig_eps", "dt", "p_max",
                "jac_damping", "act_damping", "p_offset", "b_max", "Kp", "Kd", "adapt_on",
-               "null_gain", "leakage")
+               "null_gain", "leakage", "preview")
 LAWS = ("ac_task", "ac_curvature", "id_task")
 
 
@@ -172,6 +193,13 @@ def _ref_to_uv(ref: ca.SX, nq: int) -> ca.SX:
     return ca.vertcat(uv, duv, dduv)
 
 
+def _previewed(ref: ca.SX, h: ca.SX) -> ca.SX:
+    """(x_d, x_d', x_d'') extrapolated h ahead (second order; x_d'' held)."""
+    k = ref.shape[0] // 3
+    x, v, a = ref[0:k], ref[k:2 * k], ref[2 * k:]
+    return ca.vertcat(x + h * v + 0.5 * h * h * a, v + h * a, a)
+
+
 def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout,
               input_coords: str = "pcc") -> ca.Function:
     """One control law as a CasADi Function with the common signature.
@@ -194,6 +222,7 @@ def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout,
     ref = sym.ref
     if not task and input_coords == "pcc":
         ref = _ref_to_uv(ref, nq)
+    ref = _previewed(ref, _gain(g, "preview"))
     alpha, eps, lam = _gain(g, "alpha"), _gain(g, "sig_eps"), _gain(g, "Lambda")
     x = ex.tip()
     J = ex.tip_jacobian()
