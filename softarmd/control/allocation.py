@@ -64,9 +64,9 @@ def saturate_pressures(p_bar: np.ndarray, out: np.ndarray,
     """
     limit = float(p_max_bar)
     limit = min(max(limit, 0.0), PRESSURE_LIMIT_BAR) if limit == limit else 0.0  # NaN -> 0
-    # A sum is finite iff every term is (a huge finite input that overflows the sum counts as
-    # non-finite too, which errs on the safe side).
-    finite = math.isfinite(float(np.add.reduce(p_bar)))
+    # max and min propagate NaN and reach +-inf without arithmetic, hence without warnings.
+    finite = (p_bar.size == 0 or (math.isfinite(float(p_bar.max()))
+                                  and math.isfinite(float(p_bar.min()))))
     # fmax/fmin return the non-NaN operand: NaN -> 0, -inf -> 0, +inf -> limit.
     np.fmax(p_bar, 0.0, out=out)
     np.fmin(out, limit, out=out)
