@@ -1,0 +1,317 @@
+"""Faults on real SocketCAN, daemon and virtual plant as separate processes: what must happen,
+and by when.
+
+- mocap stops (sim mocap_dropout) or freezes (mocap_freeze): FAULT, 0 bar commanded, within the
+  staleness limit;
+- the valve node goes silent (node_silence): FAULT on the lost heartbeat; the node vents itself;
+- CAN error frames and a flood of unknown IDs: the loop keeps its rate and its state;
+- a run ended by a fault: the MCAP log is complete, every cycle from the fault on at 0 bar;
+- the daemon is killed (SIGKILL): the node vents within its watchdog timeout, and a restarted
+  daemon comes back to IDLE with the valves at 0 bar.
+
+Deadlines are asserted where the loop keeps real time (a host vcan0). In the emulated guest
+(docs/integration.md) every wait is bounded by io_timeout_s and the measured times are printed,
+and the faults are injected from ARMED (the loop checks every limit there too) since the plant
+cannot keep real time for closed-loop motion.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from drivers.protocol import NodeState, VentReason
+from softarmd.daemon.faults import Fault
+from softarmd.recording import read_log
+
+from .procs import (
+    Rig,
+    RigTiming,
+    contiguous,
+    flood_argv,
+    go_active,
+    log_root,
+    wait_until,
+)
+
+pytestmark = pytest.mark.vcan
+
+# On a host the daemon must react within its limit plus this (one cycle, scheduling, Zenoh).
+SLACK_S = 0.05
+FEEDBACK_PERIOD_S = 0.01  # the node's feedback frames, which carry its Vented flag
+FLOOD_WINDOW_S = 5.0
+
+
+@pytest.fixture(scope="module")
+def rig(vcan_channel: str, io_timeout_s: float, tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("faults")
+    r = Rig(channel=vcan_channel, timing=RigTiming.current(), io_timeout_s=io_timeout_s,
+            workdir=workdir, log_dir=log_root(workdir) / "faults",
+            prefix=f"softarm/vcan-faults-{os.getpid()}")
+    try:
+        r.start()
+        r.measure_pace()
+        print(f"faults rig: {r.pace.describe()}")
+        yield r
+    finally:
+        r.close()
+
+
+class PoseWatch:
+    """Wall-clock receive time of the last mocap sample the test saw (any body)."""
+
+    def __init__(self, rig: Rig) -> None:
+        self.last_rx = 0.0
+        self._subs = [rig.session.declare_subscriber(rig.keys.mocap(b), self._on)
+                      for b in rig.keys.bodies]
+
+    def _on(self, _sample) -> None:
+        self.last_rx = time.time()
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+def _fault_telemetry(rig: Rig, timeout_s: float) -> dict:
+    tele = rig.telemetry.wait_for(lambda s: s["state"] == "FAULT", timeout_s)
+    assert tele is not None, f"no FAULT within {timeout_s:g} s\n{rig.tails()}"
+    return tele
+
+
+def _first_zero_frame_after(rig: Rig, t_s: float) -> float | None:
+    """Kernel time of the daemon's first all-zero setpoint frame after `t_s` (once it had
+    commanded pressure before), or None."""
+    frames = rig.monitor.setpoints_since(t_s)
+    for f in frames:
+        if max(f.raw) == 0:
+            return f.t_s
+    return None
+
+
+def _check_safe_state(rig: Rig, code: Fault, t_inject: float, state_before: str) -> dict:
+    """FAULT with `code`, 0 bar commanded on telemetry and on the bus; the status."""
+    st = rig.wait_state("FAULT")
+    assert code.name in st["faults"], st
+    tele = rig.telemetry.wait_for(lambda s: s["state"] == "FAULT", rig.io_timeout_s)
+    assert tele is not None and max(tele["p_cmd_bar"]) == 0.0, tele
+    # Every setpoint frame since the fault carries 0 bar on every chamber.
+    t_zero = _first_zero_frame_after(rig, t_inject)
+    assert t_zero is not None, "no 0 bar setpoint frame after the fault"
+    later = rig.monitor.setpoints_since(t_zero)
+    assert later and all(max(f.raw) == 0 for f in later), later[:5]
+    if state_before == "RUNNING":
+        # The node follows: its outputs are 0, the chambers exhaust.
+        p = wait_until(lambda: max(rig.plant_status()["pressures_bar"]) < 0.02,
+                       rig.io_timeout_s, poll_s=0.2)
+        assert p, rig.plant_status()["pressures_bar"]
+    return st
+
+
+def _reported_age(rig: Rig, t_mono: float, pattern: str) -> float | None:
+    for ev in rig.telemetry.events_since(t_mono):
+        m = re.search(pattern, ev.get("message", ""))
+        if m:
+            return float(m.group(1))
+    return None
+
+
+def test_mocap_dropout_is_a_fault_within_the_staleness_limit(rig: Rig) -> None:
+    state = go_active(rig)
+    watch = PoseWatch(rig)
+    try:
+        assert wait_until(lambda: watch.last_rx > 0, rig.io_timeout_s)
+        t_mono = time.monotonic()
+        t_inject = time.time()
+        assert rig.fault("mocap_dropout", on=True).ok
+        t_applied = time.time()
+        _fault_telemetry(rig, rig.io_timeout_s)
+        t_last_pose = watch.last_rx
+    finally:
+        watch.close()
+    st = _check_safe_state(rig, Fault.MOCAP_STALE, t_inject, state)
+    limit = rig.timing.mocap_stale_s
+    age = _reported_age(rig, t_mono, r"no complete frame for ([0-9.]+) s")
+    t_zero = _first_zero_frame_after(rig, t_inject)
+    since_pose = t_zero - t_last_pose if state == "RUNNING" else None
+    print(f"mocap dropout from {state}: daemon's own age at the fault {age} s (limit {limit} s)"
+          f"; last pose seen {t_applied - t_last_pose:+.3f} s from the injection; 0 bar frame "
+          f"{'-' if since_pose is None else f'{since_pose:.3f} s'} after the last pose")
+    assert age is not None and age >= limit
+    if rig.pace.realtime:
+        assert age <= limit + SLACK_S
+        assert since_pose is not None and since_pose <= limit + SLACK_S
+    assert st["state"] == "FAULT"
+    rig.recover()
+
+
+def test_mocap_freeze_is_a_fault(rig: Rig) -> None:
+    from softarmd.daemon.mocap_input import FROZEN_FRAMES
+
+    state = go_active(rig)
+    t_mono = time.monotonic()
+    t_inject = time.time()
+    assert rig.fault("mocap_freeze", on=True).ok
+    _fault_telemetry(rig, rig.io_timeout_s)
+    t_fault = time.time()
+    _check_safe_state(rig, Fault.MOCAP_FROZEN, t_inject, state)
+    n = _reported_age(rig, t_mono, r"identical poses in (\d+) consecutive frames")
+    # The frozen frames keep fresh timestamps: it is the freeze, not staleness, that trips.
+    st = rig.status()
+    assert Fault.MOCAP_STALE.name not in st["faults"], st
+    assert n is not None and n >= FROZEN_FRAMES
+    rate = rig.timing.mocap_rate_hz or 120.0
+    bound = FROZEN_FRAMES / rate + rig.timing.mocap_stale_s
+    print(f"mocap freeze from {state}: FAULT {t_fault - t_inject:.3f} s after the injection "
+          f"({n} identical frames; {FROZEN_FRAMES} at {rate:g} Hz take "
+          f"{FROZEN_FRAMES / rate:.3f} s)")
+    if rig.pace.realtime:
+        assert t_fault - t_inject <= bound + SLACK_S
+    rig.recover()
+
+
+def test_node_silence_is_a_fault_and_the_node_vents(rig: Rig) -> None:
+    state = go_active(rig)
+    t_inject = time.time()
+    assert rig.fault("node_silence", on=True).ok
+    _fault_telemetry(rig, rig.io_timeout_s)
+    t_fault = time.time()
+    st = _check_safe_state(rig, Fault.VALVE_HEARTBEAT, t_inject, state)
+    # The silent node ignores every frame: its own watchdog vents it (reason Timeout).
+    node = wait_until(lambda: (n := rig.plant_status()["node"])["state"] == "VENTED" and n,
+                      rig.io_timeout_s, poll_s=0.2)
+    assert node and node["vent_reason"] == "TIMEOUT" and node["silent"], node
+    limit = rig.timing.heartbeat_timeout_s
+    print(f"node silence from {state}: FAULT {t_fault - t_inject:.3f} s after the injection "
+          f"(heartbeat limit {limit} s); node {node['state']} {node['vent_reason']}; faults "
+          f"{st['faults']}")
+    if rig.pace.realtime:
+        assert t_fault - t_inject <= limit + SLACK_S + 0.05  # + one heartbeat period
+    # Back on the bus, the node recovers by the protocol's rule; the daemon by a reset.
+    rig.recover()
+    node = wait_until(lambda: (n := rig.plant_status()["node"])["state"] == "ACTIVE" and n,
+                      rig.io_timeout_s, poll_s=0.2)
+    assert node, rig.plant_status()["node"]
+
+
+def test_can_flood_keeps_the_loop_rate(rig: Rig) -> None:
+    state = go_active(rig)
+    t = rig.timing
+    before, n_before = rig.cycle_rate_hz(FLOOD_WINDOW_S)
+    vc0 = rig.status()["valve_counters"]
+    flood = subprocess.Popen(
+        flood_argv(rig.channel, t.flood_error_hz, t.flood_unknown_hz, FLOOD_WINDOW_S + 3.0),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(1.5)  # the sender is up (stdlib only: well under a second)
+        during, n_during = rig.cycle_rate_hz(FLOOD_WINDOW_S)
+        out, err = flood.communicate(timeout=rig.io_timeout_s)
+    finally:
+        if flood.poll() is None:
+            flood.kill()
+            flood.wait()
+    assert flood.returncode == 0, err
+    sent = int(re.search(r"sent=(\d+)", out).group(1))
+    st = rig.status()
+    vc1 = st["valve_counters"]
+    seen = {k: vc1[k] - vc0[k] for k in ("error_frames", "unknown_frames", "rx_backlog")}
+    print(f"CAN flood ({t.flood_error_hz:g} error + {t.flood_unknown_hz:g} unknown-ID "
+          f"frames/s, {sent} sent) from {state}: loop {before:.1f} cycles/s before, "
+          f"{during:.1f} during ({n_before}/{n_during} telemetry samples); daemon counted "
+          f"{seen}; state {st['state']} {st['faults']}")
+    # The flood reached the daemon, which counted it and kept its state ...
+    assert seen["unknown_frames"] >= 0.5 * sent * t.flood_unknown_hz / (
+        t.flood_unknown_hz + t.flood_error_hz)
+    assert st["state"] == state and st["faults"] == [], st
+    # ... and its rate.
+    assert n_before >= 2 and n_during >= 2
+    assert during >= (0.9 if rig.pace.realtime else 0.7) * before
+    rig.recover()
+
+
+def test_run_ended_by_a_fault_leaves_a_complete_log(rig: Rig) -> None:
+    state = go_active(rig)
+    assert rig.fault("mocap_dropout", on=True).ok
+    rig.wait_state("FAULT")
+    time.sleep(1.0)  # some FAULT cycles before the end
+    rc = rig.stop_daemon(signal.SIGTERM)
+    assert rc == 0, rig.daemon.tail()
+    n = rig.stopped_after_cycles()
+    log = read_log(rig.record_dir)
+    c = log.cycles
+    assert log.truncated == [] and log.bad_messages == 0
+    assert contiguous(c["cycle"]) and int(c["cycle"][0]) == 0 and int(c["cycle"][-1]) == n - 1
+    assert int(c["dropped_total"][-1]) == 0
+    names = list(c["state_names"])
+    fault = np.flatnonzero(c["state"] == names.index("FAULT"))
+    assert fault.size > 0
+    # Every fault episode of this module: from its first cycle on, 0 bar on every chamber.
+    active = np.isin(c["state"], [names.index("RUNNING")])
+    assert np.all(c["pressure_cmd_bar"][~active] == 0.0)
+    last = slice(int(fault[-1]) - 9, int(fault[-1]) + 1)
+    assert np.all(c["state"][last] == names.index("FAULT"))
+    assert np.all(c["fault_mask"][last] & int(Fault.MOCAP_STALE))
+    kinds = [(e["kind"], e["message"]) for e in log.events]
+    assert any(k == "fault" and "mocap stale" in m for k, m in kinds), kinds
+    print(f"fault-ended run ({state}): {len(c['cycle'])} cycles, contiguous, last "
+          f"{len(c['cycle']) - int(fault[0])} in FAULT at 0 bar")
+    rig.fault("clear")
+    rig.restart_daemon()
+    st = rig.wait_state("IDLE")
+    assert st["faults"] == []
+
+
+def test_killed_daemon_node_vents_within_its_watchdog_and_a_restart_comes_back_idle(
+        rig: Rig) -> None:
+    state = go_active(rig)
+    # The node runs: ACTIVE, following the daemon's stream.
+    active = wait_until(lambda: (s := rig.monitor.last_status()) is not None
+                        and s.state == NodeState.ACTIVE, rig.io_timeout_s)
+    assert active, rig.monitor.last_status()
+    killed_dir = rig.record_dir
+    rig.daemon.send_signal(signal.SIGKILL)
+    assert rig.daemon.wait(rig.io_timeout_s) == -signal.SIGKILL
+    t_last = rig.monitor.last_setpoint().t_s  # the dead daemon's last frame
+    vent = wait_until(lambda: next((f for f in rig.monitor.feedback_since(t_last)
+                                    if f.vented), None), rig.io_timeout_s)
+    assert vent is not None, "the node never reported Vented after the daemon died"
+    status = wait_until(lambda: next((s for s in rig.monitor.statuses_since(t_last)
+                                      if s.state == NodeState.VENTED), None), rig.io_timeout_s)
+    assert status is not None and status.vent_reason == VentReason.TIMEOUT, status
+    vent_s = vent.t_s - t_last
+    watchdog = rig.timing.node_watchdog_s
+    print(f"SIGKILL from {state}: node Vented (Timeout) {vent_s:.3f} s after the daemon's last "
+          f"frame (watchdog {watchdog} s, feedback every {FEEDBACK_PERIOD_S} s)")
+    if rig.pace.realtime:
+        assert vent_s <= watchdog + FEEDBACK_PERIOD_S + SLACK_S
+    assert vent_s >= watchdog * 0.9  # it waited for the watchdog, nothing else vented it
+    p = wait_until(lambda: max(rig.plant_status()["pressures_bar"]) < 0.02, rig.io_timeout_s,
+                   poll_s=0.2)
+    assert p, rig.plant_status()["pressures_bar"]
+    # The killed daemon's log: cut (no footer) but readable up to its last chunk, contiguous.
+    log = read_log(killed_dir)
+    assert log.files and len(log.cycles["cycle"]) > 0
+    assert contiguous(log.cycles["cycle"])
+    print(f"killed daemon's log: {len(log.cycles['cycle'])} cycles readable, truncated "
+          f"{[f.name for f in log.truncated]}")
+    # A new daemon comes back to IDLE, with 0 bar on every chamber.
+    t_restart = time.time()
+    rig.restart_daemon()
+    st = rig.wait_state("IDLE")
+    assert st["faults"] == [], st
+    frames = rig.monitor.setpoints_since(t_restart)
+    assert frames and all(max(f.raw) == 0 for f in frames), frames[:5]
+    node = wait_until(lambda: (s := rig.monitor.last_status()) is not None
+                      and s.t_s > t_restart and s, rig.io_timeout_s)
+    assert node, "no heartbeat from the node after the restart"
+    plant = rig.plant_status()
+    assert max(plant["pressures_bar"]) < 0.02, plant["pressures_bar"]
+    print(f"restarted daemon: IDLE, node {node.state.name}, chambers "
+          f"{json.dumps([round(p, 3) for p in plant['pressures_bar']])} bar")
