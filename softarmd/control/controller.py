@@ -29,25 +29,25 @@ class AdaptiveGains:
     leaves open. Figures: Table II cases in simulation (docs/control.md), worst mean error
     circle / star."""
 
-    Lambda: float = 6.3  # 4.0: 0.29 / 0.25 cm instead of 0.19 / 0.14
+    Lambda: float = 6.3  # 4.0: 0.18 / 0.19 cm instead of 0.07 / 0.13
     alpha: float = 0.75
     # K_D [N m s/rad] on s in the (u, v) coordinates the law runs in. The paper's 0.03 works
-    # with the plant's exact state (0.01 cm), but with 120 Hz mocap, its 8 ms latency and the
-    # valves' 10 ms + 30 ms lag the light bending mode of segment 2 (inertia ~2e-5 kg m^2, set
-    # by its own damping kd2 ~0.01) oscillates at ~10 Hz once K_D exceeds ~0.02: a velocity
-    # feedback larger than the mode's own damping, through ~50 ms of delay. 0.015 leaves a 1.3x
-    # margin (0.021: star 0.75 cm, 28 % saturated; 0.01: 0.27 / 0.19 cm).
+    # with the plant's exact state (0.07 / 0.10 cm), not with the estimated one: the velocity
+    # from 120 Hz mocap (8 ms latency, Kalman filter) lags, and the light bending mode of
+    # segment 2 (inertia ~2e-5 kg m^2, own damping kd2 ~0.01) oscillates at ~10 Hz once K_D
+    # exceeds ~0.02, valves ideal or not (ideal valves, K_D 0.03: 0.82 / 1.23 cm). 0.015
+    # leaves a 1.3x margin (0.021: star 0.81 cm, 28 % saturated; 0.01: 0.15 / 0.16 cm).
     K_D: float = 0.015
-    boundary: float = 0.02  # boundary-layer thickness Phi of s [rad/s]; 0.2: +10 % error
-    Psi: float = 0.01  # b_hat adaptation gain (0: 0.26 / 0.21 cm)
+    boundary: float = 0.02  # boundary-layer thickness Phi of s [rad/s]; 0.2: about the same
+    Psi: float = 0.01  # b_hat adaptation gain (0: 0.15 / 0.16 cm)
     # b_hat sat(s / Phi) acts as a gain b_hat / Phi inside the layer and as a relay of height
     # b_hat outside it (where mocap noise keeps s most of the time); b_max = 0.002 N m keeps
     # that relay at ~0.01 bar of chamber pressure.
     b_max: float = 0.002
     sig_eps: float = 5e-3  # smoothing of sig^alpha near e = 0 [m or rad]; caps its slope
     # Relative adaptation rates, Gamma_i = rate * a_nom_i^2 (payload columns: a at 50 g). With
-    # the valve and mocap delays the gravity/stiffness rates have a ~3x margin (x3: star 0.34
-    # cm, x4: 0.7 cm); x0.5 costs ~10 % error and slows the response to a payload change.
+    # the valve and mocap delays they have a ~3x margin (x2: 0.08 / 0.14 cm, x3: 0.13 / 0.31,
+    # x4: 0.7 cm); x0.5 is as accurate on the paths but halves the response to a payload change.
     gamma_inertial: float = 0.5
     gamma_gravity: float = 20.0
     gamma_stiffness: float = 20.0
@@ -120,10 +120,10 @@ class Controller:
     `coords` is the convention of the q, dq given to `step()` (and of its s, tau): "pcc" =
     (phi_i, theta_i) as `ConfigurationEstimator.estimate_into` gives them, "uv" = bending
     vectors as `estimate_bending_into` gives them. The laws run in (u, v) either way and both
-    inputs give the same pressures (Table II identical to 3 decimals). `null_gain` k_N [1/s]
+    inputs give the same pressures (Table II means within 0.001 cm). `null_gain` k_N [1/s]
     pulls the redundant posture toward least bending (1: S-shapes at high speed once the
-    adaptation is faster; 3 triples the Gamma margin; 10: +15 % error). `jac_damping` [m]
-    damps the tip-Jacobian inverse (0.03: +50 % error on the star; 0.003: no change).
+    adaptation is 2x faster, 0.75 cm; 3: a 3x Gamma margin; 10: 0.12 / 0.16 cm instead of
+    0.07 / 0.13). `jac_damping` [m] damps the tip-Jacobian inverse (0.03: 3x the error).
     """
 
     def __init__(self, nominal: ArmParams, *, mass_at: str = "centroid",

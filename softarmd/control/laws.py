@@ -46,9 +46,13 @@ cases in simulation with realistic valves and mocap):
   drifts into S-shapes that cost pressure and saturate the valves. q'_r gets the null-space term
   (I - J^+ J) z, z = -k_N grad H, with H = 1/2 sum theta_i^2 (least bending), and q''_r its
   derivative (I - J^+ J) z' (the slowly varying J' part of the projector is neglected).
+- Reference preview (beyond the paper): the AC laws extrapolate (x_d, x_d', x_d'') by `preview`
+  seconds (second order), feeding the valves' 40 ms ramp delay forward (circle 0.19 -> 0.07 cm).
 - ID is the paper's benchmark: task-space PD on the nominal model (tau = Y(q, q', q', q''_cmd)
-  a_nom), with the null-space damping term -(I - J^+ J) Kd q' of the authors' implementation so
-  the redundant fourth degree of freedom does not drift.
+  a_nom), with the null-space damping term -(I - J^+ J) Kd q' of the authors' implementation.
+  Its PD acts through the small inertia (~1e-3 N m per cm of error), so the plant's stiffness
+  mismatch sets a ~10 cm error, and the only damped null space lets the posture drift until
+  segment 2 saturates (theta_2 ~2.3 rad); with the nominal plant ID reaches 0.8 cm.
 """
 
 from __future__ import annotations

@@ -6,6 +6,13 @@ timestamp (so jitter and gaps are handled exactly), gives q' without differentia
 predicts to the control instant, compensating the mocap latency. Its steady state is an
 alpha-beta filter whose bandwidth follows from the noise figures below, so it is cheap: a
 handful of scalar operations per coordinate and sample.
+
+Tuning (the estimator's defaults): meas_std = 2e-3 rad is the noise of a relative rotation of two
+bodies with 1.5 mrad each. accel_std = 30 rad/s^2 trades rate noise against lag: 0.14 rad/s of
+rate noise and -9 deg at 3 Hz (15: 0.09 rad/s, -14 deg; 60: 0.24 rad/s, -6 deg).
+In closed loop (Table II cases, docs/control.md) the AC's mean error is nearly flat over 15-60,
+but the lag sets how much velocity feedback K_D the loop takes: with 60 a K_D of 0.021 is still
+stable, with 30 it oscillates.
 """
 
 from __future__ import annotations
