@@ -35,12 +35,12 @@ cases in simulation with realistic valves and mocap):
   columns and through q''_r) and s, so E[Y^T s] has a noise-variance bias, and at a fixed pose
   the stiffness and gravity columns are collinear; without leakage a_hat drifts slowly along
   that unexcited direction (200 s static hold: ks1 1.09 -> 0.81 of nominal, kd 0.98 -> 0.75).
-  sigma = 1/30 s bounds it (ks1 1.06) and costs nothing where the path excites the parameters.
+  sigma = 1/30 s bounds it (ks1 1.11, kd 0.98) and costs nothing where the path excites them.
 - a_hat is projected onto [a_min, a_max] after each step (physically meaningful coefficients),
   b_hat onto [0, b_max].
 - Anti-windup: while any chamber saturates, the adaptation is frozen (rates still reported), so
-  a_hat cannot grow to explain a torque the valves could not deliver (without it the star's
-  mean error at a 0.9 bar ceiling rises from 0.74 to 1.56 cm).
+  a_hat cannot grow to explain a torque the valves could not deliver (star with 25 g under a
+  0.8 bar ceiling: 0.31 cm with it, 0.70 cm without).
 - Redundancy (beyond the paper): 2n curvature coordinates serve a 3D task, so the task-space
   references leave a (2n - 3)-dimensional null space whose posture nothing holds; left alone it
   drifts into S-shapes that cost pressure and saturate the valves. q'_r gets the null-space term
@@ -52,7 +52,7 @@ cases in simulation with realistic valves and mocap):
   a_nom), with the null-space damping term -(I - J^+ J) Kd q' of the authors' implementation.
   Its PD acts through the small inertia (~1e-3 N m per cm of error), so the plant's stiffness
   mismatch sets a ~10 cm error, and the only damped null space lets the posture drift until
-  segment 2 saturates (theta_2 ~2.3 rad); with the nominal plant ID reaches 0.8 cm.
+  segment 2 saturates (theta_2 ~2.3 rad); with the nominal plant ID reaches 2.1 cm.
 """
 
 from __future__ import annotations
