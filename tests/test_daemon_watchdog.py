@@ -109,7 +109,7 @@ def test_stopping_a_running_loop_vents(rig: Rig) -> None:
     first = len(rig.log)
     tail = rig.run(100, stop)
     assert len(rig.log) - first == 10  # the cycle under way when stop came, then out
-    assert rig.loop.state == State.RUNNING
+    assert rig.loop.state == State.IDLE  # stopping leaves RUNNING (recorded as a transition)
     assert all(rec.wire_bar.max() > 0 for rec in rig.log[-5:])  # pressure until the stop
     assert len(tail) == 6 and all(f.vent_request and not any(f.raw) for f in tail)
     rig.node.step(rig.now_ns)

@@ -335,6 +335,20 @@ class ControlLoop:
         finally:
             self.cpu_share = (time.thread_time_ns() - cpu0) / max(1, time.monotonic_ns() - wall0)
             self.vent()
+            if stop.is_set():
+                self._record_stop()
+
+    def _record_stop(self) -> None:
+        """Leave the log ending on what the valves were told last: vented, not RUNNING."""
+        try:
+            if self.state == State.RUNNING:
+                self.transition(State.ARMED, "daemon stopping")
+            if self.state == State.ARMED:
+                self.transition(State.IDLE, "daemon stopping")
+            self._record(self.clock(), 0, 0, self.zero)
+            self.cycle += 1
+        except Exception:  # stopping must never fail on the log
+            pass
 
     def _after_cycle(self, now: int, wake: int, work: int) -> None:
         p = self.p_cmd if self.state == State.RUNNING else self.zero
