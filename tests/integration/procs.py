@@ -110,21 +110,26 @@ class RigTiming:
         return cls()
 
     @classmethod
-    def guest(cls) -> RigTiming:
-        # Measured in the guest (docs/integration.md): loop 30-48 of 100 cycles/s, mocap
-        # arriving up to 0.8-3 s apart, heartbeats up to 0.8-3.3 s apart, setpoint frames up
-        # to 0.5 s apart. Staleness and heartbeat limits go to their configuration maxima
-        # (1 s), the node watchdog to 1 s; the plant steps at 4 ms, the largest step at which
-        # its RK4 integration stays stable, and captures mocap at 30 Hz to spare CPU.
+    def guest(cls, moving: bool = True) -> RigTiming:
+        # Measured in the guest (docs/integration.md): the loop ran 30-88 of 100 cycles/s,
+        # mocap arrived up to 0.3-3 s apart, heartbeats up to 0.4-3.3 s apart, setpoint frames
+        # up to 0.5 s apart. Staleness and heartbeat limits go to their configuration maxima
+        # (1 s), the node watchdog to 1 s, and mocap is captured at 30 Hz to spare CPU. The
+        # plant steps at 4 ms where the arm may move (the largest step at which its RK4
+        # integration stays stable) and at 10 ms where it hangs at rest (cheaper, so closer to
+        # real time; at rest with 0 bar nothing excites the unstable mode of that step).
         return cls(rate_hz=100.0, telemetry_rate_hz=10.0, mocap_stale_s=1.0,
                    heartbeat_timeout_s=1.0, max_consecutive_overruns=1_000_000,
-                   pressure_tracking_time_s=10.0, node_watchdog_s=1.0, plant_step_s=0.004,
-                   plant_max_catchup_s=0.1, mocap_rate_hz=30.0, flood_error_hz=50.0,
-                   flood_unknown_hz=200.0)
+                   pressure_tracking_time_s=10.0, node_watchdog_s=1.0,
+                   plant_step_s=0.004 if moving else 0.01,
+                   plant_max_catchup_s=0.1 if moving else 0.2, mocap_rate_hz=30.0,
+                   flood_error_hz=50.0, flood_unknown_hz=200.0)
 
     @classmethod
-    def current(cls) -> RigTiming:
-        return cls.guest() if in_guest() else cls.host()
+    def current(cls, moving: bool = True) -> RigTiming:
+        """The host's defaults, or the guest's relaxed limits; `moving`: whether the module
+        may move the arm (it picks the guest plant's step)."""
+        return cls.guest(moving) if in_guest() else cls.host()
 
 
 def daemon_config(*, channel: str, listen: str, prefix: str, record_dir: Path,
@@ -593,10 +598,13 @@ class Rig:
         self.telemetry = TelemetryLog(self.session, self.keys)
 
     def await_live(self) -> dict:
-        """Status once the daemon has complete mocap frames and the node's heartbeat."""
+        """Status once the daemon has complete mocap frames (the hanging tip well below the
+        base: the pose before the first frame is all zeros) and the node's heartbeat, and the
+        plant answers its fault queries (its Zenoh link to the daemon is up)."""
         def live() -> dict | None:
             tele = self.telemetry.latest()
-            if tele is None or tele.get("x") is None or None in tele["x"]:
+            x = None if tele is None else tele.get("x")
+            if x is None or x[2] is None or not x[2] < -0.1:
                 return None
             st = self.status(quiet=True)
             vc = (st or {}).get("valve_counters", {})
@@ -605,6 +613,7 @@ class Rig:
         st = wait_until(live, self.io_timeout_s, poll_s=0.5)
         if st is None:
             raise RigError("daemon never saw mocap and the node's heartbeat\n" + self.tails())
+        self.plant_status()
         return st
 
     def measure_pace(self, window_s: float = 3.0) -> Pace:
@@ -690,13 +699,19 @@ class Rig:
         return reply.data if reply.ok else None
 
     def fault(self, name: str, **fields: Any) -> Reply:
+        """A sim/<fault> query to the plant. Retried while nobody answers at once: a query no
+        queryable matches ends immediately, as it does until the plant's link is up."""
         from sim_bus.faults import call_fault
 
-        try:
-            return call_fault(self.session, self.prefix, name, timeout_s=self.io_timeout_s,
-                              **fields)
-        except NoReplyError as e:
-            raise RigError(f"sim/{name}: {e}\n{self.tails()}") from None
+        deadline = time.monotonic() + self.io_timeout_s
+        while True:
+            try:
+                return call_fault(self.session, self.prefix, name,
+                                  timeout_s=self.io_timeout_s, **fields)
+            except NoReplyError as e:
+                if time.monotonic() >= deadline or not self.plant.alive():
+                    raise RigError(f"sim/{name}: {e}\n{self.tails()}") from None
+                time.sleep(0.5)
 
     def plant_status(self) -> dict:
         reply = self.fault("status")
@@ -776,13 +791,14 @@ class Rig:
 HOLD_POINT_M = (0.10, 0.0, -0.23)
 
 
-def go_active(rig: Rig, hold_s: float = 600.0, attempts: int = 3) -> str:
-    """Puts the daemon where a fault test starts from and returns that state's name.
+def go_active(rig: Rig, hold_s: float = 120.0, attempts: int = 3) -> str:
+    """Puts the daemon where a test starts from and returns that state's name.
 
     On a rig that keeps real time: RUNNING, holding HOLD_POINT_M, with non-zero pressures
     commanded. Where it does not (the emulated guest): ARMED, the loop checking every limit
-    with the valves at 0 bar, since closed-loop motion needs a plant that keeps up. A limit
-    tripped by the start-up itself (a starved guest) is reset and retried, `attempts` times.
+    with the valves at 0 bar, since closed-loop motion needs a plant that keeps up (and the
+    `run` command's planning, seconds of CPU there, starves the loop into stale mocap).
+    A limit tripped by the start itself (a starved guest) is reset and retried.
     """
     pace = rig.pace or rig.measure_pace()
     last = ""

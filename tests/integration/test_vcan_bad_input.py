@@ -11,6 +11,10 @@ crashes (its process lives, `status` answers), never puts more than 1.2 bar on t
 setpoint frame on vcan0 is decoded by the CanMonitor), counts every bad frame and sample by its
 reason (checked against the drivers' and the wire codec's own rules as oracles), and answers a
 malformed command with the reason the command schema gives.
+
+The CAN and mocap cases start from RUNNING (pressures commanded) where the rig keeps real time,
+from ARMED in the emulated guest (procs.go_active); the ceiling is checked on every frame either
+way, and on the plant's own record of its highest chamber pressure.
 """
 
 from __future__ import annotations
@@ -365,7 +369,8 @@ def test_mocap_payloads_are_rejected_with_their_reason(rig: Rig) -> None:
         assert got[k] == v, (k, got, expect)
     assert sum(got[k] for k in REPLAY_REASONS) >= replays[0], (got, replays[0])
     st_ = assert_never_crashed_nor_above_limit(rig)
-    # Nothing bad got through: the daemon still runs on the plant's mocap.
+    # Nothing bad got through: the daemon still runs on the plant's mocap (in the guest a
+    # starved plant may trip a timing limit meanwhile).
     assert st_["state"] == state or not rig.pace.realtime, st_
     rig.recover()
 

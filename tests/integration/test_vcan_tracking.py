@@ -52,7 +52,9 @@ BEFORE_S, TRANSIENT_S, SETTLE_S, LATE_S = 4.0, 4.0, 10.0, 4.0
 @pytest.fixture(scope="module")
 def rig(vcan_channel: str, io_timeout_s: float, tmp_path_factory):
     workdir = tmp_path_factory.mktemp("tracking")
-    r = Rig(channel=vcan_channel, timing=RigTiming.current(), io_timeout_s=io_timeout_s,
+    # The guest cannot track (see require_realtime): there the arm only hangs at rest.
+    r = Rig(channel=vcan_channel, timing=RigTiming.current(moving=False),
+            io_timeout_s=io_timeout_s,
             workdir=workdir, log_dir=log_root(workdir) / "tracking",
             prefix=f"softarm/vcan-tracking-{os.getpid()}")
     try:
@@ -167,53 +169,41 @@ def test_payload_added_mid_hold_is_adapted_to(rig: Rig) -> None:
     assert late.max() <= max(2.0 * before.max(), before.max() + 0.3), text
 
 
-def _sigterm_and_read(rig: Rig):
-    rc = rig.stop_daemon(signal.SIGTERM)
-    assert rc == 0, rig.daemon.tail()
-    n = rig.stopped_after_cycles()
-    assert n is not None, rig.daemon.tail()
-    return read_log(rig.record_dir), n
-
-
 def test_run_ended_by_sigterm_leaves_a_complete_log(rig: Rig) -> None:
     state = go_active(rig)
     tele = rig.telemetry.wait_for(lambda s: s["state"] == state, rig.io_timeout_s)
     assert tele is not None
     t_signal = time.time()
-    log, n = _sigterm_and_read(rig)
-    c = log.cycles
-    assert log.truncated == [] and log.bad_messages == 0, (log.truncated, log.bad_messages)
-    # Nothing lost: every cycle the loop ran, from the first to the last, is in the log.
-    assert contiguous(c["cycle"]), np.flatnonzero(np.diff(c["cycle"].astype(np.int64)) != 1)
-    assert int(c["cycle"][0]) == 0 and int(c["cycle"][-1]) == n - 1, (c["cycle"][[0, -1]], n)
-    assert int(c["dropped_total"][-1]) == 0
-    names = list(c["state_names"])
-    assert names[int(c["state"][-1])] == state
-    # On the bus the daemon's last frames ask the node to vent, and it did.
-    last = rig.monitor.setpoints_since(t_signal)[-4:]
-    assert last and all(f.vent and max(f.raw) == 0 for f in last), last
-    vented = wait_until(lambda: [s for s in rig.monitor.statuses_since(t_signal)
-                                 if s.state == NodeState.VENTED], rig.io_timeout_s)
-    assert vented and vented[-1].vent_reason in (VentReason.HOST_REQUEST, VentReason.TIMEOUT)
-    if state == "ARMED":
-        # The loop was commanding 0 bar: the last recorded cycles are vented.
-        assert np.all(c["pressure_cmd_bar"][-10:] == 0.0)
-    rig.restart_daemon()  # the module's rig stays usable
-
-
-@pytest.mark.xfail(strict=True, reason=(
-    "a daemon stopped while RUNNING vents after its last cycle without recording it: "
-    "softarmd/daemon/loop.py:337 (run() `finally: self.vent()`) records no vented cycle and "
-    "softarmd/daemon/daemon.py:132 (stop()) no event, so the log ends on RUNNING cycles "
-    "with non-zero commanded pressures"))
-def test_log_of_a_run_stopped_while_running_ends_vented(rig: Rig) -> None:
-    if go_active(rig) != "RUNNING":
-        pytest.xfail(f"needs RUNNING, i.e. a plant that keeps real time; {rig.pace.describe()}")
-    time.sleep(1.0)
-    log, n = _sigterm_and_read(rig)
     try:
+        rc = rig.stop_daemon(signal.SIGTERM)
+        assert rc == 0, rig.daemon.tail()
+        n = rig.stopped_after_cycles()
+        assert n is not None, rig.daemon.tail()
+        log = read_log(rig.record_dir)
         c = log.cycles
-        assert contiguous(c["cycle"]) and int(c["cycle"][-1]) == n - 1
-        assert np.all(c["pressure_cmd_bar"][-1] == 0.0), c["pressure_cmd_bar"][-1]
+        assert log.truncated == [] and log.bad_messages == 0, (log.truncated, log.bad_messages)
+        # Nothing lost: every cycle the loop ran, from the first to the last, is in the log.
+        steps = np.diff(c["cycle"].astype(np.int64))
+        assert contiguous(c["cycle"]), np.flatnonzero(steps != 1)
+        assert int(c["cycle"][0]) == 0 and int(c["cycle"][-1]) == n - 1, (c["cycle"][[0, -1]], n)
+        assert int(c["dropped_total"][-1]) == 0
+        # It ends on what the valves were told: the stop, vented, after cycles of `state`.
+        names = list(c["state_names"])
+        assert names[int(c["state"][-1])] == "IDLE" and np.all(c["pressure_cmd_bar"][-1] == 0)
+        assert names[int(c["state"][-2])] == state
+        if state == "RUNNING":
+            assert c["pressure_cmd_bar"][-2].max() > 0.05
+        ev = [e["message"] for e in log.events if e["kind"] == "state"]
+        assert ev and "daemon stopping" in ev[-1], ev[-3:]
+        # On the bus the daemon's last frames ask the node to vent, and it did.
+        last = rig.monitor.setpoints_since(t_signal)[-4:]
+        assert last and all(f.vent and max(f.raw) == 0 for f in last), last
+        vented = wait_until(lambda: [s for s in rig.monitor.statuses_since(t_signal)
+                                     if s.state == NodeState.VENTED], rig.io_timeout_s)
+        assert vented and vented[-1].vent_reason in (VentReason.HOST_REQUEST,
+                                                     VentReason.TIMEOUT), vented[-1:]
+        print(f"SIGTERM from {state}: exit 0, {n} cycles recorded 0..{n - 1} without a gap, "
+              f"the last one IDLE at 0 bar; node {vented[-1].state.name} "
+              f"({vented[-1].vent_reason.name})")
     finally:
-        rig.restart_daemon()
+        rig.restart_daemon()  # the module's rig stays usable
