@@ -87,6 +87,7 @@ def same_order(daemon_cm: float, offline_cm: float) -> bool:
     return offline_cm / FACTOR <= daemon_cm <= max(FACTOR * offline_cm, offline_cm + SLACK_CM)
 
 
+@pytest.mark.realtime  # deselected in the emulated guest, see .ci/vcan/in-guest
 def test_circle_and_star_track_like_the_offline_simulation(rig: Rig) -> None:
     require_realtime(rig)
     rig.recover()
@@ -134,6 +135,7 @@ def _window(c: dict, t0_ns: int, t1_ns: int) -> np.ndarray:
     return err[np.isfinite(err)]
 
 
+@pytest.mark.realtime  # deselected in the emulated guest, see .ci/vcan/in-guest
 def test_payload_added_mid_hold_is_adapted_to(rig: Rig) -> None:
     require_realtime(rig)
     rig.recover()
