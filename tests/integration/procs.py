@@ -812,8 +812,10 @@ def go_active(rig: Rig, hold_s: float = 120.0, attempts: int = 3) -> str:
             last = f"{st['state']} {st['faults']}"
             continue
         rig.run_hold(HOLD_POINT_M, hold_s)
+        # (A sample taken before the run may still arrive: ARMED is not an answer.)
         tele = rig.telemetry.wait_for(
-            lambda s: s["state"] != "RUNNING" or max(s["p_cmd_bar"]) > 0.05, rig.io_timeout_s)
+            lambda s: s["state"] in ("IDLE", "FAULT", "ESTOP")
+            or (s["state"] == "RUNNING" and max(s["p_cmd_bar"]) > 0.05), rig.io_timeout_s)
         if tele is not None and tele["state"] == "RUNNING":
             return "RUNNING"
         last = "no telemetry" if tele is None else f"{tele['state']} {tele['faults']}"

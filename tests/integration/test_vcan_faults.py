@@ -88,11 +88,11 @@ def _fault_telemetry(rig: Rig, timeout_s: float) -> dict:
 
 
 def _first_zero_frame_after(rig: Rig, t_s: float) -> float | None:
-    """Kernel time of the daemon's first all-zero setpoint frame after `t_s` (once it had
-    commanded pressure before), or None."""
-    frames = rig.monitor.setpoints_since(t_s)
-    for f in frames:
-        if max(f.raw) == 0:
+    """Kernel time of the daemon's first chamber-bank setpoint frame at 0 bar after `t_s`, or
+    None (the gripper stream is always at 0 bar here: it does not count)."""
+    banks = rig.monitor.ids.setpoint
+    for f in rig.monitor.setpoints_since(t_s):
+        if f.can_id in banks and max(f.raw) == 0:
             return f.t_s
     return None
 

@@ -144,8 +144,10 @@ def test_payload_added_mid_hold_is_adapted_to(rig: Rig) -> None:
     data = rig.run_hold(HOLD_POINT_M, hold_s)
     # Wait until the approach is over and the hold has settled for the "before" window.
     tele = rig.telemetry.wait_for(
-        lambda s: s["state"] != "RUNNING" or (s.get("trajectory_t") or 0.0)
-        >= data["path_start_s"] + BEFORE_S, data["path_start_s"] + rig.io_timeout_s)
+        lambda s: s["state"] in ("IDLE", "FAULT", "ESTOP") or (
+            s["state"] == "RUNNING"
+            and (s.get("trajectory_t") or 0.0) >= data["path_start_s"] + BEFORE_S),
+        data["path_start_s"] + rig.io_timeout_s)
     assert tele is not None and tele["state"] == "RUNNING", tele
     t_change = time.monotonic_ns()
     reply = rig.fault("payload", kg=PAYLOAD_KG)
