@@ -709,7 +709,8 @@ class Rig:
                 return call_fault(self.session, self.prefix, name,
                                   timeout_s=self.io_timeout_s, **fields)
             except NoReplyError as e:
-                if time.monotonic() >= deadline or not self.plant.alive():
+                if (time.monotonic() >= deadline or not self.plant.alive()
+                        or not self.daemon.alive()):  # the route to the plant is the daemon
                     raise RigError(f"sim/{name}: {e}\n{self.tails()}") from None
                 time.sleep(0.5)
 

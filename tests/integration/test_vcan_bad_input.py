@@ -27,6 +27,7 @@ import time
 
 import can
 import pytest
+import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -210,6 +211,11 @@ def test_can_frames_on_the_nodes_setpoint_ids(rig: Rig, tx: can.BusABC) -> None:
 # ---- Zenoh: mocap ----------------------------------------------------------------------------
 
 
+def _put(rig: Rig, key: str, payload: bytes) -> None:
+    # BLOCK, not the default DROP: every bad sample must reach the daemon to be counted.
+    rig.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 class LatestPoses:
     """The last real sample of each body, as the plant published it."""
 
@@ -328,8 +334,8 @@ def test_mocap_payloads_are_rejected_with_their_reason(rig: Rig) -> None:
         def one(case: tuple[str, str, object]) -> None:
             body, how, arg = case
             if how == "unknown_key":  # keys nobody subscribes to: delivered to no one
-                rig.session.put(f"{rig.prefix}/mocap/{body}9", b"{}")
-                rig.session.put(f"{rig.prefix}/mocap/{body}/extra", b"{}")
+                _put(rig, f"{rig.prefix}/mocap/{body}9", b"{}")
+                _put(rig, f"{rig.prefix}/mocap/{body}/extra", b"{}")
                 unknown_keys[0] += 2
                 return
             template = poses.get(body)
@@ -349,7 +355,7 @@ def test_mocap_payloads_are_rejected_with_their_reason(rig: Rig) -> None:
                 replays[0] += 1
             else:
                 expect[reason] = expect.get(reason, 0) + 1
-            rig.session.put(rig.keys.mocap(body), payload)
+            _put(rig, rig.keys.mocap(body), payload)
 
         one()
 
