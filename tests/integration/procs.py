@@ -45,6 +45,8 @@ from softarmd.wire.keys import WireKeys
 from softarmd.wire.rpc import CommandClient, NoReplyError
 from softarmd.wire.session import open_session
 
+from .conftest import in_vcan_guest as in_guest
+
 REPO = Path(__file__).resolve().parents[2]
 NODE_ID = 1
 N_CHAMBERS = 6
@@ -52,10 +54,6 @@ N_CHAMBERS = 6
 VENTED_STATES = (NodeState.INIT, NodeState.VENTED, NodeState.FAULT)
 _LOG_TAIL_LINES = 40
 _HISTORY = 1 << 16  # bounded histories of frames and telemetry samples
-
-
-def in_guest() -> bool:
-    return os.environ.get("SOFTARM_VCAN_GUEST", "") == "1"
 
 
 def free_port() -> int:
