@@ -52,11 +52,14 @@ ZENOH_MODES = ("peer", "client", "router")
 ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial",
                    "vsock")
 _IP_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
-# python-can interfaces refused with a reason: multicast floods every host on the segment.
-_REFUSED_CAN_INTERFACES = {
-    "udp_multicast": "multicast CAN-over-UDP is not supported; use 'socketcan' (vcan0 for a "
-    "virtual bus across processes) or 'virtual' (in-process)",
-}
+# python-can interfaces that send CAN over IP multicast are refused: multicast floods every host
+# on the segment. The rule is by name, so a future multicast transport is refused as well.
+_MULTICAST_REFUSAL = ("multicast CAN-over-UDP is not supported; use 'socketcan' (vcan0 for a "
+                      "virtual bus across processes) or 'virtual' (in-process)")
+
+
+def _refused_can_interface(name: str) -> bool:
+    return "multicast" in name
 # Quaternions within this of unit norm are renormalized; further off is a typo, not rounding.
 _QUAT_NORM_TOLERANCE = 1e-3
 
@@ -237,8 +240,8 @@ class _Text(_Spec):
 class _CanInterface(_Spec):
     def parse(self, raw: Any) -> str:
         s = _string(raw)
-        if s in _REFUSED_CAN_INTERFACES:
-            raise _Invalid(_REFUSED_CAN_INTERFACES[s])
+        if _refused_can_interface(s):
+            raise _Invalid(_MULTICAST_REFUSAL)
         known = _can_interfaces()
         if s not in known:
             hint = _suggest(s, known)
@@ -252,7 +255,7 @@ def _can_interfaces() -> tuple[str, ...]:
     # python-can's registry includes interfaces added by plugins (entry points).
     from can.interfaces import VALID_INTERFACES
 
-    return tuple(sorted(set(VALID_INTERFACES) - set(_REFUSED_CAN_INTERFACES)))
+    return tuple(sorted(i for i in VALID_INTERFACES if not _refused_can_interface(i)))
 
 
 class _CanChannel(_Spec):
