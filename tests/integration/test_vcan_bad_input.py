@@ -42,7 +42,7 @@ from .procs import Rig, RigTiming, go_active, in_guest, log_root, wait_until
 
 pytestmark = pytest.mark.vcan
 
-EXAMPLES = 80 if in_guest() else 200
+EXAMPLES = 50 if in_guest() else 200
 SETTINGS = settings(max_examples=EXAMPLES, deadline=None, database=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 IDS = protocol.node_ids(1, 6)

@@ -5,6 +5,7 @@ and by when.
   staleness limit;
 - the valve node goes silent (node_silence): FAULT on the lost heartbeat; the node vents itself;
 - CAN error frames and a flood of unknown IDs: the loop keeps its rate and its state;
+- a run ended by SIGTERM: exit 0, the MCAP log complete up to a last vented cycle;
 - a run ended by a fault: the MCAP log is complete, every cycle from the fault on at 0 bar;
 - the daemon is killed (SIGKILL): the node vents within its watchdog timeout, and a restarted
   daemon comes back to IDLE with the valves at 0 bar.
@@ -253,6 +254,50 @@ def test_can_flood_keeps_the_loop_rate(rig: Rig) -> None:
         assert seen["rx_backlog"] == 0
     assert during >= (0.9 if rig.pace.realtime else 0.5) * before
     rig.recover()
+
+
+def test_run_ended_by_sigterm_leaves_a_complete_log(rig: Rig) -> None:
+    state = go_active(rig)
+    tele = rig.telemetry.wait_for(lambda s: s["state"] == state, rig.io_timeout_s)
+    assert tele is not None
+    t_signal = time.time()
+    try:
+        rc = rig.stop_daemon(signal.SIGTERM)
+        assert rc == 0, rig.daemon.tail()
+        n = rig.stopped_after_cycles()
+        assert n is not None, rig.daemon.tail()
+        log = read_log(rig.record_dir)
+        c = log.cycles
+        assert log.truncated == [] and log.bad_messages == 0, (log.truncated, log.bad_messages)
+        # Nothing lost: every cycle the loop ran, from the first to the last, is in the log.
+        steps = np.diff(c["cycle"].astype(np.int64))
+        assert contiguous(c["cycle"]), np.flatnonzero(steps != 1)
+        assert int(c["cycle"][0]) == 0 and int(c["cycle"][-1]) == n - 1, (c["cycle"][[0, -1]], n)
+        assert int(c["dropped_total"][-1]) == 0
+        # It ends on what the valves were told: the stop, vented, after cycles of `state`
+        # (in a starved guest a timing limit may have tripped first: FAULT, which stays).
+        names = list(c["state_names"])
+        before = names[int(c["state"][-2])]
+        assert before == state or (before == "FAULT" and not rig.pace.realtime), before
+        end = "IDLE" if before in ("RUNNING", "ARMED") else before
+        assert names[int(c["state"][-1])] == end and np.all(c["pressure_cmd_bar"][-1] == 0)
+        if before == "RUNNING":
+            assert c["pressure_cmd_bar"][-2].max() > 0.05
+        if end == "IDLE":
+            ev = [e["message"] for e in log.events if e["kind"] == "state"]
+            assert ev and "daemon stopping" in ev[-1], ev[-3:]
+        # On the bus the daemon's last frames ask the node to vent, and it did.
+        last = rig.monitor.setpoints_since(t_signal)[-4:]
+        assert last and all(f.vent and max(f.raw) == 0 for f in last), last
+        vented = wait_until(lambda: [s for s in rig.monitor.statuses_since(t_signal)
+                                     if s.state == NodeState.VENTED], rig.io_timeout_s)
+        assert vented and vented[-1].vent_reason in (VentReason.HOST_REQUEST,
+                                                     VentReason.TIMEOUT), vented[-1:]
+        print(f"SIGTERM from {before}: exit 0, {n} cycles recorded 0..{n - 1} without a gap, "
+              f"the last one {end} at 0 bar; node {vented[-1].state.name} "
+              f"({vented[-1].vent_reason.name})")
+    finally:
+        rig.restart_daemon()  # the module's rig stays usable
 
 
 def test_run_ended_by_a_fault_leaves_a_complete_log(rig: Rig) -> None:

@@ -3,39 +3,32 @@
 The circle and the star at the paper's high speed, tracked by the daemon over vcan and
 loopback Zenoh, give the same order of tip error in the daemon's MCAP log as the in-process
 simulation of the same case (sim_bus.experiments.closed_loop: same trajectory, controller,
-true plant, valves, mocap and loop rate); a payload added during a hold is adapted to; and a
-run ended by SIGTERM leaves a complete log.
+true plant, valves, mocap and loop rate); and a payload added during a hold is adapted to.
 
 Closed-loop figures mean something only when the plant and the loop keep real time. The
 emulated guest cannot (its software floating point makes one 4 ms plant step cost more than
-4 ms; docs/integration.md), so there the closed-loop cases end as xfail with the measured pace
-and the log case runs from ARMED.
+4 ms; docs/integration.md): the cases are marked `realtime`, which the guest deselects, and a
+host whose rig measures slower than real time ends them as xfail with the measured pace.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import signal
 import time
 
 import numpy as np
 import pytest
 
-from drivers.protocol import NodeState, VentReason
-from softarmd.recording import read_log
 from softarmd.recording.metrics import tracking_metrics
 
 from .procs import (
     HOLD_POINT_M,
     Rig,
     RigTiming,
-    contiguous,
-    go_active,
     log_root,
     read_until,
     select,
-    wait_until,
 )
 
 pytestmark = pytest.mark.vcan
@@ -178,47 +171,3 @@ def test_payload_added_mid_hold_is_adapted_to(rig: Rig) -> None:
     # ... and the adaptive controller got back to its accuracy before the change.
     assert late.mean() <= max(1.5 * before.mean(), before.mean() + 0.2), text
     assert p95[2] <= max(2.0 * p95[0], p95[0] + 0.3), text
-
-
-def test_run_ended_by_sigterm_leaves_a_complete_log(rig: Rig) -> None:
-    state = go_active(rig)
-    tele = rig.telemetry.wait_for(lambda s: s["state"] == state, rig.io_timeout_s)
-    assert tele is not None
-    t_signal = time.time()
-    try:
-        rc = rig.stop_daemon(signal.SIGTERM)
-        assert rc == 0, rig.daemon.tail()
-        n = rig.stopped_after_cycles()
-        assert n is not None, rig.daemon.tail()
-        log = read_log(rig.record_dir)
-        c = log.cycles
-        assert log.truncated == [] and log.bad_messages == 0, (log.truncated, log.bad_messages)
-        # Nothing lost: every cycle the loop ran, from the first to the last, is in the log.
-        steps = np.diff(c["cycle"].astype(np.int64))
-        assert contiguous(c["cycle"]), np.flatnonzero(steps != 1)
-        assert int(c["cycle"][0]) == 0 and int(c["cycle"][-1]) == n - 1, (c["cycle"][[0, -1]], n)
-        assert int(c["dropped_total"][-1]) == 0
-        # It ends on what the valves were told: the stop, vented, after cycles of `state`
-        # (in a starved guest a timing limit may have tripped first: FAULT, which stays).
-        names = list(c["state_names"])
-        before = names[int(c["state"][-2])]
-        assert before == state or (before == "FAULT" and not rig.pace.realtime), before
-        end = "IDLE" if before in ("RUNNING", "ARMED") else before
-        assert names[int(c["state"][-1])] == end and np.all(c["pressure_cmd_bar"][-1] == 0)
-        if before == "RUNNING":
-            assert c["pressure_cmd_bar"][-2].max() > 0.05
-        if end == "IDLE":
-            ev = [e["message"] for e in log.events if e["kind"] == "state"]
-            assert ev and "daemon stopping" in ev[-1], ev[-3:]
-        # On the bus the daemon's last frames ask the node to vent, and it did.
-        last = rig.monitor.setpoints_since(t_signal)[-4:]
-        assert last and all(f.vent and max(f.raw) == 0 for f in last), last
-        vented = wait_until(lambda: [s for s in rig.monitor.statuses_since(t_signal)
-                                     if s.state == NodeState.VENTED], rig.io_timeout_s)
-        assert vented and vented[-1].vent_reason in (VentReason.HOST_REQUEST,
-                                                     VentReason.TIMEOUT), vented[-1:]
-        print(f"SIGTERM from {before}: exit 0, {n} cycles recorded 0..{n - 1} without a gap, "
-              f"the last one {end} at 0 bar; node {vented[-1].state.name} "
-              f"({vented[-1].vent_reason.name})")
-    finally:
-        rig.restart_daemon()  # the module's rig stays usable
