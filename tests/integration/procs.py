@@ -11,8 +11,9 @@ same SocketCAN channel, plus the test's own views of both:
 
 Every wait is bounded (callers pass `io_timeout_s`); every child writes its stdout/stderr to a
 log file (under `$SOFTARM_VCAN_OUT/procs/` when the harness sets it), and failures quote the
-tail of the relevant log. `RigTiming.current()` holds the only place where the suite's rates and
-limits differ between a host vcan0 and the ~20x slower emulated guest (docs/integration.md).
+tail of the relevant log. `RigTiming` is the only place where the suite's rates and limits
+differ between a host vcan0 and the emulated guest (~20x slower for Python, 70-150x for the
+compiled numerics; docs/integration.md), and `Pace` says whether a rig keeps real time.
 """
 
 from __future__ import annotations
@@ -50,8 +51,6 @@ from .conftest import in_vcan_guest as in_guest
 REPO = Path(__file__).resolve().parents[2]
 NODE_ID = 1
 N_CHAMBERS = 6
-# The node vents when asked or when a stream times out; these reasons mean "outputs at 0".
-VENTED_STATES = (NodeState.INIT, NodeState.VENTED, NodeState.FAULT)
 _LOG_TAIL_LINES = 40
 _HISTORY = 1 << 16  # bounded histories of frames and telemetry samples
 
@@ -83,10 +82,10 @@ def wait_until(pred: Callable[[], Any], timeout_s: float, poll_s: float = 0.05) 
 class RigTiming:
     """Loop rate and the safety limits the suite runs with (everything else: defaults).
 
-    The host values are the product defaults. In the emulated guest Python is ~20x slower, so
-    the loop runs at 100 Hz (the rate of the paper's own code) and the limits that watch for
-    lateness are relaxed just enough for scheduling hiccups of the emulation; see
-    docs/integration.md for the measured reasons.
+    The host values are the product defaults. In the emulated guest the loop runs at 100 Hz
+    (the rate of the paper's own code) and the limits that watch for lateness are relaxed as
+    far as the measured stalls of the emulation need (their configuration maxima, mostly); see
+    docs/integration.md for the figures.
     """
 
     rate_hz: float = 500.0
@@ -332,7 +331,6 @@ class CanMonitor:
         self.setpoint_frames = 0  # daemon setpoint frames seen in total
         self.max_setpoint_raw = 0
         self.over_limit: list[SetpointFrame] = []  # daemon frames above the wire limit (kept)
-        self.injected_seen = 0
         self._injected: Counter[tuple[int, bytes]] = Counter()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="can-monitor", daemon=True)
@@ -362,7 +360,6 @@ class CanMonitor:
             key = (cid, data)
             if self._injected.get(key):
                 self._injected[key] -= 1
-                self.injected_seen += 1
                 return
             if len(data) != protocol.FRAME_DLC:
                 return
@@ -819,10 +816,6 @@ def go_active(rig: Rig, hold_s: float = 120.0, attempts: int = 3) -> str:
             return "RUNNING"
         last = "no telemetry" if tele is None else f"{tele['state']} {tele['faults']}"
     raise RigError(f"could not get RUNNING/ARMED without a fault ({last})\n{rig.tails()}")
-
-
-def node_vented(status: NodeStatusFrame | None) -> bool:
-    return status is not None and status.state in VENTED_STATES
 
 
 def contiguous(cycles: np.ndarray) -> bool:

@@ -28,6 +28,7 @@ import time
 import numpy as np
 import pytest
 
+from drivers import protocol
 from drivers.protocol import NodeState, VentReason
 from softarmd.daemon.faults import Fault
 from softarmd.recording import read_log
@@ -46,7 +47,8 @@ pytestmark = pytest.mark.vcan
 
 # On a host the daemon must react within its limit plus this (one cycle, scheduling, Zenoh).
 SLACK_S = 0.05
-FEEDBACK_PERIOD_S = 0.01  # the node's feedback frames, which carry its Vented flag
+# The node's feedback frames, which carry its Vented flag, come this often (the DBC's period).
+FEEDBACK_PERIOD_S = protocol.layout().feedback_period_s
 FLOOD_WINDOW_S = 5.0
 
 
