@@ -217,20 +217,29 @@ def _put(rig: Rig, key: str, payload: bytes) -> None:
 
 
 class LatestPoses:
-    """The last real sample of each body, as the plant published it."""
+    """The last real sample of each body, as the plant published it.
+
+    The test's own hostile puts reach this subscriber too; only samples a fresh decoder accepts
+    are kept, so a template is never one of them.
+    """
 
     def __init__(self, rig: Rig) -> None:
         self._lock = threading.Lock()
         self.latest: dict[str, dict] = {}
+        self._bodies = tuple(rig.keys.bodies)
+        self._stale_s = rig.timing.mocap_stale_s
         self._subs = [rig.session.declare_subscriber(rig.keys.mocap(b), self._cb(b))
                       for b in rig.keys.bodies]
 
     def _cb(self, body: str):
+        index = self._bodies.index(body)
+
         def on(sample) -> None:
-            try:
-                d = json.loads(sample.payload.to_bytes())
-            except ValueError:
+            payload = sample.payload.to_bytes()
+            checker = PoseDecoder(self._bodies, self._stale_s)
+            if checker.decode(payload, time.time_ns(), index) is None:
                 return
+            d = json.loads(payload)
             with self._lock:
                 self.latest[body] = d
         return on
