@@ -82,6 +82,7 @@ class CommandHandler:
         with lp.tele_lock:
             snap = dict(lp.tele)
         g, gi = lp.controller.gains, lp.controller.id_gains
+        decoder = getattr(lp.mocap.source, "decoder", None)  # fakes in tests may have none
         return {
             "state": lp.state.name, "controller": lp.controller_name,
             "armed": lp.state in (State.ARMED, State.RUNNING),
@@ -91,8 +92,7 @@ class CommandHandler:
             "gains": {"Lambda": g.Lambda, "alpha": g.alpha, "K_D": g.K_D, "Psi": g.Psi,
                       "boundary_layer": g.boundary, "Gamma_scale": self.gamma_scale,
                       "Kp": gi.Kp, "Kd": gi.Kd},
-            "mocap_rejected": dict(getattr(lp.mocap.source, "decoder", None).rejected)
-            if getattr(lp.mocap.source, "decoder", None) is not None else {},
+            "mocap_rejected": dict(decoder.rejected) if decoder is not None else {},
             "valve_counters": dict(getattr(lp.valves, "counters", {})),
             "cycle": lp.cycle, "overruns": lp.overruns,
             "tip_error_m": snap.get("tip_error_m"),
