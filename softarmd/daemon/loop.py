@@ -51,7 +51,8 @@ class LoopRequest:
 class ControlLoop:
     def __init__(self, cfg: DaemonConfig, *, valves, mocap_source, controller: Controller,
                  estimator: ConfigurationEstimator, recorder=None, notifier=None,
-                 clock: Callable[[], int] = time.monotonic_ns) -> None:
+                 clock: Callable[[], int] = time.monotonic_ns,
+                 wall_clock: Callable[[], int] = time.time_ns) -> None:
         self.cfg = cfg
         self.valves = valves
         self.controller = controller
@@ -59,6 +60,7 @@ class ControlLoop:
         self.recorder = recorder
         self.notifier = notifier
         self.clock = clock
+        self.wall_clock = wall_clock  # CLOCK_REALTIME ns: the mocap's source time stamps
         self.period_ns = round(1e9 / cfg.loop.rate_hz)
         lim = cfg.limits
         self.stale_s = lim.mocap_stale_s
@@ -170,7 +172,7 @@ class ControlLoop:
         self.valves.write(p)  # write: one transmission per cycle
         if self._fresh:  # the frame that answers this mocap sample just went out
             k = self.e2e_count & (E2E_RING - 1)
-            self.e2e_ns[k] = time.time_ns() - self.mocap.last_frame_t_ns
+            self.e2e_ns[k] = self.wall_clock() - self.mocap.last_frame_t_ns
             self.e2e_count += 1
 
     def _read_update(self, now_ns: int) -> np.ndarray:
@@ -179,7 +181,7 @@ class ControlLoop:
         self._fresh = self.mocap.read()
         if self._fresh:
             self.estimator.add_sample(self.mocap.quat, self.mocap.last_frame_t_ns)
-        wall_ns = time.time_ns()
+        wall_ns = self.wall_clock()
         self.have_estimate = self.estimator.estimate_into(wall_ns, self.q, self.dq)
         # update
         st = self.state
