@@ -459,6 +459,11 @@ class TelemetryLog:
         with self._cond:
             return [s for _, t, s in self.samples if t >= t_mono]
 
+    def timed_since(self, t_mono: float) -> list[tuple[float, dict]]:
+        """(receive time, sample) of the telemetry received since `t_mono`."""
+        with self._cond:
+            return [(t, s) for _, t, s in self.samples if t >= t_mono]
+
     def events_since(self, t_mono: float) -> list[dict]:
         with self._cond:
             return [e for t, e in self.events if t >= t_mono]
@@ -867,6 +872,7 @@ ids = [i for i in range(0x011, 0x7F0, 0x1D) if not 0x220 <= i < 0x240]
 unk = [struct.pack("=IB3x8s", cid, k % 9, bytes((k * 37 + j) & 0xFF for j in range(8)))
        for k, cid in enumerate(ids)]
 sent = errors = 0
+sent_kind = [0, 0]  # error frames, unknown-ID frames
 acc_e = acc_u = 0.0
 k = 0
 t0 = time.monotonic()
@@ -882,12 +888,13 @@ while True:
     acc_e += err_hz * 0.01
     acc_u += unk_hz * 0.01
     while acc_e >= 1 or acc_u >= 1:
-        for take, frame in ((acc_e >= 1, err), (acc_u >= 1, unk[k % len(unk)])):
+        for kind, take, frame in ((0, acc_e >= 1, err), (1, acc_u >= 1, unk[k % len(unk)])):
             if not take:
                 continue
             try:
                 s.send(frame)
                 sent += 1
+                sent_kind[kind] += 1
             except OSError:
                 errors += 1
         if acc_u >= 1:
@@ -895,7 +902,8 @@ while True:
             k += 1
         if acc_e >= 1:
             acc_e -= 1
-print(f"flood sent={sent} errors={errors} seconds={time.monotonic() - t0:.3f}", flush=True)
+print(f"flood sent={sent} sent_error={sent_kind[0]} sent_unknown={sent_kind[1]} "
+      f"errors={errors} seconds={time.monotonic() - t0:.3f}", flush=True)
 """
 
 

@@ -4,7 +4,8 @@ and by when.
 - mocap stops (sim mocap_dropout) or freezes (mocap_freeze): FAULT, 0 bar commanded, within the
   staleness limit;
 - the valve node goes silent (node_silence): FAULT on the lost heartbeat; the node vents itself;
-- CAN error frames and a flood of unknown IDs: the loop keeps its rate and its state;
+- CAN error frames and a flood of unknown IDs: every frame counted, the loop keeps running
+  and its state (and its rate, where the rig keeps real time);
 - a run ended by SIGTERM: exit 0, the MCAP log complete up to a last vented cycle;
 - a run ended by a fault: the MCAP log is complete, every cycle from the fault on at 0 bar;
 - the daemon is killed (SIGKILL): the node vents within its watchdog timeout, and a restarted
@@ -18,6 +19,7 @@ cannot keep real time for closed-loop motion.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import re
@@ -30,6 +32,7 @@ import pytest
 
 from drivers import protocol
 from drivers.protocol import NodeState, VentReason
+from drivers.valve_driver import MAX_FRAMES_PER_POLL
 from softarmd.daemon.faults import Fault
 from softarmd.recording import read_log
 
@@ -50,6 +53,10 @@ SLACK_S = 0.05
 # The node's feedback frames, which carry its Vented flag, come this often (the DBC's period).
 FEEDBACK_PERIOD_S = protocol.layout().feedback_period_s
 FLOOD_WINDOW_S = 5.0
+# The loop never stops: its cycle counter does not stand still for this long (telemetry
+# receive time; a starved guest stands still for up to ~3 s, docs/integration.md).
+STANDSTILL_MAX_S = 5.0
+FLOOD_RATE_RATIO = 0.9  # loop rate during a flood / before, where the rig keeps real time
 
 
 @pytest.fixture(scope="module")
@@ -214,17 +221,28 @@ def test_node_silence_is_a_fault_and_the_node_vents(rig: Rig) -> None:
     assert node, rig.plant_status()["node"]
 
 
+def longest_standstill_s(cycles: list[tuple[float, int]]) -> float:
+    """Longest receive-time span [s] over which the telemetry's cycle counter did not move."""
+    longest, since = 0.0, cycles[0]
+    for t, c in cycles[1:]:
+        if c != since[1]:
+            since = (t, c)
+        longest = max(longest, t - since[0])
+    return longest
+
+
 def test_can_flood_keeps_the_loop_rate(rig: Rig) -> None:
     # In the guest from IDLE: the loop reads and writes the bus every cycle there too, and no
     # limit checks the CPU starvation the flood adds to the emulation.
     state = go_active(rig) if rig.pace.realtime else "IDLE"
     if state == "IDLE":
         rig.recover()
-    t = rig.timing
+    tm = rig.timing
     before, n_before = rig.cycle_rate_hz(FLOOD_WINDOW_S)
     vc0 = rig.status()["valve_counters"]
+    t_flood = time.monotonic()
     flood = subprocess.Popen(
-        flood_argv(rig.channel, t.flood_error_hz, t.flood_unknown_hz, FLOOD_WINDOW_S + 3.0),
+        flood_argv(rig.channel, tm.flood_error_hz, tm.flood_unknown_hz, FLOOD_WINDOW_S + 3.0),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         time.sleep(1.5)  # the sender is up (stdlib only: well under a second)
@@ -235,26 +253,43 @@ def test_can_flood_keeps_the_loop_rate(rig: Rig) -> None:
             flood.kill()
             flood.wait()
     assert flood.returncode == 0, err
-    sent = int(re.search(r"sent=(\d+)", out).group(1))
+    sent = {k: int(re.search(rf"sent_{k}=(\d+)", out).group(1)) for k in ("error", "unknown")}
+    # Every frame sent is counted once the daemon has drained its socket (a stalled guest
+    # catches up within a few cycles: a poll reads up to MAX_FRAMES_PER_POLL).
+    def counted() -> dict[str, int]:
+        vc = rig.status()["valve_counters"]
+        return {k: vc[k] - vc0[k] for k in ("error_frames", "unknown_frames", "rx_backlog",
+                                             "rx_frames")}
+
+    seen = wait_until(lambda: (c := counted())["error_frames"] >= sent["error"]
+                      and c["unknown_frames"] >= sent["unknown"] and c,
+                      rig.io_timeout_s, poll_s=0.2) or counted()
     st = rig.status()
-    vc1 = st["valve_counters"]
-    seen = {k: vc1[k] - vc0[k] for k in ("error_frames", "unknown_frames", "rx_backlog")}
-    print(f"CAN flood ({t.flood_error_hz:g} error + {t.flood_unknown_hz:g} unknown-ID "
-          f"frames/s, {sent} sent) from {state}: loop {before:.1f} cycles/s before, "
-          f"{during:.1f} during ({n_before}/{n_during} telemetry samples); daemon counted "
-          f"{seen}; state {st['state']} {st['faults']}")
-    # The flood reached the daemon, which counted it and kept its state ...
-    assert seen["unknown_frames"] >= 0.5 * sent * t.flood_unknown_hz / (
-        t.flood_unknown_hz + t.flood_error_hz)
-    assert st["state"] == state and st["faults"] == [], st
-    # ... and its rate: every frame drained within its cycle (no poll hit its cap), the rate
-    # within 10 % of the one before. In the emulated guest the loop is CPU-bound before the
-    # flood already, and stalls of a second happen (a poll may then meet more frames than
-    # its cap), so the frames' own CPU cost shows: there it must keep half its rate.
-    assert n_before >= 2 and n_during >= 2
+    cycles = [(t, s["cycle"]) for t, s in rig.telemetry.timed_since(t_flood) if "cycle" in s]
+    text = (f"CAN flood ({tm.flood_error_hz:g} error + {tm.flood_unknown_hz:g} unknown-ID "
+            f"frames/s, sent {sent}) from {state}: loop {before:.1f} cycles/s before, "
+            f"{during:.1f} during ({n_before}/{n_during} telemetry samples); daemon counted "
+            f"{seen}; state {st['state']} {st['faults']}")
+    print(text)
+    # The flood reached the daemon, which counted every frame by kind ...
+    assert seen["error_frames"] == sent["error"], text
+    assert seen["unknown_frames"] == sent["unknown"], text
+    # ... kept its state, raised no fault ...
+    assert st["state"] == state and st["faults"] == [], text
+    # ... never stopped: its cycle counter never went back nor stood still for long ...
+    assert n_before >= 2 and n_during >= 2 and len(cycles) >= 4, text
+    assert all(b[1] >= a[1] for a, b in itertools.pairwise(cycles)), cycles
+    assert longest_standstill_s(cycles) <= STANDSTILL_MAX_S, (text, cycles)
+    # ... and never held a backlog beyond the per-poll cap: a capped poll read the cap's worth
+    # of frames, so there can be no more capped polls than the flood filled. On a host that
+    # keeps real time no poll hits the cap and the rate holds; the emulated guest shares its
+    # CPU with the host's other work, so its rate says nothing about the daemon (the namespace
+    # rig measures that ratio at 500 Hz in CI).
+    assert seen["rx_backlog"] * MAX_FRAMES_PER_POLL <= seen["rx_frames"], text
+    assert seen["rx_backlog"] <= (sent["error"] + sent["unknown"]) // MAX_FRAMES_PER_POLL, text
     if rig.pace.realtime:
-        assert seen["rx_backlog"] == 0
-    assert during >= (0.9 if rig.pace.realtime else 0.5) * before
+        assert seen["rx_backlog"] == 0, text
+        assert during >= FLOOD_RATE_RATIO * before, text
     rig.recover()
 
 
