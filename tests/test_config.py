@@ -19,6 +19,7 @@ from softarmd.control import AdaptiveGains, InverseDynamicsGains
 from softarmd.daemon import config as config_module
 from softarmd.daemon.config import (
     AC_GAIN_FIELDS,
+    GAMMA_LIST_REFUSAL,
     GAMMA_RATE_FIELDS,
     SHIPPED_CONFIG_PATH,
     AdaptiveControllerConfig,
@@ -91,7 +92,7 @@ def test_defaults_match_the_documented_values() -> None:
     assert cfg.can.bitrate is None and cfg.zenoh.config is None
     assert cfg.zenoh.listen == ("tcp/127.0.0.1:7447",)
     assert cfg.controller.default == "AC" and cfg.controller.ac.Gamma == 1.0
-    assert cfg.controller.ac.payload_columns is False and cfg.gamma_override() is None
+    assert cfg.controller.ac.payload_columns is False
     assert cfg.recording.rotate_bytes == 256 * 2**20
     assert hash(cfg) == hash(DaemonConfig.default())  # frozen, all-tuple: usable as a key
 
@@ -108,11 +109,11 @@ def test_non_default_config_round_trips() -> None:
                 "name": "left-arm"},
         "can": {"interface": "socketcan", "channel": "vcan0", "bitrate": 500_000},
         "zenoh": {"config": "/etc/softarm/zenoh.json5", "connect": ["tcp/[::1]:7448"]},
-        "controller": {"ac": {"Gamma": [2.0] * 11}},
+        "controller": {"ac": {"Gamma": 2.0}},
     })
     assert cfg.arm.model == "custom" and len(cfg.arm.segments) == 2
     assert cfg.zenoh.config == Path("/etc/softarm/zenoh.json5")
-    assert cfg.controller.ac.Gamma == (2.0,) * 11
+    assert cfg.controller.ac.Gamma == 2.0
     assert parse_config(cfg.to_dict()) == cfg
     assert parse_toml(cfg.to_toml()) == cfg
 
@@ -316,17 +317,6 @@ def test_segment_errors_name_the_segment(segments: list[Any], expected: str) -> 
      "limits.pressure_tracking_tolerance_bar: must be < limits.pressure_max_bar (0.3)"),
     ({"zenoh": {"mode": "client"}}, "zenoh.connect: mode 'client' needs at least one endpoint"),
     ({"zenoh": {"listen": []}}, "zenoh.listen: zenoh.connect is empty too"),
-    ({"controller": {"ac": {"Gamma": [1.0] * 5}}},
-     "controller.ac.Gamma: per-coefficient list needs 11 entries (dynamic coefficients of a "
-     "2-segment arm without payload columns; 16 with controller.ac.payload_columns = true), "
-     "got 5"),
-    ({"controller": {"ac": {"Gamma": [1.0] * 16}}},
-     "controller.ac.Gamma: per-coefficient list needs 11 entries"),
-    ({"controller": {"ac": {"Gamma": [1.0] * 11, "payload_columns": True}}},
-     "controller.ac.Gamma: per-coefficient list needs 16 entries (dynamic coefficients of a "
-     "2-segment arm with payload columns; 11 with controller.ac.payload_columns = false)"),
-    ({"arm": {"segments": [SEGMENT] * 3}, "controller": {"ac": {"Gamma": [1.0] * 11}}},
-     "controller.ac.Gamma: per-coefficient list needs 22 entries"),
 ])
 def test_cross_field_rules(data: dict[str, Any], expected: str) -> None:
     errors = errors_of(data)
@@ -350,6 +340,40 @@ def test_cross_field_rules(data: dict[str, Any], expected: str) -> None:
 def test_unknown_keys_and_bad_tables(data: Any, expected: str) -> None:
     errors = errors_of(data)
     assert any(e.startswith(expected) for e in errors), errors
+
+
+# Characters str.isdigit() accepts that are not ASCII digits: superscripts, other scripts' digits.
+_NON_ASCII_DIGITS = st.characters(categories=("Nd", "No"), exclude_characters="0123456789")
+
+
+@given(port=st.integers(0, 65535), digit=_NON_ASCII_DIGITS, where=st.integers(0, 5),
+       key=st.sampled_from(["listen", "connect"]))
+@settings(max_examples=60, deadline=None)
+def test_a_port_with_a_non_ascii_digit_is_a_clean_error(port: int, digit: str, where: int,
+                                                       key: str) -> None:
+    text = str(port)
+    text = text[:where] + digit + text[where:]
+    endpoint = f"tcp/127.0.0.1:{text}"
+    errors = errors_of({"zenoh": {key: [endpoint]}})
+    assert any(e.startswith(f"zenoh.{key}[0]: tcp/HOST:PORT must be ASCII") for e in errors), \
+        errors
+
+
+def test_superscript_port_fails_the_check_command_and_start_up_alike(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "softarm.toml"
+    path.write_text('[zenoh]\nlisten = ["tcp/127.0.0.1:7447\u00b2"]\n', encoding="utf-8")
+    assert main([str(path)]) == 1
+    assert "zenoh.listen[0]: tcp/HOST:PORT must be ASCII" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="must be ASCII"):
+        load_config(path)
+
+
+@given(port=st.integers(0, 65535))
+@settings(max_examples=30, deadline=None)
+def test_every_ascii_port_still_parses(port: int) -> None:
+    cfg = parse_config({"zenoh": {"listen": [f"tcp/127.0.0.1:{port}"]}})
+    assert cfg.zenoh.listen == (f"tcp/127.0.0.1:{port}",)
 
 
 def test_several_errors_are_reported_together() -> None:
@@ -465,20 +489,23 @@ def test_gamma_scale_multiplies_every_relative_rate() -> None:
         assert getattr(gains, name) == 2.5 * getattr(base, name), name
     assert (gains.coeff_min, gains.coeff_max) == (base.coeff_min, base.coeff_max)
     assert id_gains == InverseDynamicsGains(Kp=10.0, Kd=3.0)
-    assert cfg.gamma_override() is None
     gains.validate()
     id_gains.validate()
 
 
-@pytest.mark.parametrize(("payload_columns", "size"), [(False, 11), (True, 16)])
-def test_gamma_list_is_returned_separately(payload_columns: bool, size: int) -> None:
-    gamma = [0.1 * (i + 1) for i in range(size)]
-    cfg = DaemonConfig.default().with_overrides(
-        {"controller": {"ac": {"Gamma": gamma, "payload_columns": payload_columns}}})
-    assert cfg.gamma_override() == tuple(gamma)
-    gains, _ = cfg.controller_gains()
-    assert all(getattr(gains, f) == getattr(AdaptiveGains(), f) for f in GAMMA_RATE_FIELDS)
-    assert parse_toml(cfg.to_toml()) == cfg
+@pytest.mark.parametrize("size", [1, 5, 11, 16, 22])
+def test_gamma_list_is_refused_like_at_start_up(size: int) -> None:
+    """The controller applies one scale; a list the validator passed was refused at start-up."""
+    errors = errors_of({"controller": {"ac": {"Gamma": [0.5] * size}}})
+    assert errors == (f"controller.ac.Gamma: {GAMMA_LIST_REFUSAL}",)
+
+
+def test_gamma_list_is_refused_by_the_check_command(tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "softarm.toml"
+    path.write_text("[controller.ac]\nGamma = " + str([1.0] * 11) + "\n")
+    assert main([str(path)]) == 1
+    assert f"controller.ac.Gamma: {GAMMA_LIST_REFUSAL}" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(("key", "value"), [

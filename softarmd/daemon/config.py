@@ -37,7 +37,7 @@ from drivers.protocol import MAX_CHAMBERS as VALVE_NODE_CHAMBERS
 from drivers.protocol import MAX_NODE_ID as CAN_NODE_ID_MAX
 from softarmd.control import AdaptiveGains, InverseDynamicsGains
 from softarmd.estimate import ConfigurationEstimator
-from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams, CoefficientLayout, SegmentParams
+from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams, SegmentParams
 
 DEFAULT_CONFIG_PATH = Path("/etc/softarm/softarm.toml")
 # The commented example installed with the package; it parses to `DaemonConfig.default()`.
@@ -52,6 +52,8 @@ ZENOH_MODES = ("peer", "client", "router")
 ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial",
                    "vsock")
 _IP_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
+# ASCII digits only: str.isdigit() also accepts '²' and other digits int() may not parse.
+_PORT_RE = re.compile(r"[0-9]{1,5}")
 # python-can interfaces that send CAN over IP multicast are refused: multicast floods every host
 # on the segment. The rule is by name, so a future multicast transport is refused as well.
 _MULTICAST_REFUSAL = ("multicast CAN-over-UDP is not supported; use 'socketcan' (vcan0 for a "
@@ -67,6 +69,8 @@ _QUAT_NORM_TOLERANCE = 1e-3
 # file, the controller's in code). Gamma and payload_columns are not AdaptiveGains fields.
 AC_GAIN_FIELDS = {"Lambda": "Lambda", "alpha": "alpha", "K_D": "K_D", "Psi": "Psi",
                   "boundary_layer": "boundary", "b_hat_max": "b_max", "sig_eps": "sig_eps"}
+GAMMA_LIST_REFUSAL = ("per-coefficient lists are not applied by the controller; give a scale "
+                      "(a number)")
 # The relative adaptation rates a scalar Gamma multiplies: every gamma_* of AdaptiveGains.
 GAMMA_RATE_FIELDS = tuple(f.name for f in fields(AdaptiveGains) if f.name.startswith("gamma_"))
 
@@ -367,8 +371,12 @@ def _endpoint_problem(endpoint: Any, listen: bool) -> str | None:
         return f"unknown Zenoh protocol {_show(proto)} in {_show(endpoint)}{tail}"
     if proto in _IP_PROTOCOLS:
         hostport = re.split(r"[?#]", address, maxsplit=1)[0]
+        if not hostport.isascii():
+            # '7447²' or Arabic-Indic digits pass str.isdigit() (and some int()) but name no
+            # socket address.
+            return f"{proto}/HOST:PORT must be ASCII (port digits 0-9), got {_show(endpoint)}"
         host, colon, port = hostport.rpartition(":")
-        if not colon or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        if not colon or not host or not _PORT_RE.fullmatch(port) or not 0 <= int(port) <= 65535:
             return f"must be {proto}/HOST:PORT with PORT in 0..65535, got {_show(endpoint)}"
         if int(port) == 0 and not listen:
             return f"port 0 only makes sense for listening, got {_show(endpoint)}"
@@ -690,8 +698,8 @@ class AdaptiveControllerConfig(_Table):
     Lambda: float = _spec(_ac_default("Lambda"), _Float(gt=0))
     alpha: float = _spec(_ac_default("alpha"), _Float(gt=0.5, lt=1))  # sig^alpha exponent
     K_D: float = _spec(_ac_default("K_D"), _Float(ge=0))
-    # A scale on every relative rate gamma_* of AdaptiveGains, or the absolute adaptation gains
-    # Gamma_i themselves, one per coefficient (see gamma_override()).
+    # A scale on every relative rate gamma_* of AdaptiveGains. A list parses (so its entries
+    # get precise messages) but is refused as a whole (GAMMA_LIST_REFUSAL).
     Gamma: float | tuple[float, ...] = _spec(1.0, _Gains())
     Psi: float = _spec(_ac_default("Psi"), _Float(ge=0))  # adaptation gain of b_hat
     boundary_layer: float = _spec(_ac_default("boundary_layer"), _Float(gt=0))  # Phi [rad/s]
@@ -707,10 +715,6 @@ class AdaptiveControllerConfig(_Table):
         if not isinstance(self.Gamma, tuple):
             changes.update({f: getattr(base, f) * self.Gamma for f in GAMMA_RATE_FIELDS})
         return replace(base, **changes)
-
-    def gamma_override(self) -> tuple[float, ...] | None:
-        """Absolute per-coefficient adaptation gains, in CoefficientLayout order, or None."""
-        return self.Gamma if isinstance(self.Gamma, tuple) else None
 
 
 @dataclass(frozen=True)
@@ -799,14 +803,9 @@ class DaemonConfig(_Table):
         return cls()
 
     def controller_gains(self) -> tuple[AdaptiveGains, InverseDynamicsGains]:
-        """The controller's gain dataclasses for this configuration. A scalar Gamma is folded
-        into the gamma_* rates; a per-coefficient Gamma list comes from gamma_override()."""
+        """The controller's gain dataclasses for this configuration; Gamma is folded into the
+        gamma_* rates."""
         return self.controller.ac.gains(), self.controller.id.gains()
-
-    def gamma_override(self) -> tuple[float, ...] | None:
-        """controller.ac.Gamma when it is a per-coefficient list of absolute adaptation gains
-        (CoefficientLayout order, payload columns included when enabled), else None."""
-        return self.controller.ac.gamma_override()
 
     def with_overrides(self, overrides: Mapping[str, Any]) -> DaemonConfig:
         """Copy with a (partial, TOML-shaped) table merged in, validated like a file."""
@@ -874,22 +873,9 @@ def _relations(s: Any) -> list[tuple[tuple[str, ...], str, str]]:
         except ValueError as e:
             rule(False, section, f"refused by the controller: {e}")
 
-    gamma = ac.Gamma
-    arm_ok = not any(blame.startswith("arm") for _, blame, _ in out)
-    if isinstance(gamma, tuple) and arm_ok:  # needs a valid arm to count coefficients
-        try:
-            n = arm.params().n
-        except ValueError as e:  # the model's own checks are the last word
-            out.append((("arm",), "arm", str(e)))
-            return out
-        size = CoefficientLayout.build(n, ac.payload_columns).size
-        other = CoefficientLayout.build(n, not ac.payload_columns).size
-        columns = "with" if ac.payload_columns else "without"
-        rule(len(gamma) == size, "controller.ac.Gamma",
-             f"per-coefficient list needs {size} entries (dynamic coefficients of a {n}-segment "
-             f"arm {columns} payload columns; {other} with controller.ac.payload_columns = "
-             f"{_show(not ac.payload_columns)}), got {len(gamma)}",
-             "arm", "controller.ac.payload_columns")
+    # The controller adapts with one scale on its relative rates; a per-coefficient list would
+    # be validated and then ignored, so it is refused here, the one place start-up checks too.
+    rule(not isinstance(ac.Gamma, tuple), "controller.ac.Gamma", GAMMA_LIST_REFUSAL)
     return out
 
 

@@ -43,10 +43,7 @@ class Daemon:
         self.notifier = Notifier()
         params = cfg.arm.params()
         n = params.n
-        gains, id_gains = cfg.controller_gains()
-        if cfg.gamma_override() is not None:
-            raise ValueError("controller.ac.Gamma: per-coefficient lists are not applied by the "
-                             "controller yet; give a scale (a number)")
+        gains, id_gains = cfg.controller_gains()  # a Gamma list is refused by the config
         ac = cfg.controller.ac
         log.info("building the compiled controller (cached after the first run)")
         self.controller = Controller(
