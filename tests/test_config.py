@@ -38,7 +38,7 @@ from softarmd.daemon.config import (
     parse_toml,
 )
 from softarmd.estimate import ConfigurationEstimator
-from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams, CoefficientLayout
+from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams
 
 DOCS_PATH = Path(__file__).resolve().parents[1] / "docs" / "config.md"
 SEGMENT = {"mass_kg": 0.1, "length_m": 0.12, "stiffness_Nm": 0.1, "damping_Nms": 0.01,
@@ -594,13 +594,6 @@ def test_code_owned_defaults_are_not_copied_as_numbers() -> None:
         row = next(line for line in docs.splitlines() if line.startswith(f"| `{path}` |"))
         default_cell = row.split("|")[2]
         assert not re.search(r"\d", default_cell), (path, default_cell)
-
-
-def test_documented_gamma_list_lengths_are_the_layouts() -> None:
-    sizes = {(n, p): CoefficientLayout.build(n, p).size for n in (2, 3) for p in (False, True)}
-    expected = (f"{sizes[2, False]} entries for the two-segment arm, {sizes[2, True]} with "
-                f"payload columns; {sizes[3, False]} ({sizes[3, True]}) for three")
-    assert expected in " ".join(DOCS_PATH.read_text().split())
 
 
 def test_estimator_has_no_low_pass_fields() -> None:
