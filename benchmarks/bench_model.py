@@ -127,13 +127,14 @@ def controller_rows(iters: int) -> list[tuple[str, float, float]]:
     q, dq = bent_state(2)
     x = ArmModel(ArmParams.paper()).tip_position(q)
     ref_task = np.concatenate([x + 0.005, np.zeros(6)])
+    tip = np.concatenate([x + 0.001, [0.01, 0.0, -0.01]])  # measured tip, near the PCC one
     ref_q = np.concatenate([q + 0.02, np.zeros(8)])
     rows = []
     for law in LAWS:
         ctrl.select(law)
         ctrl.reset_adaptation()
         ref = ref_q if law == "ac_curvature" else ref_task
-        med, p99 = measure(lambda ref=ref: ctrl.step(q, dq, ref), iters)
+        med, p99 = measure(lambda ref=ref: ctrl.step(q, dq, ref, tip), iters)
         rows.append((law, med, p99))
     return rows
 

@@ -72,25 +72,28 @@ def test_saturate_pressures_flags_finite_input_and_never_exceeds_the_project_cei
 
 @settings(max_examples=300, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(law=st.sampled_from(LAWS), q=vec(4), dq=vec(4), ref=vec(12), a_scale=vec(11),
-       b_hat=vec(4), junk=st.booleans())
+@given(law=st.sampled_from(LAWS), q=vec(4), dq=vec(4), ref=vec(12), tip=vec(6),
+       a_scale=vec(11), b_hat=vec(4), w=vec(7), junk=st.booleans())
 def test_controller_step_pressures_stay_in_range_for_any_input(
         controller: Controller, law: str, q: np.ndarray, dq: np.ndarray, ref: np.ndarray,
-        a_scale: np.ndarray, b_hat: np.ndarray, junk: bool) -> None:
+        tip: np.ndarray, a_scale: np.ndarray, b_hat: np.ndarray, w: np.ndarray,
+        junk: bool) -> None:
     c = controller
     c.select(law)
     c.reset_adaptation()
     if junk:  # a corrupted adaptive state (the API refuses it; the law must still be safe)
         c.a_hat[:] = c.a_nominal * a_scale
         c.b_hat[:] = b_hat
+        c.w[:] = w
     before = c.state()
-    res = c.step(q, dq, ref[:9] if law.endswith("task") else ref)
+    res = c.step(q, dq, ref if law == "ac_curvature" else ref[:9], tip)
     assert res.p_bar.shape == (6,)
     assert np.isfinite(res.p_bar).all()
     assert (res.p_bar >= 0.0).all() and (res.p_bar <= PRESSURE_LIMIT_BAR).all()
     if not res.finite:  # a non-finite step leaves the adaptive state as it was
         np.testing.assert_array_equal(c.a_hat, before.a_hat)
         np.testing.assert_array_equal(c.b_hat, before.b_hat)
+        np.testing.assert_array_equal(c.w, before.w)
 
 
 def test_controller_with_lower_limit_respects_it() -> None:
@@ -104,7 +107,9 @@ def test_controller_with_lower_limit_respects_it() -> None:
             q = np.array([rng.uniform(-3, 3), rng.uniform(0.05, 1.0),
                           rng.uniform(-3, 3), rng.uniform(0.05, 1.0)])
             ref = rng.normal(0, 1.0, 12)  # mostly far away: large forces
-            res = c.step(q, rng.normal(0, 1.0, 4), ref[:9] if law.endswith("task") else ref)
+            tip = rng.normal(0, 0.1, 6)
+            res = c.step(q, rng.normal(0, 1.0, 4), ref if law == "ac_curvature" else ref[:9],
+                         tip)
             assert (res.p_bar >= 0.0).all() and (res.p_bar <= 0.5).all()
             hit |= bool(res.saturated) and res.p_bar.max() == pytest.approx(0.5)
     assert hit  # the limit was reached, so the bound above was tested
@@ -179,7 +184,7 @@ def test_controller_realizes_its_generalized_force_when_not_saturated(
         q[1::2] = rng.uniform(0.2, 1.0, 2)
         ref = np.zeros(12)
         ref[:4] = q + rng.normal(0, 0.05, 4)
-        res = c.step(q, rng.normal(0, 0.1, 4), ref)
+        res = c.step(q, rng.normal(0, 0.1, 4), ref, np.zeros(6))  # tip unused in curvature
         if res.saturated:
             continue
         checked += 1

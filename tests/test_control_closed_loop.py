@@ -15,6 +15,9 @@ from softarmd.control import AdaptiveGains, Controller
 from softarmd.model import PRESSURE_LIMIT_BAR, ArmModel, ArmParams
 from softarmd.trajectory import Trajectory, circle
 
+# The straight arm's tip (x, x') in the base frame: the paper's segments, 0.135 m each.
+STRAIGHT_TIP = np.array([0.0, 0.0, 0.27, 0.0, 0.0, 0.0])
+
 # 13.9 s of approach from the straight pose, then 6 s of the paper's slow circle.
 RUN_S = 20.0
 
@@ -98,7 +101,7 @@ def test_regressor_sees_reference_rates_as_given(uv_model: ArmModel) -> None:
         dq = rng.normal(0.0, 0.5, 4)
         q_d, v_d, a_d = q + rng.normal(0, 0.05, 4), rng.normal(0, 0.3, 4), rng.normal(0, 1, 4)
         c.reset_adaptation()
-        res = c.step(q, dq, np.concatenate([q_d, v_d, a_d]))
+        res = c.step(q, dq, np.concatenate([q_d, v_d, a_d]), np.zeros(6))
         s_e, ds_e = _sig(q_d - q, g.alpha, g.sig_eps)
         dq_r = v_d + g.Lambda * s_e
         ddq_r = a_d + g.Lambda * ds_e * (v_d - dq)
@@ -126,8 +129,9 @@ def test_pcc_and_uv_inputs_give_the_same_pressures() -> None:
             ref = np.concatenate([[0.05, -0.03, 0.24], rng.normal(0, 0.02, 3), np.zeros(3)])
             pcc.reset_adaptation()
             uv.reset_adaptation()
-            p1 = pcc.step(q, dq, ref).p_bar.copy()
-            p2 = uv.step(quv, dquv, ref).p_bar.copy()
+            tip = np.concatenate([[0.05, -0.03, 0.245], rng.normal(0, 0.02, 3)])
+            p1 = pcc.step(q, dq, ref, tip).p_bar.copy()
+            p2 = uv.step(quv, dquv, ref, tip).p_bar.copy()
             np.testing.assert_allclose(p1, p2, atol=1e-9)
             np.testing.assert_allclose(pcc.a_hat, uv.a_hat, rtol=1e-12)
 
@@ -139,7 +143,7 @@ def test_leakage_pulls_a_hat_toward_nominal_at_rest() -> None:
     a0 = 1.5 * c.a_nominal
     c.a_hat[:] = a0
     ref = np.array([0.0, 0.0, 0.27, 0, 0, 0, 0, 0, 0])
-    res = c.step(np.zeros(4), np.zeros(4), ref)
+    res = c.step(np.zeros(4), np.zeros(4), ref, STRAIGHT_TIP)
     np.testing.assert_allclose(res.s, 0.0, atol=1e-12)
     expected = a0 - 0.002 * 0.5 * (a0 - c.a_nominal)
     np.testing.assert_allclose(c.a_hat, expected, rtol=1e-12)
@@ -152,7 +156,7 @@ def test_straight_pose_gives_no_force_and_no_nan() -> None:
     for law in ("ac_task", "id_task"):
         c.select(law)
         c.reset_adaptation()
-        res = c.step(np.array([1.3, 0.0, -2.0, 0.0]), np.zeros(4), ref)
+        res = c.step(np.array([1.3, 0.0, -2.0, 0.0]), np.zeros(4), ref, STRAIGHT_TIP)
         assert res.finite
         np.testing.assert_allclose(res.p_bar, 0.0, atol=1e-9)
         np.testing.assert_allclose(res.tau, 0.0, atol=1e-12)
@@ -171,7 +175,7 @@ def test_curvature_space_reference_in_pcc_tracks_through_phi_wrap() -> None:
         q, dq = plant.pcc()
         q_d = np.array([2.5 + 0.6 * t, 0.5, 2.8 + 0.6 * t, 0.4])
         ref = np.concatenate([q_d, [0.6, 0.0, 0.6, 0.0], np.zeros(4)])
-        res = c.step(q, dq, ref)
+        res = c.step(q, dq, ref, np.zeros(6))
         plant.step(valves.step(res.p_bar), 0.002)
         if t > 8.0:
             e = q - q_d
@@ -186,11 +190,13 @@ def test_preview_equals_the_extrapolated_reference() -> None:
     plain = Controller(ArmParams.paper(), gains=AdaptiveGains(preview=0.0))
     q, dq = np.array([0.4, 0.5, -0.3, 0.4]), np.array([0.1, -0.2, 0.05, 0.1])
     x, v, a = np.array([0.06, -0.04, 0.23]), np.array([0.05, 0.02, -0.01]), np.array([0.1, 0, 0])
-    p1 = ahead.step(q, dq, np.concatenate([x, v, a])).p_bar.copy()
-    p2 = plain.step(q, dq, np.concatenate([x + h * v + h * h / 2 * a, v + h * a, a])).p_bar
+    tip = np.array([0.05, -0.03, 0.24, 0.01, 0.0, 0.0])
+    p1 = ahead.step(q, dq, np.concatenate([x, v, a]), tip).p_bar.copy()
+    p2 = plain.step(q, dq, np.concatenate([x + h * v + h * h / 2 * a, v + h * a, a]), tip).p_bar
     np.testing.assert_allclose(p1, p2, atol=1e-12)
     # The ID benchmark ignores it.
     ahead.select("id_task")
     plain.select("id_task")
     ref = np.concatenate([x, v, a])
-    np.testing.assert_array_equal(ahead.step(q, dq, ref).p_bar, plain.step(q, dq, ref).p_bar)
+    np.testing.assert_array_equal(ahead.step(q, dq, ref, tip).p_bar,
+                                  plain.step(q, dq, ref, tip).p_bar)

@@ -4,6 +4,12 @@ The same pieces the daemon runs (estimator, compiled controller) close the loop 
 (true parameters, payload, valves, mocap); only the wire is left out, so runs are deterministic
 and fast. Used by `softarm table2`, the tests and the benchmarks.
 
+The task-space laws close on the measured tip (the mocap's tip body through the estimator's
+tip filter), or on the estimate's PCC tip with `Controller(tip_source="model")`; in "truth"
+runs the tip is the plant's exact one. `Scenario.plant` picks the arm model ("pcc": the
+controller's own Lagrangian with true parameters; "rod": the independent rod,
+`sim_bus.plant.make_plant`).
+
 `Scenario.state` chooses what the controller sees: "mocap" (the daemon's path: mocap frames ->
 estimator -> (phi, theta)), "mocap_uv" (the estimator's bending vectors, `Controller(coords=
 "uv")`), or "truth" (the plant's exact state, for ablations that separate sensing from
@@ -25,7 +31,7 @@ from softarmd.trajectory import Trajectory
 # World pose of the base: the arm hangs, so the base z axis (along the arm) points down.
 BASE_ROTATION = np.diag([1.0, -1.0, -1.0])
 BASE_POSITION = np.zeros(3)
-LAWS = {"AC": "ac_task", "ID": "id_task"}
+LAWS = {"AC": "ac_task", "ID": "id_task", "PID": "static_pid"}
 STATE_SOURCES = {"mocap": "pcc", "mocap_uv": "uv", "truth": "uv"}  # -> controller coordinates
 
 
@@ -63,6 +69,36 @@ class Scenario:
     payload_change: tuple[float, float] | None = None  # (time s, new payload kg)
     log_every: int = 5
     state: str = "mocap"  # what the controller sees: "mocap", "mocap_uv" or "truth"
+    plant: str = "pcc"  # "pcc" or "rod"
+
+
+PLANTS = ("pcc", "rod")
+
+
+def _make_plant(kind: str, params: ArmParams):
+    if kind not in PLANTS:
+        raise ValueError(f"Scenario.plant: must be one of {PLANTS}, got {kind!r}")
+    if kind == "pcc":
+        return ArmPlant(params)
+    from sim_bus.plant import make_plant  # the rod model and its engine load only when asked
+
+    return make_plant(kind, params)
+
+
+def _tip_velocity(plant) -> np.ndarray:
+    """The plant's exact tip velocity (base frame), for "truth" runs."""
+    vel = getattr(plant, "tip_velocity_base", None)
+    if vel is not None:
+        return vel()
+    from softarmd.model import ArmModel
+
+    key = plant.params.key()
+    if key not in _truth_models:
+        _truth_models[key] = ArmModel(plant.params, coords="uv")
+    return _truth_models[key].jacobian(plant.q) @ plant.dq
+
+
+_truth_models: dict = {}
 
 
 def run(sc: Scenario, nominal: ArmParams | None = None, plant_params: ArmParams | None = None,
@@ -79,15 +115,16 @@ def run(sc: Scenario, nominal: ArmParams | None = None, plant_params: ArmParams 
                          f"{STATE_SOURCES[sc.state]!r}), the controller has {ctrl.coords!r}")
     ctrl.select(LAWS[sc.controller])
     ctrl.reset_adaptation()
-    plant = ArmPlant(plant_params or true_params(sc.payload_kg, nominal))
+    plant = _make_plant(sc.plant, plant_params or true_params(sc.payload_kg, nominal))
     plant.set_payload(sc.payload_kg)
     valves = ValveBank(nominal.n_chambers, tau_s=sc.valve_tau_s, dead_time_s=sc.valve_dead_s,
                        dt=dt)
     mocap = MocapModel(sc.mocap, BASE_ROTATION, BASE_POSITION)
     est = ConfigurationEstimator(nominal.n)
+    est.set_base_pose(BASE_ROTATION, BASE_POSITION)
     traj = sc.trajectory.to_base(BASE_ROTATION, BASE_POSITION)
     steps = int(traj.duration_s / dt) + 1
-    q, dq, ref = np.zeros(ctrl.nq), np.zeros(ctrl.nq), np.zeros(9)
+    q, dq, ref, tip = np.zeros(ctrl.nq), np.zeros(ctrl.nq), np.zeros(9), np.zeros(6)
     p_cmd = np.zeros(nominal.n_chambers)
     rows = steps // sc.log_every + 1
     log_t, log_x, log_xd = np.zeros(rows), np.zeros((rows, 3)), np.zeros((rows, 3))
@@ -104,18 +141,21 @@ def run(sc: Scenario, nominal: ArmParams | None = None, plant_params: ArmParams 
         if mocap.due(t_ns):
             mocap.capture(t_ns, plant.frames_base())
         for fr in mocap.deliver(t_ns):
-            est.add_sample(fr.quats_wxyz, fr.t_capture_ns)
+            est.add_sample(fr.quats_wxyz, fr.t_capture_ns, fr.positions)
         if sc.state == "truth":
             np.copyto(q, plant.q)
             np.copyto(dq, plant.dq)
+            tip[:3], tip[3:] = plant.tip_base(), _tip_velocity(plant)
             have = True
         elif sc.state == "mocap_uv":
             have = est.estimate_bending_into(t_ns, q, dq)
         else:
             have = est.estimate_into(t_ns, q, dq)
+        if sc.state != "truth":
+            have = est.tip_into(t_ns, tip) and have
         if have:
             traj.sample_into(t, ref)
-            res = ctrl.step(q, dq, ref)
+            res = ctrl.step(q, dq, ref, tip)
             p_cmd[:] = res.p_bar if res.finite else 0.0
             saturated = float(res.saturated)
         p_meas = valves.step(p_cmd)

@@ -1,4 +1,5 @@
-"""Adaptive terminal sliding mode control (paper eq. 5-15), the ID benchmark, allocation."""
+"""Adaptive terminal sliding mode control (paper eq. 5-15), the ID benchmark, the
+static-inverse + PID baseline, allocation."""
 
 from softarmd.control.allocation import saturate_pressures
 from softarmd.control.controller import (
@@ -6,6 +7,7 @@ from softarmd.control.controller import (
     Controller,
     ControllerState,
     InverseDynamicsGains,
+    StaticPidGains,
     StepResult,
 )
 from softarmd.control.laws import LAWS
@@ -16,6 +18,7 @@ __all__ = [
     "Controller",
     "ControllerState",
     "InverseDynamicsGains",
+    "StaticPidGains",
     "StepResult",
     "saturate_pressures",
 ]

@@ -1,9 +1,11 @@
 """The compiled control step and its explicit adaptive state.
 
-`Controller` owns one compiled library holding every law (AC in task and curvature space, ID),
+`Controller` owns one compiled library holding every law (AC in task and curvature space, ID,
+the static-inverse + PID baseline),
 preallocated input/output buffers, and the adaptive state (a_hat, b_hat) as plain arrays that
-can be snapshotted and restored (`state()` / `restore()`). A control cycle is `step()`: copy the
-measurement in, one compiled call (law, allocation, adaptation), copy the state back, saturate.
+can be snapshotted and restored (`state()` / `restore()`), with the baseline's integral and IK
+posture. A control cycle is `step()`: copy the measurement in (configuration estimate and the
+measured tip), one compiled call (law, allocation, adaptation), copy the state back.
 """
 
 from __future__ import annotations
@@ -13,11 +15,12 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
-from softarmd.control.laws import COORDS, GAIN_FIELDS, LAWS, build_law
+from softarmd.control.laws import COORDS, GAIN_FIELDS, LAWS, TIP_SIZE, build_law, state_size
 from softarmd.model.codegen import CompiledLibrary, FastCall
 from softarmd.model.dynamics import ArmExpressions
 from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams, CoefficientLayout
 
+TIP_SOURCES = ("measured", "model")
 # Reference payload used to scale the payload columns' adaptation gains and bounds [kg].
 PAYLOAD_REFERENCE_KG = 0.05
 PAYLOAD_MAX_KG = 0.15
@@ -93,11 +96,34 @@ class InverseDynamicsGains:
 
 
 @dataclass(frozen=True)
+class StaticPidGains:
+    """The practitioners' baseline (`static_pid`): statics feedforward at q_d = IK(x_d) plus a
+    task-space PID on the measured tip error, acting through J^T. Tuned by the search in
+    docs/control.md on the slow circle without payload, then frozen for every cell."""
+
+    Kp: float = 2.0  # [N/m]
+    Ki: float = 10.0  # [N/(m s)]
+    Kd: float = 0.02  # [N s/m]
+    i_max: float = 0.05  # [m s] clip of the error integral (anti-windup beside the freeze)
+    ik_null: float = 0.02  # null-space step toward least bending per IK iteration
+
+    def validate(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"pid_gains.{f.name}: must be a finite number >= 0, got {v!r}")
+        if self.ik_null >= 1:
+            raise ValueError(f"pid_gains.ik_null: must be < 1, got {self.ik_null}")
+
+
+@dataclass(frozen=True)
 class ControllerState:
-    """Adaptive state: an explicit value, logged, snapshotted and restored as a whole."""
+    """Adaptive state: an explicit value, logged, snapshotted and restored as a whole. `w` is
+    the baseline's state (error integral, IK posture); None keeps the current one."""
 
     a_hat: np.ndarray
     b_hat: np.ndarray
+    w: np.ndarray | None = None
 
 
 @dataclass
@@ -107,7 +133,7 @@ class StepResult:
     p_bar: np.ndarray
     s: np.ndarray
     tau: np.ndarray
-    x: np.ndarray
+    x: np.ndarray  # the tip the law closed its loop on (base frame)
     saturated: bool = False
     finite: bool = True
     error_norm: float = 0.0
@@ -124,6 +150,8 @@ class Controller:
     pulls the redundant posture toward least bending (1: S-shapes at high speed once the
     adaptation is 2x faster, 0.75 cm; 3: a 3x Gamma margin; 10: 0.12 / 0.16 cm instead of
     0.07 / 0.13). `jac_damping` [m] damps the tip-Jacobian inverse (0.03: 3x the error).
+    `tip_source` is what the task-space laws close on: "measured" (the mocap tip passed to
+    `step()`) or "model" (the PCC tip of the estimate, the former law; docs/control.md).
     """
 
     def __init__(self, nominal: ArmParams, *, mass_at: str = "centroid",
@@ -133,11 +161,14 @@ class Controller:
                  id_gains: InverseDynamicsGains | None = None,
                  jac_damping: float = 0.01, act_damping: float = 0.005,
                  p_offset_bar: float = 0.0, null_gain: float = 3.0,
-                 coords: str = "pcc") -> None:
+                 coords: str = "pcc", tip_source: str = "measured",
+                 pid_gains: StaticPidGains | None = None) -> None:
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt: must be > 0, got {dt!r}")
         if coords not in COORDS:
             raise ValueError(f"coords: must be one of {COORDS}, got {coords!r}")
+        if tip_source not in TIP_SOURCES:
+            raise ValueError(f"tip_source: must be one of {TIP_SOURCES}, got {tip_source!r}")
         self.nominal = nominal
         self.layout = CoefficientLayout.build(nominal.n, payload_columns)
         self.n, self.nq, self.r = nominal.n, 2 * nominal.n, self.layout.size
@@ -151,7 +182,9 @@ class Controller:
         nq, r = self.nq, self.r
         self.q, self.dq = np.zeros(nq), np.zeros(nq)
         self.ref_task, self.ref_q = np.zeros(9), np.zeros(3 * nq)
+        self.tip = np.zeros(TIP_SIZE)
         self.a_hat, self.b_hat = np.zeros(r), np.zeros(nq)
+        self.w, self._w_next = np.zeros(state_size(self.n)), np.zeros(state_size(self.n))
         self._gains = {law: np.zeros(len(GAIN_FIELDS)) for law in LAWS}
         self.adapt = np.zeros(4 * r)
         self.p_bar = np.zeros(self.n_chambers)
@@ -159,19 +192,24 @@ class Controller:
         self.s, self.tau, self.x, self.aux = np.zeros(nq), np.zeros(nq), np.zeros(3), np.zeros(3)
         self._calls = {}
         for law in LAWS:
-            ref = self.ref_task if law.endswith("task") else self.ref_q
+            ref = self.ref_q if law == "ac_curvature" else self.ref_task
             self._calls[law] = FastCall(
                 self.library[law],
-                [self.q, self.dq, ref, self.a_hat, self.b_hat, self._gains[law], self.adapt],
-                [self.p_bar, self._a_next, self._b_next, self.s, self.tau, self.x, self.aux])
+                [self.q, self.dq, ref, self.tip, self.a_hat, self.b_hat, self.w,
+                 self._gains[law], self.adapt],
+                [self.p_bar, self._a_next, self._b_next, self._w_next, self.s, self.tau, self.x,
+                 self.aux])
         self.law = "ac_task"
         self.dt = dt
         self.p_max_bar = min(p_max_bar, PRESSURE_LIMIT_BAR)
         self._fixed = {"dt": dt, "p_max": self.p_max_bar, "jac_damping": jac_damping,
                        "act_damping": act_damping, "p_offset": p_offset_bar,
-                       "null_gain": null_gain}
+                       "null_gain": null_gain,
+                       "tip_measured": 1.0 if tip_source == "measured" else 0.0}
+        self.tip_source = tip_source
         self.a_nominal = self.layout.values(nominal)
-        self.set_gains(gains or AdaptiveGains(), id_gains or InverseDynamicsGains())
+        self.set_gains(gains or AdaptiveGains(), id_gains or InverseDynamicsGains(),
+                       pid_gains or StaticPidGains())
         self.reset_adaptation()
         self.result = StepResult(self.p_bar, self.s, self.tau, self.x)
 
@@ -181,18 +219,24 @@ class Controller:
 
     # -- configuration (not real-time) ---------------------------------------------------------
     def set_gains(self, gains: AdaptiveGains | None = None,
-                  id_gains: InverseDynamicsGains | None = None) -> None:
+                  id_gains: InverseDynamicsGains | None = None,
+                  pid_gains: StaticPidGains | None = None) -> None:
         if gains is not None:
             gains.validate()
             self.gains = gains
         if id_gains is not None:
             id_gains.validate()
             self.id_gains = id_gains
-        values = {**asdict(self.gains), **asdict(self.id_gains), **self._fixed, "adapt_on": 1.0}
+        if pid_gains is not None:
+            pid_gains.validate()
+            self.pid_gains = pid_gains
+        pid = {f"pid_{k}" if k != "ik_null" else k: v for k, v in asdict(self.pid_gains).items()}
+        values = {**asdict(self.gains), **asdict(self.id_gains), **pid, **self._fixed,
+                  "adapt_on": 1.0}
         for law, vec in self._gains.items():
             for i, name in enumerate(GAIN_FIELDS):
                 vec[i] = values[name]
-            if law == "id_task":  # the benchmark stays the paper's: no adaptation, no preview
+            if law in ("id_task", "static_pid"):  # benchmarks: no adaptation, no preview
                 vec[GAIN_FIELDS.index("adapt_on")] = 0.0
                 vec[GAIN_FIELDS.index("preview")] = 0.0
         self._set_adaptation_bounds()
@@ -230,12 +274,14 @@ class Controller:
         self.law = law
 
     def reset_adaptation(self) -> None:
-        """a_hat back to the nominal coefficients (payload columns to 0), b_hat to 0."""
+        """a_hat back to the nominal coefficients (payload columns to 0), b_hat to 0; the
+        baseline's integral to 0 and its IK posture to the straight pose."""
         self.a_hat[:] = self.a_nominal
         self.b_hat[:] = 0.0
+        self.w[:] = 0.0
 
     def state(self) -> ControllerState:
-        return ControllerState(self.a_hat.copy(), self.b_hat.copy())
+        return ControllerState(self.a_hat.copy(), self.b_hat.copy(), self.w.copy())
 
     def restore(self, state: ControllerState) -> None:
         a, b = np.asarray(state.a_hat, float), np.asarray(state.b_hat, float)
@@ -243,6 +289,11 @@ class Controller:
             raise ValueError(f"state: expected a_hat {self.a_hat.shape}, b_hat {self.b_hat.shape}")
         if not (np.isfinite(a).all() and np.isfinite(b).all()):
             raise ValueError("state: a_hat and b_hat must be finite")
+        if state.w is not None:
+            w = np.asarray(state.w, float)
+            if w.shape != self.w.shape or not np.isfinite(w).all():
+                raise ValueError(f"state: w must be {self.w.shape} and finite")
+            self.w[:] = w
         self.a_hat[:] = a
         self.b_hat[:] = b
 
@@ -250,11 +301,15 @@ class Controller:
         return replace(self.gains, **changes)
 
     # -- the real-time path ----------------------------------------------------------------------
-    def step(self, q: np.ndarray, dq: np.ndarray, ref: np.ndarray) -> StepResult:
+    def step(self, q: np.ndarray, dq: np.ndarray, ref: np.ndarray, tip: np.ndarray
+             ) -> StepResult:
         """One control cycle. `ref` is (x_d, x_d', x_d'') [base frame] for the task-space laws,
-        (q_d, q_d', q_d'') for curvature space. Returns views valid until the next call."""
+        (q_d, q_d', q_d'') for curvature space; `tip` is the measured tip (x, x') [base frame,
+        m, m/s] at the control instant (read by the task-space laws with tip_source
+        "measured"). Returns views valid until the next call."""
         np.copyto(self.q, q)
         np.copyto(self.dq, dq)
+        np.copyto(self.tip, tip)
         np.copyto(self.ref_q if self.law == "ac_curvature" else self.ref_task, ref)
         self._calls[self.law]()
         res = self.result
@@ -265,6 +320,7 @@ class Controller:
         if res.finite:
             np.copyto(self.a_hat, self._a_next)
             np.copyto(self.b_hat, self._b_next)
+            np.copyto(self.w, self._w_next)
         res.saturated = aux[0] > 0.5
         res.error_norm = aux[1]
         return res

@@ -1,10 +1,14 @@
 """Control laws as CasADi expressions: adaptive terminal sliding mode (AC), inverse dynamics (ID).
 
 Every law has one signature, so the daemon can swap them without branching:
-    (q, dq, ref, a_hat, b_hat, gains, adapt) -> (p, a_next, b_next, s, tau, x, aux)
+    (q, dq, ref, tip, a_hat, b_hat, w, gains, adapt)
+        -> (p, a_next, b_next, w_next, s, tau, x, aux)
 with ref = (x_d, x_d', x_d'') in the base frame for task space, (q_d, q_d', q_d'') for curvature
-space; gains packed as GAIN_FIELDS; adapt = (Gamma, a_min, a_max, a_0), each r long; aux =
-(saturated, |e|, finite), finite = 1 when every output is finite. The adaptation is integrated
+space; tip = (x, x') the measured tip position and velocity in the base frame (mocap, predicted
+to the control instant); gains packed as GAIN_FIELDS; adapt = (Gamma, a_min, a_max, a_0), each
+r long; w = the baseline's state (task-space integral of the error, then the inverse-kinematics
+posture q_d, 3 + 2n), passed through by the other laws; x = the tip the law closed its loop on;
+aux = (saturated, |e|, finite), finite = 1 when every output is finite. The adaptation is integrated
 inside the law (explicit Euler over dt), so a control cycle is one compiled call. q, dq (and a
 curvature-space reference) are in the controller's input coordinates ("pcc": (phi_i, theta_i),
 or "uv": bending vectors); s and tau come back in the same coordinates.
@@ -48,6 +52,12 @@ cases in simulation with realistic valves and mocap):
   derivative (I - J^+ J) z' (the slowly varying J' part of the projector is neglected).
 - Reference preview (beyond the paper): the AC laws extrapolate (x_d, x_d', x_d'') by `preview`
   seconds (second order), feeding the valves' 40 ms ramp delay forward (circle 0.19 -> 0.07 cm).
+- Measured tip (beyond the paper): the task-space error and the tip velocity in AC, ID and the
+  baseline are the mocap tip's (`tip_measured` = 1), not the PCC forward kinematics of the
+  configuration estimate; the model still supplies M, C, the regressor and J. On an arm that
+  is not constant curvature the estimate's PCC tip is off by about a centimetre and a law
+  closed on it tracks its belief, not the arm. `tip_measured` = 0 is the former law (equal
+  when the plant is PCC and mocap exact).
 - ID is the paper's benchmark: task-space PD on the nominal model (tau = Y(q, q', q', q''_cmd)
   a_nom), with the null-space damping term -(I - J^+ J) Kd q' of the authors' implementation.
   Its PD acts through the small inertia (~1e-3 N m per cm of error), so the plant's stiffness
@@ -67,8 +77,15 @@ from softarmd.model.params import CoefficientLayout
 
 GAIN_FIELDS = ("Lambda", "alpha", "K_D", "boundary", "Psi", "sig_eps", "dt", "p_max",
                "jac_damping", "act_damping", "p_offset", "b_max", "Kp", "Kd", "adapt_on",
-               "null_gain", "leakage", "preview")
-LAWS = ("ac_task", "ac_curvature", "id_task")
+               "null_gain", "leakage", "preview", "tip_measured", "pid_Kp", "pid_Ki",
+               "pid_Kd", "pid_i_max", "ik_null")
+LAWS = ("ac_task", "ac_curvature", "id_task", "static_pid")
+TIP_SIZE = 6  # measured tip (x, x') in the base frame
+
+
+def state_size(n: int) -> int:
+    """Length of the baseline's state w: task-space error integral (3), IK posture q_d (2n)."""
+    return 3 + 2 * n
 
 
 @dataclass
@@ -76,17 +93,20 @@ class LawSymbols:
     q: ca.SX
     dq: ca.SX
     ref: ca.SX
+    tip: ca.SX
     a_hat: ca.SX
     b_hat: ca.SX
+    w: ca.SX
     gains: ca.SX
     adapt: ca.SX
 
     def inputs(self) -> list[ca.SX]:
-        return [self.q, self.dq, self.ref, self.a_hat, self.b_hat, self.gains, self.adapt]
+        return [self.q, self.dq, self.ref, self.tip, self.a_hat, self.b_hat, self.w, self.gains,
+                self.adapt]
 
 
-INPUT_NAMES = ["q", "dq", "ref", "a_hat", "b_hat", "gains", "adapt"]
-OUTPUT_NAMES = ["p", "a_next", "b_next", "s", "tau", "x", "aux"]
+INPUT_NAMES = ["q", "dq", "ref", "tip", "a_hat", "b_hat", "w", "gains", "adapt"]
+OUTPUT_NAMES = ["p", "a_next", "b_next", "w_next", "s", "tau", "x", "aux"]
 
 
 def _gain(gains: ca.SX, name: str) -> ca.SX:
@@ -107,8 +127,9 @@ def sat(x: ca.SX) -> ca.SX:
 
 def _symbols(ex: ArmExpressions, nref: int, r: int) -> LawSymbols:
     # q, dq are the model's own symbols: the regressor and kinematics are built on them.
-    return LawSymbols(ex.q, ex.dq, ca.SX.sym("ref", nref),
+    return LawSymbols(ex.q, ex.dq, ca.SX.sym("ref", nref), ca.SX.sym("tip", TIP_SIZE),
                       ca.SX.sym("a_hat", r), ca.SX.sym("b_hat", 2 * ex.n),
+                      ca.SX.sym("w", state_size(ex.n)),
                       ca.SX.sym("gains", len(GAIN_FIELDS)), ca.SX.sym("adapt", 4 * r))
 
 
@@ -151,7 +172,8 @@ def _adaptive_tail(ex: ArmExpressions, sym: LawSymbols, layout: CoefficientLayou
     run = _gain(g, "adapt_on") * (1 - saturated) * _gain(g, "dt")
     a_next = ca.fmin(ca.fmax(sym.a_hat + run * a_dot, a_min), a_max)
     b_next = ca.fmin(ca.fmax(sym.b_hat + run * b_dot, 0), _gain(g, "b_max"))
-    return [p, a_next, b_next, s, tau, x, _aux(saturated, err_norm, [p, a_next, b_next, tau])]
+    return [p, a_next, b_next, sym.w, s, tau, x,
+            _aux(saturated, err_norm, [p, a_next, b_next, tau])]
 
 
 def _aux(saturated: ca.SX, err_norm: ca.SX, checked: list[ca.SX]) -> ca.SX:
@@ -204,13 +226,55 @@ def _previewed(ref: ca.SX, h: ca.SX) -> ca.SX:
     return ca.vertcat(x + h * v + 0.5 * h * h * a, v + h * a, a)
 
 
+IK_ITERATIONS = 2  # per cycle, warm-started from the last cycle's posture (the reference moves
+# a fraction of a millimetre per cycle, so two damped Gauss-Newton steps keep up with it)
+
+
+def _static_pid(ex: ArmExpressions, sym: LawSymbols, layout: CoefficientLayout, x_d: ca.SX,
+                v_d: ca.SX, x: ca.SX, xdot: ca.SX, J: ca.SX, err_norm: ca.SX) -> list[ca.SX]:
+    """The practitioners' baseline: static model inverse plus a task-space PID.
+
+    q_d = IK(x_d) (damped Gauss-Newton, null-space step toward least bending, warm-started from
+    w); the feedforward is the torque that holds q_d in statics, k(q_d) + g(q_d) = Y(q_d, 0, 0,
+    0) a_0 with the nominal coefficients a_0; the PID on the measured tip error acts through J^T
+    (a task-space force); p = allocate(tau) with the allocation's rules. Anti-windup: the
+    integral is frozen while a chamber is at p_max and clipped to +-pid_i_max [m s].
+    """
+    g = sym.gains
+    nq, r = 2 * ex.n, layout.size
+    integ, q_k = sym.w[0:3], sym.w[3:]
+    tip_fk, q = ex.tip(), ex.q
+    bend = ca.gradient(0.5 * sum(w for _, _, w in ex.bending), q)
+    jd, k_ik = _gain(g, "jac_damping"), _gain(g, "ik_null")
+    for _ in range(IK_ITERATIONS):
+        f_k, J_k = ca.substitute([tip_fk, J], [q], [q_k])
+        Jp_k = damped_pinv(J_k, jd)
+        N_k = ca.SX.eye(nq) - Jp_k @ J_k
+        q_k = q_k + Jp_k @ (x_d - f_k) - N_k @ (k_ik * ca.substitute(bend, q, q_k))
+    c1, c2 = ca.SX.sym("dq_r", nq), ca.SX.sym("ddq_r", nq)
+    Y0 = ca.substitute(ex.regressor(c1, c2, layout), ca.vertcat(c1, c2, q, ex.dq),
+                       ca.vertcat(ca.SX.zeros(3 * nq), q_k))
+    a_0 = sym.adapt[3 * r:4 * r]
+    e, de = x_d - x, v_d - xdot
+    force = _gain(g, "pid_Kp") * e + _gain(g, "pid_Ki") * integ + _gain(g, "pid_Kd") * de
+    tau = Y0 @ a_0 + J.T @ force
+    p, saturated = allocate(tau, ex.actuation(), [sg.chambers for sg in ex.params.segments],
+                            _gain(g, "act_damping"), _gain(g, "p_max"), _gain(g, "p_offset"))
+    i_max = _gain(g, "pid_i_max")
+    integ_next = ca.fmin(ca.fmax(integ + (1 - saturated) * _gain(g, "dt") * e, -i_max), i_max)
+    w_next = ca.vertcat(integ_next, q_k)
+    return [p, sym.a_hat, sym.b_hat, w_next, ca.SX.zeros(nq), tau, x,
+            _aux(saturated, err_norm, [p, tau, w_next])]
+
+
 def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout,
               input_coords: str = "pcc") -> ca.Function:
     """One control law as a CasADi Function with the common signature.
 
     `ex` must be built in the bending-vector coordinates ("uv"): the law is computed there.
     `input_coords` is the convention of q, dq (and of a curvature-space reference): "pcc"
-    inputs are mapped to (u, v) inside the same compiled function.
+    inputs are mapped to (u, v) inside the same compiled function. The IK posture in w is in
+    (u, v) whatever the input coordinates.
     """
     if name not in LAWS:
         raise ValueError(f"law: must be one of {LAWS}, got {name!r}")
@@ -218,9 +282,9 @@ def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout,
         raise ValueError(f"build_law: needs expressions in 'uv' coordinates, got {ex.coords!r}")
     if input_coords not in COORDS:
         raise ValueError(f"input_coords: must be one of {COORDS}, got {input_coords!r}")
-    nq, r = 2 * ex.n, layout.size
-    task = name.endswith("task")
-    sym = _symbols(ex, 9 if task else 3 * nq, r)
+    nq = 2 * ex.n
+    task = name != "ac_curvature"
+    sym = _symbols(ex, 9 if task else 3 * nq, layout.size)
     g = sym.gains
     q, dq = ex.q, ex.dq
     ref = sym.ref
@@ -228,25 +292,30 @@ def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout,
         ref = _ref_to_uv(ref, nq)
     ref = _previewed(ref, _gain(g, "preview"))
     alpha, eps, lam = _gain(g, "alpha"), _gain(g, "sig_eps"), _gain(g, "Lambda")
-    x = ex.tip()
     J = ex.tip_jacobian()
+    # The tip the task loop closes on: measured (tip_measured = 1) or the estimate's PCC tip.
+    x_fk, xdot_fk = ex.tip(), J @ dq
+    w_tip = _gain(g, "tip_measured")
+    x = x_fk + w_tip * (sym.tip[0:3] - x_fk)
+    xdot = xdot_fk + w_tip * (sym.tip[3:6] - xdot_fk)
     if task:
         x_d, v_d, a_d = ref[0:3], ref[3:6], ref[6:9]
         e = x_d - x
         Jp = damped_pinv(J, _gain(g, "jac_damping"))
-        xdot = J @ dq
     else:
         q_d, v_d, a_d = ref[0:nq], ref[nq:2 * nq], ref[2 * nq:]
         e = q_d - q
     err_norm = ca.norm_2(e)
-    if name == "id_task":
+    if name == "static_pid":
+        outs = _static_pid(ex, sym, layout, x_d, v_d, x, xdot, J, err_norm)
+    elif name == "id_task":
         Kp, Kd = _gain(g, "Kp"), _gain(g, "Kd")
         acc = a_d + Kd * (v_d - xdot) + Kp * e - _jdot_times(ex, J, dq)
         ddq_cmd = Jp @ acc - (ca.SX.eye(nq) - Jp @ J) @ (Kd * dq)
         tau = _regressor_at(ex, layout, dq, ddq_cmd) @ sym.a_hat
         p, saturated = allocate(tau, ex.actuation(), [sg.chambers for sg in ex.params.segments],
                                 _gain(g, "act_damping"), _gain(g, "p_max"), _gain(g, "p_offset"))
-        outs = [p, sym.a_hat, sym.b_hat, ca.SX.zeros(nq), tau, x,
+        outs = [p, sym.a_hat, sym.b_hat, sym.w, ca.SX.zeros(nq), tau, x,
                 _aux(saturated, err_norm, [p, tau])]
     else:
         s_e, ds_e = sig(e, alpha, eps)
@@ -265,7 +334,7 @@ def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout,
     inputs = sym.inputs()
     if input_coords == "pcc":
         q_in, dq_in = ca.SX.sym("q_pcc", nq), ca.SX.sym("dq_pcc", nq)
-        outs[3], outs[4] = _uv_to_pcc_rate_force(q_in, outs[3], outs[4])
+        outs[4], outs[5] = _uv_to_pcc_rate_force(q_in, outs[4], outs[5])
         q_uv, dq_uv = _pcc_to_uv(q_in, dq_in)
         outs = ca.substitute(outs, [q, dq], [q_uv, dq_uv])
         inputs = [q_in, dq_in, *inputs[2:]]
