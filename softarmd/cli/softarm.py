@@ -1,7 +1,7 @@
 """`softarm`: the researcher's and operator's tools.
 
     softarm demo          daemon + virtual plant tracking the paper's circle (the main job)
-    softarm table2        the paper's Table II in simulation (+ Fig. 5/6 style PNGs)
+    softarm table2        the paper's Table II in simulation, --plant pcc|rod (+ Fig. 5/6 PNGs)
     softarm model-compare step response: centroid vs tip-mass model vs the simulated arm
     softarm identify      stiffness/damping identification from sinusoidal pressure runs
     softarm plot LOG      tracking and pressure figures from a recorded MCAP log
@@ -15,11 +15,15 @@ import json
 import sys
 from pathlib import Path
 
+from softarmd.daemon.loop import LAW_OF
+
+PLANTS = ("pcc", "rod")  # sim_bus.experiments.sim_loop.PLANT_KINDS, without importing the plant
+
 
 def _table2(args: argparse.Namespace) -> int:
     from sim_bus.experiments.table2 import main
 
-    return main(as_json=args.json, out_dir=args.out)
+    return main(as_json=args.json, out_dir=args.out, plant=args.plant, workers=args.workers)
 
 
 def _model_compare(args: argparse.Namespace) -> int:
@@ -65,7 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="daemon + virtual plant tracking a trajectory")
     d.add_argument("--trajectory", choices=("circle", "star"), default="circle")
     d.add_argument("--speed", choices=("low", "high"), default="low")
-    d.add_argument("--controller", choices=("AC", "ID"), default="AC")
+    d.add_argument("--controller", choices=tuple(LAW_OF), default="AC")
+    d.add_argument("--plant", choices=PLANTS, default="pcc",
+                   help="simulated arm: pcc (the model's Lagrangian) or rod (independent)")
     d.add_argument("--payload-g", type=float, default=25.0,
                    help="tip payload of the simulated arm, unknown to the controller [g]")
     d.add_argument("--can", default="virtual:softarm-demo",
@@ -77,7 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the virtual plant as its own process (needs a shared CAN bus)")
     d.set_defaults(fn=_demo)
     t = sub.add_parser("table2", help="the paper's Table II in simulation")
+    t.add_argument("--plant", choices=PLANTS, default="pcc",
+                   help="simulated arm: pcc (the model's Lagrangian) or rod (independent)")
     t.add_argument("--json", action="store_true", help="print the rows as JSON")
+    t.add_argument("--workers", type=int, default=None,
+                   help="parallel processes (default: one per core)")
     t.add_argument("--out", type=Path, default=Path("runs/table2"))
     t.set_defaults(fn=_table2)
     m = sub.add_parser("model-compare", help="centroid vs tip-mass step response")

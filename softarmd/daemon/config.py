@@ -35,7 +35,7 @@ from typing import Any, ClassVar
 
 from drivers.protocol import MAX_CHAMBERS as VALVE_NODE_CHAMBERS
 from drivers.protocol import MAX_NODE_ID as CAN_NODE_ID_MAX
-from softarmd.control import AdaptiveGains, InverseDynamicsGains
+from softarmd.control import AdaptiveGains, InverseDynamicsGains, StaticPidGains
 from softarmd.estimate import ConfigurationEstimator
 from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams, SegmentParams
 
@@ -46,7 +46,7 @@ SHIPPED_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "softa
 # Named arm parameter sets; "custom" means the explicit [[arm.segments]] tables.
 ARM_PRESETS = {"paper": ArmParams.paper}
 CUSTOM_MODEL = "custom"
-CONTROLLERS = ("AC", "ID")
+CONTROLLERS = ("AC", "ID", "PID")
 CONTROL_SPACES = ("task", "curvature")
 ZENOH_MODES = ("peer", "client", "router")
 ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial",
@@ -245,7 +245,17 @@ class _CanInterface(_Spec):
     def parse(self, raw: Any) -> str:
         s = _string(raw)
         if _refused_can_interface(s):
-            raise _Invalid(_MULTICAST_REFUSAL)
+            if s != "udp_multicast":
+                raise _Invalid(_MULTICAST_REFUSAL)
+            # Accepted only where its multicast cannot leave this process's private network
+            # namespace (a test rig's bus on hosts without vcan0; docs/integration.md).
+            from drivers.netns import confinement_problem
+
+            problem = confinement_problem()
+            if problem is not None:
+                raise _Invalid(f"{_MULTICAST_REFUSAL} (udp_multicast is accepted only inside a "
+                               f"private network namespace with lo alone: {problem})")
+            return s
         known = _can_interfaces()
         if s not in known:
             hint = _suggest(s, known)
@@ -466,6 +476,7 @@ def _estimator_default(name: str) -> float:
 # Read once, at import: the config's defaults are whatever the code's defaults are.
 _AC_DEFAULTS = AdaptiveGains()
 _ID_DEFAULTS = InverseDynamicsGains()
+_PID_DEFAULTS = StaticPidGains()
 
 
 def _is_required(f: Any) -> bool:
@@ -731,6 +742,22 @@ class InverseDynamicsConfig(_Table):
 
 
 @dataclass(frozen=True)
+class StaticPidConfig(_Table):
+    """[controller.pid]: softarmd.control.StaticPidGains (statics feedforward + task-space PID),
+    whose defaults these are."""
+
+    _path: ClassVar[str] = "controller.pid"
+
+    Kp: float = _spec(float(_PID_DEFAULTS.Kp), _Float(ge=0))  # [N/m]
+    Ki: float = _spec(float(_PID_DEFAULTS.Ki), _Float(ge=0))  # [N/(m s)]
+    Kd: float = _spec(float(_PID_DEFAULTS.Kd), _Float(ge=0))  # [N s/m]
+    i_max: float = _spec(float(_PID_DEFAULTS.i_max), _Float(ge=0))  # [m s]
+
+    def gains(self) -> StaticPidGains:
+        return replace(StaticPidGains(), Kp=self.Kp, Ki=self.Ki, Kd=self.Kd, i_max=self.i_max)
+
+
+@dataclass(frozen=True)
 class ControllerConfig(_Table):
     _path: ClassVar[str] = "controller"
 
@@ -739,6 +766,7 @@ class ControllerConfig(_Table):
     ac: AdaptiveControllerConfig = field(default_factory=AdaptiveControllerConfig,
                                          metadata=_SECTION)
     id: InverseDynamicsConfig = field(default_factory=InverseDynamicsConfig, metadata=_SECTION)
+    pid: StaticPidConfig = field(default_factory=StaticPidConfig, metadata=_SECTION)
 
 
 @dataclass(frozen=True)

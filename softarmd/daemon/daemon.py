@@ -36,6 +36,10 @@ log = logging.getLogger("softarmd")
 SWITCH_INTERVAL_S = 2e-4
 
 
+class StartupError(RuntimeError):
+    """A configured resource is unusable (e.g. the recording directory); nothing is running."""
+
+
 class Daemon:
     def __init__(self, cfg: DaemonConfig, *, can_bus=None, zenoh_session=None,
                  record_dir: Path | None = None) -> None:
@@ -48,7 +52,7 @@ class Daemon:
         log.info("building the compiled controller (cached after the first run)")
         self.controller = Controller(
             params, dt=cfg.loop.period_s, p_max_bar=cfg.limits.pressure_max_bar,
-            gains=gains, id_gains=id_gains,
+            gains=gains, id_gains=id_gains, pid_gains=cfg.controller.pid.gains(),
             payload_columns=ac.payload_columns)
         self.kinematics = ArmModel(params)
         est = cfg.estimator
@@ -61,40 +65,56 @@ class Daemon:
             heartbeat_timeout_s=cfg.limits.valve_heartbeat_timeout_s,
             bitrate=cfg.can.bitrate), bus=can_bus)
         self._own_session = zenoh_session is None
-        z = cfg.zenoh
-        self.session = zenoh_session or open_session(
-            z.config, listen=list(z.listen) or None, connect=list(z.connect) or None,
-            mode=z.mode)
-        self.keys = WireKeys(z.prefix, n)
-        self.mocap = MocapSubscriber(self.session, self.keys, stale_s=cfg.limits.mocap_stale_s)
-        self.recorder = None
-        rc = cfg.recording
-        if rc.enabled:
-            layout = CycleLayout(n + 1, 2 * n, params.n_chambers, self.controller.r,
-                                 state_names=STATE_NAMES)
-            self.recorder = Recorder(record_dir or rc.directory, layout, queue_len=rc.queue_len,
-                                     rotate_bytes=rc.rotate_bytes, rotate_s=rc.rotate_s,
-                                     prefix=cfg.arm.name, foxglove_every=5)
-        self.loop = ControlLoop(cfg, valves=self.valves, mocap_source=self.mocap,
-                                controller=self.controller, estimator=self.estimator,
-                                recorder=self.recorder, notifier=self.notifier)
-        gamma = ac.Gamma if isinstance(ac.Gamma, int | float) else 1.0
-        self.handler = CommandHandler(self.loop, self.kinematics, gamma_scale=float(gamma))
-        self.server = CommandServer(self.session, self.keys, self.handler)
-        self.publisher = TelemetryPublisher(self.session, self.keys)
-        self.telemetry = TelemetryThread(self.loop, self.publisher, self.handler.status,
-                                         self.notifier, cfg.telemetry.rate_hz)
+        self.session = zenoh_session
+        try:
+            z = cfg.zenoh
+            self.session = zenoh_session or open_session(
+                z.config, listen=list(z.listen) or None, connect=list(z.connect) or None,
+                mode=z.mode)
+            self.keys = WireKeys(z.prefix, n)
+            self.mocap = MocapSubscriber(self.session, self.keys, stale_s=cfg.limits.mocap_stale_s)
+            self.recorder = None
+            rc = cfg.recording
+            self.recorder_dir = record_dir or rc.directory
+            if rc.enabled:
+                layout = CycleLayout(n + 1, 2 * n, params.n_chambers, self.controller.r,
+                                     state_names=STATE_NAMES)
+                self.recorder = Recorder(self.recorder_dir, layout, queue_len=rc.queue_len,
+                                         rotate_bytes=rc.rotate_bytes, rotate_s=rc.rotate_s,
+                                         prefix=cfg.arm.name, foxglove_every=5)
+            self.loop = ControlLoop(cfg, valves=self.valves, mocap_source=self.mocap,
+                                    controller=self.controller, estimator=self.estimator,
+                                    recorder=self.recorder, notifier=self.notifier)
+            gamma = ac.Gamma if isinstance(ac.Gamma, int | float) else 1.0
+            self.handler = CommandHandler(self.loop, self.kinematics, gamma_scale=float(gamma))
+            self.server = CommandServer(self.session, self.keys, self.handler)
+            self.publisher = TelemetryPublisher(self.session, self.keys)
+            self.telemetry = TelemetryThread(self.loop, self.publisher, self.handler.status,
+                                             self.notifier, cfg.telemetry.rate_hz)
+        except BaseException:
+            # A half-built daemon must not keep a bus or a session open: either keeps the
+            # process alive after main() returns.
+            self._close_interfaces()
+            raise
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.rt_notes: list[str] = []
 
     def start(self) -> None:
+        """Start the recorder, loop and telemetry threads. Raises StartupError, with nothing
+        started, when the recording directory cannot be created or written."""
+        if self.recorder is not None:
+            try:
+                self.recorder.start()
+            except OSError as e:
+                self.recorder = self.loop.recorder = None  # never started: nothing to close
+                cause = e.__cause__ if isinstance(e.__cause__, OSError) else e
+                raise StartupError(f"recording.directory: cannot write recordings to "
+                                   f"{self.recorder_dir}: {cause.strerror or cause}") from None
         # The loop thread must get the interpreter lock back promptly when its deadline
         # comes; with the default 5 ms switch interval a busy thread (Zenoh callbacks, the
         # recorder, an in-process plant) could hold it for a whole 5 ms.
         sys.setswitchinterval(SWITCH_INTERVAL_S)
-        if self.recorder is not None:
-            self.recorder.start()
         self._thread = threading.Thread(target=self._run_loop, name="softarmd-loop",
                                         daemon=True)
         self._thread.start()
@@ -132,19 +152,28 @@ class Daemon:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
-        self.telemetry.stop()
-        for closer in (self.server.close, self.publisher.close, self.mocap.close):
-            try:
-                closer()
-            except Exception as e:
-                log.debug("close failed: %s", e)
+        if self._thread is not None:
+            self.telemetry.stop()
         if self.recorder is not None:
             self.recorder.close()
+        self._close_interfaces()
+
+    def _close_interfaces(self) -> None:
+        """Undeclare, vent, close the bus and the session; for parts that exist."""
+        for name in ("server", "publisher", "mocap"):
+            part = getattr(self, name, None)
+            try:
+                if part is not None:
+                    part.close()
+            except Exception as e:
+                log.debug("close of %s failed: %s", name, e)
         try:
             self.valves.vent()
+        except Exception as e:  # a bus already down: the node vents on its own watchdog
+            log.debug("vent on close failed: %s", e)
         finally:
             self.valves.close()
-        if self._own_session:
+        if self._own_session and self.session is not None:
             self.session.close()
 
     def __enter__(self) -> Daemon:

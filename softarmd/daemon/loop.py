@@ -34,8 +34,8 @@ from softarmd.estimate.rotations import matrix_from_quat
 from softarmd.trajectory import Trajectory
 from softarmd.wire.commands import Reply
 
-CONTROLLER_CODES = {"none": 0, "AC": 1, "ID": 2}
-LAW_OF = {"AC": "ac_task", "ID": "id_task"}
+CONTROLLER_CODES = {"none": 0, "AC": 1, "ID": 2, "PID": 3}
+LAW_OF = {"AC": "ac_task", "ID": "id_task", "PID": "static_pid"}
 NODE_GRACE_CYCLES = 25  # the node needs a few valid frames to leave its vented state
 E2E_RING = 1 << 16
 
@@ -74,9 +74,11 @@ class ControlLoop:
         b2w = cfg.arm.base_to_world
         self.R_wb = matrix_from_quat(np.asarray(b2w.quaternion_wxyz, float))
         self.p_wb = np.asarray(b2w.position, float)
+        estimator.set_base_pose(self.R_wb, self.p_wb)  # the measured tip in the base frame
         # Buffers of the real-time path: allocated once.
         self.q, self.dq = np.zeros(2 * n), np.zeros(2 * n)
         self.ref = np.zeros(9)
+        self.tip = np.zeros(6)  # measured tip (x, x'), base frame, at the cycle instant
         self.zero = np.zeros(controller.n_chambers)
         self.p_cmd = np.zeros(controller.n_chambers)
         self.x_w, self.xd_w = np.full(3, np.nan), np.full(3, np.nan)
@@ -180,9 +182,11 @@ class ControlLoop:
         self.valves.poll(now_ns)
         self._fresh = self.mocap.read()
         if self._fresh:
-            self.estimator.add_sample(self.mocap.quat, self.mocap.last_frame_t_ns)
+            self.estimator.add_sample(self.mocap.quat, self.mocap.last_frame_t_ns,
+                                      self.mocap.pos)
         wall_ns = self.wall_clock()
-        self.have_estimate = self.estimator.estimate_into(wall_ns, self.q, self.dq)
+        self.have_estimate = (self.estimator.estimate_into(wall_ns, self.q, self.dq)
+                              and self.estimator.tip_into(wall_ns, self.tip))
         # update
         st = self.state
         if st == State.INIT:
@@ -200,7 +204,7 @@ class ControlLoop:
             self.transition(State.ARMED, "trajectory finished")
             return self.zero
         self.trajectory.sample_into(t, self.ref)
-        res = self.controller.step(self.q, self.dq, self.ref)
+        res = self.controller.step(self.q, self.dq, self.ref, self.tip)
         if not (res.finite and np.isfinite(res.p_bar).all()):
             self.fault(Fault.NON_FINITE, "the controller produced a non-finite output")
             return self.zero

@@ -15,7 +15,7 @@ from functools import lru_cache
 
 import numpy as np
 
-CONTROLLER_NAMES = ("none", "AC", "ID")
+CONTROLLER_NAMES = ("none", "AC", "ID", "PID")
 # Default lifecycle vocabulary (the daemon's states as telemetry names them); the daemon passes
 # its own through CycleLayout (code = index). Names are matched case-insensitively.
 STATE_NAMES = ("DISARMED", "ARMED", "RUNNING", "FAULT", "ESTOP")

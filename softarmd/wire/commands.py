@@ -26,9 +26,9 @@ MAX_TRAJECTORY_DURATION_S = 3600.0
 MAX_REASON_CHARS = 500
 
 Speed = Literal["low", "high"]
-Controller = Literal["AC", "ID"]
+Controller = Literal["AC", "ID", "PID"]
 SPEEDS = ("low", "high")
-CONTROLLERS = ("AC", "ID")
+CONTROLLERS = ("AC", "ID", "PID")
 TRAJECTORIES = ("circle", "star", "waypoints")
 
 
