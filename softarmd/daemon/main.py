@@ -41,8 +41,8 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         cfg = load_config(args.config)
-        if args.can:
-            cfg = replace(cfg, can=replace(cfg.can, interface=args.can[0], channel=args.can[1]))
+        if args.can:  # validated like the file (udp_multicast only in a private netns)
+            cfg = cfg.with_overrides({"can": {"interface": args.can[0], "channel": args.can[1]}})
         if args.listen or args.connect:
             cfg = replace(cfg, zenoh=replace(cfg.zenoh, listen=tuple(args.listen or ()),
                                              connect=tuple(args.connect or ())))
