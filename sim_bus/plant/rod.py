@@ -1,0 +1,290 @@
+"""RodPlant: the arm as elastic rods (MuJoCo), a drop-in for `ArmPlant` (`Plant` protocol).
+
+Why MuJoCo: a compiled, well-kept rigid-body engine (recursive dynamics, implicit damping)
+steps this 16-link, 48-dof chain in microseconds, far inside the real-time budget of
+`softarm-sim`, whereas a hand-written rod integrator would be slower, unvalidated code of our
+own, and PyElastica (a Cosserat rod in numpy) needs sub-microsecond steps for a stiff silicone
+rod and runs far slower than real time. The model itself is in `rod_model.py`.
+
+State seen through the protocol: `q`, `dq` are PCC-equivalent bending vectors (u_i, v_i) fitted
+to each segment's end frames: the tangent (z axis) at the segment's end relative to the frame
+at its start gives theta_i (angle between them) and phi_i (direction), as an estimator that
+only sees the segment tips' orientations would. Twist and uneven curvature are not in q.
+A segment's end frame: position = the end of its last link; orientation = the last link's,
+turned on by half the last joint's relative rotation (the half link of rod beyond the last
+link's chord, the segment's local curvature extrapolated): exact on a PCC arc.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from sim_bus.plant.rod_model import PAYLOAD_FLOOR_KG, RodLayout, RodSettings, build
+from softarmd.model.params import ArmParams
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation vector of a rotation matrix (angles below pi)."""
+    c = max(-1.0, min(1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2))
+    a = math.acos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = math.sin(a)
+    return w * (0.5 if a < 1e-6 else a / (2 * s))
+
+
+def _expm(r: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    a = math.sqrt(float(r @ r))
+    K = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+    if a < 1e-8:
+        return np.eye(3) + K + 0.5 * K @ K
+    return np.eye(3) + math.sin(a) / a * K + (1 - math.cos(a)) / (a * a) * K @ K
+
+
+def _xyz_angles(R: np.ndarray) -> tuple[float, float, float]:
+    """(a, b, c) with R = Rx(a) Ry(b) Rz(c): the hinge angles of one rod joint."""
+    b = math.asin(max(-1.0, min(1.0, R[0, 2])))
+    return math.atan2(-R[1, 2], R[2, 2]), b, math.atan2(-R[0, 1], R[0, 0])
+
+
+def _bend_of_tangent(z: np.ndarray) -> tuple[float, float]:
+    """(u, v) = theta (cos phi, sin phi) of a unit tangent z in the segment's start frame."""
+    s = math.hypot(z[0], z[1])
+    th = math.atan2(s, z[2])
+    f = th / s if s > 1e-12 else 1.0
+    return f * z[0], f * z[1]
+
+
+def _pcc_rotation(u: float, v: float) -> np.ndarray:
+    """Relative rotation of a PCC segment with bending vector (u, v) (`softarmd.model.pcc`)."""
+    return _expm(np.array([-v, u, 0.0]))
+
+
+class RodPlant:
+    """The arm as n elastic rods; step() applies chamber pressures [bar]."""
+
+    def __init__(self, params: ArmParams, *, dt: float | None = None,
+                 settings: RodSettings | None = None) -> None:
+        self.params = params
+        s = settings or RodSettings()
+        self.settings = s
+        self.layout: RodLayout = build(params, s)
+        self.model = mujoco.MjModel.from_xml_string(self.layout.xml)
+        self.data = mujoco.MjData(self.model)
+        self.n, self.nq = params.n, 2 * params.n
+        self.dt = s.timestep_s if dt is None else float(dt)  # largest internal step [s]
+        self._h = self.dt
+        self._payload_id = self.model.body("payload").id
+        N = s.links
+        # body ids of each segment's last two links (end-frame extrapolation)
+        self._last = [1 + i * N + N - 1 for i in range(self.n)]
+        self._prev = [b - 1 for b in self._last]
+        self._l = self.layout.link_length_m
+        self.p = np.zeros(params.n_chambers)
+        J = self.n * N
+        self._m_local = np.zeros((J, 3))  # section moments at the joints [N m]
+        self._R_sec = np.zeros((J, 3, 3))
+        self._m_world = np.zeros((J, 3))
+        self._tau = np.zeros((J, 3))
+        self._R_rel = np.zeros((J, 3, 3))
+        self._rho = np.zeros((J, 3))
+        self._m_total = np.zeros((J, 3))
+        lay = self.layout
+        self._K = np.stack([lay.bend_stiffness, lay.bend_stiffness, lay.twist_stiffness], axis=1)
+        self._q, self._dq = np.zeros(self.nq), np.zeros(self.nq)
+        self._frames = np.zeros((self.n + 1, 4, 4))
+        self._omega = np.zeros((self.n + 1, 3))
+        self._fresh = False
+        self.t = 0.0
+        self.set_payload(params.payload_mass)
+        mujoco.mj_forward(self.model, self.data)
+
+    # ---- payload ------------------------------------------------------------------------
+
+    @property
+    def payload_kg(self) -> float:
+        m = float(self.model.body_mass[self._payload_id])
+        return 0.0 if m <= PAYLOAD_FLOOR_KG else m
+
+    def set_payload(self, kg: float) -> None:
+        if not (math.isfinite(kg) and 0 <= kg <= 1.0):
+            raise ValueError(f"payload: must be in [0, 1] kg, got {kg!r}")
+        self.model.body_mass[self._payload_id] = max(kg, PAYLOAD_FLOOR_KG)
+
+    # ---- state ----------------------------------------------------------------------------
+
+    def _joint_angles(self, q_uv: np.ndarray) -> np.ndarray:
+        """qpos that lays every segment on the PCC arc of the bending vectors q_uv."""
+        N, n = self.settings.links, self.n
+        qpos = np.zeros(self.model.nq)
+        for i in range(n):
+            u, v = q_uv[2 * i], q_uv[2 * i + 1]
+            sub = _pcc_rotation(u / N, v / N)
+            half = _pcc_rotation(u / (2 * N), v / (2 * N))
+            if i == 0:
+                first = half
+            else:
+                up, vp = q_uv[2 * i - 2], q_uv[2 * i - 1]
+                first = _pcc_rotation(up / (2 * N), vp / (2 * N)) @ half
+            for k in range(N):
+                qpos[3 * (i * N + k):3 * (i * N + k) + 3] = _xyz_angles(first if k == 0 else sub)
+        return qpos
+
+    def set_pcc(self, q_pcc: np.ndarray, dq_pcc: np.ndarray | None = None) -> None:
+        """Lay each segment on the arc of the paper's (phi, theta) configuration, untwisted."""
+        q_pcc = np.asarray(q_pcc, float)
+        dq_pcc = np.zeros(self.nq) if dq_pcc is None else np.asarray(dq_pcc, float)
+        phi, th = q_pcc[0::2], q_pcc[1::2]
+        uv = np.empty(self.nq)
+        uv[0::2], uv[1::2] = th * np.cos(phi), th * np.sin(phi)
+        duv = np.empty(self.nq)
+        duv[0::2] = dq_pcc[1::2] * np.cos(phi) - th * np.sin(phi) * dq_pcc[0::2]
+        duv[1::2] = dq_pcc[1::2] * np.sin(phi) + th * np.cos(phi) * dq_pcc[0::2]
+        d = self.data
+        mujoco.mj_resetData(self.model, d)
+        d.qpos[:] = self._joint_angles(uv)
+        eps = 1e-6
+        d.qvel[:] = (self._joint_angles(uv + eps * duv) - self._joint_angles(uv - eps * duv)) / (
+            2 * eps)
+        mujoco.mj_forward(self.model, d)
+        self._fresh = False
+
+    def _refresh(self) -> None:
+        """Frames, q and dq from MuJoCo's state (after a step, positions are a step behind)."""
+        if self._fresh:
+            return
+        m, d = self.model, self.data
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_comVel(m, d)
+        F = self._frames
+        F[0] = np.eye(4)
+        for i in range(self.n):
+            b, a = self._last[i], self._prev[i]
+            Rb = d.xmat[b].reshape(3, 3)
+            Ra = d.xmat[a].reshape(3, 3)
+            F[i + 1, :3, :3] = Rb @ _expm(0.5 * _rotvec(Ra.T @ Rb))
+            F[i + 1, :3, 3] = d.xpos[b] + self._l[i] * Rb[:, 2]
+            F[i + 1, 3] = (0.0, 0.0, 0.0, 1.0)
+            wb, wa = d.cvel[b, :3], d.cvel[a, :3]
+            self._omega[i + 1] = 1.5 * wb - 0.5 * wa
+        for i in range(self.n):
+            R0, R1 = F[i, :3, :3], F[i + 1, :3, :3]
+            z = R0.T @ R1[:, 2]
+            zdot = R0.T @ np.cross(self._omega[i + 1] - self._omega[i], R1[:, 2])
+            self._q[2 * i:2 * i + 2] = _bend_of_tangent(z)
+            eps = 1e-6
+            up, vp = _bend_of_tangent(z + eps * zdot)
+            um, vm = _bend_of_tangent(z - eps * zdot)
+            self._dq[2 * i:2 * i + 2] = (up - um) / (2 * eps), (vp - vm) / (2 * eps)
+        self._fresh = True
+
+    @property
+    def q(self) -> np.ndarray:
+        """PCC-equivalent bending vectors (u_i, v_i) fitted to the segment end frames."""
+        self._refresh()
+        return self._q
+
+    @property
+    def dq(self) -> np.ndarray:
+        self._refresh()
+        return self._dq
+
+    def pcc(self) -> tuple[np.ndarray, np.ndarray]:
+        """The fitted state in (phi, theta) coordinates (phi = 0 at the straight pose)."""
+        self._refresh()
+        q, dq = np.zeros(self.nq), np.zeros(self.nq)
+        for i in range(self.n):
+            u, v = self._q[2 * i:2 * i + 2]
+            du, dv = self._dq[2 * i:2 * i + 2]
+            th = math.hypot(u, v)
+            q[2 * i], q[2 * i + 1] = (math.atan2(v, u) if th > 0 else 0.0), th
+            if th > 1e-9:
+                dq[2 * i], dq[2 * i + 1] = (u * dv - v * du) / th**2, (u * du + v * dv) / th
+        return q, dq
+
+    # ---- stepping -------------------------------------------------------------------------
+
+    def step(self, pressures_bar: np.ndarray, duration_s: float) -> None:
+        """Hold the chamber pressures for `duration_s`, in equal steps of at most `dt`."""
+        np.copyto(self.p, pressures_bar)
+        m, d = self.model, self.data
+        np.matmul(self.layout.moment_map, self.p, out=self._m_local)
+        steps = max(1, math.ceil(duration_s / self.dt - 1e-9))
+        h = duration_s / steps
+        if h != self._h:
+            m.opt.timestep = h
+            self._h = h
+        for _ in range(steps):
+            mujoco.mj_step1(m, d)  # kinematics of the current state
+            self._apply_moments()
+            mujoco.mj_step2(m, d)
+        self.t += duration_s
+        self._fresh = False
+        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+            raise FloatingPointError("plant state became non-finite")
+
+    def _apply_moments(self) -> None:
+        """Joint torques of the section moments: tau = (R_sec M) . axis for each hinge.
+
+        M = chamber moment - K rho at each joint, rho the rotation vector of the joint's
+        relative rotation and K = diag(EI, EI, GJ) / length (the rod's elastic law, written in
+        the rotation vector: MuJoCo's hinge springs would act on the Rx Ry Rz angles, whose
+        third angle is not the twist and would twist the rod under pure bending). The section
+        frame R_sec is the mean of the two links' frames: for a moment about the joint's own
+        rotation axis (the PCC arc) it is exact, otherwise within 1 - cos(angle / 2).
+        """
+        d = self.data
+        xmat = d.xmat.reshape(-1, 3, 3)
+        Rp, Rc = xmat[:-2], xmat[1:-1]  # bodies: world, links..., payload
+        Rr = self._R_rel
+        np.einsum("kji,kjl->kil", Rp, Rc, out=Rr)
+        rho = self._rho
+        rho[:, 0] = Rr[:, 2, 1] - Rr[:, 1, 2]
+        rho[:, 1] = Rr[:, 0, 2] - Rr[:, 2, 0]
+        rho[:, 2] = Rr[:, 1, 0] - Rr[:, 0, 1]
+        cos_a = np.clip((Rr[:, 0, 0] + Rr[:, 1, 1] + Rr[:, 2, 2] - 1.0) * 0.5, -1.0, 1.0)
+        sin_2a = np.linalg.norm(rho, axis=1)  # 2 sin(angle)
+        a = np.arctan2(sin_2a * 0.5, cos_a)
+        rho *= np.where(a < 1e-6, 0.5, a / np.maximum(sin_2a, 1e-300))[:, None]
+        M = self._m_total
+        np.multiply(rho, self._K, out=M)
+        np.subtract(self._m_local, M, out=M)
+        np.add(Rp, Rc, out=self._R_sec)
+        np.einsum("kij,kj->ki", self._R_sec, M, out=self._m_world)
+        self._m_world *= 0.5
+        axes = d.xaxis.reshape(-1, 3, 3)
+        np.einsum("kdj,kj->kd", axes, self._m_world, out=self._tau)
+        d.qfrc_applied[:] = self._tau.reshape(-1)
+
+    def elastic_energy(self) -> float:
+        """1/2 rho^T K rho summed over the joints [J] (of the last computed kinematics)."""
+        d = self.data
+        xmat = d.xmat.reshape(-1, 3, 3)
+        total = 0.0
+        for k in range(self._K.shape[0]):
+            rho = _rotvec(xmat[k].T @ xmat[k + 1])
+            total += 0.5 * float(rho @ (self._K[k] * rho))
+        return total
+
+    # ---- outputs --------------------------------------------------------------------------
+
+    def frames_base(self) -> np.ndarray:
+        """(n+1, 4, 4) transforms of base and segment ends in the base frame."""
+        self._refresh()
+        return self._frames.copy()
+
+    def tip_base(self) -> np.ndarray:
+        self._refresh()
+        return self._frames[self.n, :3, 3].copy()
+
+    def energy(self) -> tuple[float, float, float]:
+        """(gravity, elastic, kinetic) energy [J] of the current state."""
+        m, d = self.model, self.data
+        mujoco.mj_forward(m, d)  # kinematics and mass matrix of the current state
+        mujoco.mj_energyPos(m, d)  # gravity only: the hinges carry no MuJoCo springs
+        mujoco.mj_energyVel(m, d)
+        return float(d.energy[0]), self.elastic_energy(), float(d.energy[1])

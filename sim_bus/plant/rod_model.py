@@ -1,0 +1,186 @@
+"""The rod arm's MuJoCo model: each segment an elastic rod cut into rigid links.
+
+Structure (deliberately not the controller's PCC Lagrangian):
+- segment i is `links` rigid links of length l_i = L_i / links, each a solid cylinder of mass
+  m_i / links (radius `radii_m[i]`) with its centre of mass at mid-link, so mass and rotational
+  inertia are spread along the segment and curvature is free to vary within it;
+- consecutive links are joined by three hinges (bend about the section's x, bend about y, twist
+  about z, in that order: R = Rx(a) Ry(b) Rz(c)), each a linear spring and damper; the first
+  joint of the arm sits at the clamped base;
+- the tip payload is a point mass at the end of the last link; gravity is `params.gravity` in
+  the base frame {S0} (the arm hangs: +9.81 along the straight arm's z); no contacts.
+
+Stiffness, from the PCC statics (`softarmd.model.dynamics`): a uniform moment m bends a PCC
+segment to theta = m / k_s; a rod of bending stiffness EI to theta = m L / EI. Hence
+EI_i = k_s,i L_i. A joint between two links of segment i spans one link length of rod
+(k = EI / l); the base joint spans half a link of segment 1 (k = 2 EI / l), and the joint
+between segments i and i+1 half a link of each (compliances in series:
+1 / k = l_i / (2 EI_i) + l_i+1 / (2 EI_i+1)). Under a uniform moment the joint angles are then
+exactly those of the chord polygon of the PCC arc (theta / links between links, half of it at
+each segment end); only the chords are shorter than the arc by (theta / links)^2 / 24.
+
+Damping: the PCC Rayleigh term 1/2 k_d |d(u, v)/dt|^2 is, for a rod with a uniform curvature
+rate, 1/2 c theta'^2 / L with c = k_d L, so every joint's damping is its stiffness times the
+segment's k_d / k_s (a boundary joint: the compliance-weighted mean of both segments' ratios).
+Torsion takes the same ratio.
+
+Torsion stiffness GJ = G pi r^4 / 2 with the silicone shear modulus `shear_modulus_pa`
+(0.15 MPa: platinum-cure silicones of the Ecoflex 00-50 / Dragon Skin 10 class have a Young's
+modulus of ~0.3-0.5 MPa and are nearly incompressible, G = E / 3). The chambers are ignored in
+J: the paper gives no section drawing, and the nominal bending stiffness implies E ~0.4-0.5 MPa
+for a solid section of the same radius, consistent with that G.
+
+Chamber moments: chamber j of segment i (angle psi_j from `chamber_angles`) at pressure p_j
+gives the moment m = G_i p_j (sin psi_j, -cos psi_j, 0) about the section's own axes (the axis
+perpendicular to the chamber direction; G_i the PCC actuator gain). It is uniform along the
+segment and carried by the sections, i.e. it is the joint torque on each bending hinge of the
+segment, so it turns with the section. Virtual work fixes its share of a boundary joint: the
+compliance-weighted mean of both segments' moments, and the whole of segment 1's at the base.
+That reproduces the PCC generalized force A(q) p: with (u, v) = theta (cos phi, sin phi), the
+relative rotation of a PCC segment is the rotation vector (-v, u, 0), whose work-conjugate
+moment (m_x, m_y) = (-f_v, f_u) for f = -G p_j (cos psi_j, sin psi_j).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_bus.plant.arm import SEGMENT_RADII_M
+from softarmd.model.params import ArmParams, chamber_angles
+
+# Silicone shear modulus [Pa] for the torsion stiffness (see the module docstring).
+SHEAR_MODULUS_PA = 0.15e6
+PAYLOAD_FLOOR_KG = 1e-9  # MuJoCo wants a positive mass on every body; 1 ng is no payload
+
+
+@dataclass(frozen=True)
+class RodSettings:
+    """Discretization and the rod's own material data (the PCC parameters carry the rest)."""
+
+    links: int = 8  # rigid links per segment
+    timestep_s: float = 1e-3  # largest internal integration step
+    shear_modulus_pa: float = SHEAR_MODULUS_PA
+    radii_m: tuple[float, ...] = SEGMENT_RADII_M  # per segment; the last repeats beyond
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.links, int) and 2 <= self.links <= 64):
+            raise ValueError(f"RodSettings.links: must be an int in [2, 64], got {self.links!r}")
+        if not (math.isfinite(self.timestep_s) and 1e-5 <= self.timestep_s <= 1e-2):
+            raise ValueError(f"RodSettings.timestep_s: must be in [1e-5, 1e-2], got "
+                             f"{self.timestep_s!r}")
+        if not (math.isfinite(self.shear_modulus_pa) and self.shear_modulus_pa > 0):
+            raise ValueError(f"RodSettings.shear_modulus_pa: must be > 0, got "
+                             f"{self.shear_modulus_pa!r}")
+        if not self.radii_m or not all(math.isfinite(r) and r > 0 for r in self.radii_m):
+            raise ValueError(f"RodSettings.radii_m: must be positive, got {self.radii_m!r}")
+
+    def radius(self, i: int) -> float:
+        return self.radii_m[min(i, len(self.radii_m) - 1)]
+
+
+@dataclass(frozen=True)
+class RodLayout:
+    """What the plant needs to know about the compiled model besides MuJoCo's own arrays.
+
+    Joints are numbered along the arm: joint k (k = 0 .. n * links - 1) sits at the base of
+    link k, with dofs 3k (bend x), 3k + 1 (bend y), 3k + 2 (twist).
+    """
+
+    n: int
+    links: int
+    link_length_m: np.ndarray  # (n,)
+    bend_stiffness: np.ndarray  # (n * links,) N m / rad per joint
+    twist_stiffness: np.ndarray
+    bend_damping: np.ndarray  # N m s / rad per joint
+    twist_damping: np.ndarray
+    moment_map: np.ndarray  # (n links, 3, chambers): section moment at each joint [N m / bar]
+    xml: str
+
+    def link(self, seg: int, k: int) -> int:
+        """Index of link k of segment seg (also its body id - 1 and its joint index)."""
+        return seg * self.links + k
+
+
+def build(params: ArmParams, settings: RodSettings | None = None) -> RodLayout:
+    """The MJCF text and the joint data for `params` (payload set later, at run time)."""
+    s = settings or RodSettings()
+    n, N = params.n, s.links
+    L = np.array([seg.length for seg in params.segments])
+    l = L / N
+    EI = np.array([seg.stiffness * seg.length for seg in params.segments])
+    r = np.array([s.radius(i) for i in range(n)])
+    GJ = s.shear_modulus_pa * math.pi * r**4 / 2
+    tau = np.array([seg.damping / seg.stiffness for seg in params.segments])
+    J = n * N
+    # compliance shares c[k, i] of segment i in joint k (rod length of i the joint spans / EI_i)
+    span = np.zeros((J, n))  # rod length [m] of segment i that joint k stands for
+    for i in range(n):
+        for k in range(N):
+            if k == 0:
+                span[i * N, i] += l[i] / 2
+                if i > 0:
+                    span[i * N, i - 1] += l[i - 1] / 2
+            else:
+                span[i * N + k, i] += l[i]
+    c_bend = span / EI
+    c_twist = span / GJ
+    k_bend = 1.0 / c_bend.sum(axis=1)
+    k_twist = 1.0 / c_twist.sum(axis=1)
+    share = c_bend * k_bend[:, None]  # rows sum to 1
+    share_t = c_twist * k_twist[:, None]
+    d_bend = k_bend * (share @ tau)
+    d_twist = k_twist * (share_t @ tau)
+    # section-frame moment at each joint per bar: the segment moments weighted by the shares
+    chambers = params.n_chambers
+    B = np.zeros((J, 3, chambers))
+    col = 0
+    for i, seg in enumerate(params.segments):
+        for psi in chamber_angles(seg.chambers):
+            B[:, 0, col] = share[:, i] * seg.actuator_gain * math.sin(psi)
+            B[:, 1, col] = -share[:, i] * seg.actuator_gain * math.cos(psi)
+            col += 1
+    xml = _mjcf(params, s, l, r, d_bend, d_twist)
+    return RodLayout(n, N, l, k_bend, k_twist, d_bend, d_twist, B, xml)
+
+
+def _mjcf(params: ArmParams, s: RodSettings, l: np.ndarray, r: np.ndarray,
+          d_bend: np.ndarray, d_twist: np.ndarray) -> str:
+    n, N = params.n, s.links
+    g = " ".join(f"{x!r}" for x in params.gravity)
+    body = []
+    close = []
+    for i, seg in enumerate(params.segments):
+        m = seg.mass / N
+        it = m * (r[i] ** 2 / 4 + l[i] ** 2 / 12)
+        ia = m * r[i] ** 2 / 2
+        for k in range(N):
+            j = i * N + k
+            pos = 0.0 if j == 0 else (l[i - 1] if k == 0 else l[i])
+            ind = "  " * (j + 2)
+            body.append(f'{ind}<body name="link{j}" pos="0 0 {pos:.17g}">')
+            for ax, name, dd in (("1 0 0", "bx", d_bend[j]), ("0 1 0", "by", d_bend[j]),
+                                 ("0 0 1", "tw", d_twist[j])):
+                body.append(f'{ind}  <joint name="{name}{j}" type="hinge" axis="{ax}" '
+                            f'damping="{dd:.17g}"/>')
+            body.append(f'{ind}  <inertial pos="0 0 {l[i] / 2:.17g}" mass="{m:.17g}" '
+                        f'diaginertia="{it:.17g} {it:.17g} {ia:.17g}"/>')
+            close.append(f"{ind}</body>")
+    ind = "  " * (n * N + 2)
+    body.append(f'{ind}<body name="payload" pos="0 0 {l[-1]:.17g}">')
+    body.append(f'{ind}  <inertial pos="0 0 0" mass="{PAYLOAD_FLOOR_KG!r}" '
+                f'diaginertia="1e-15 1e-15 1e-15"/>')
+    body.append(f"{ind}</body>")
+    return "\n".join([
+        '<mujoco model="softarm-rod">',
+        f'  <option timestep="{s.timestep_s!r}" gravity="{g}" integrator="implicitfast">',
+        '    <flag contact="disable" constraint="disable"/>',
+        "  </option>",
+        "  <worldbody>",
+        *body,
+        *reversed(close),
+        "  </worldbody>",
+        "</mujoco>",
+    ])
