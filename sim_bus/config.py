@@ -7,6 +7,7 @@ watchdog, step size, scheduled faults, its own Zenoh endpoints) is in an optiona
 
     payload_kg = 0.025            # true tip payload; default: the daemon's arm.payload_kg
     mismatch = true               # true parameters (sim_bus.plant.truth) instead of nominal
+    plant = "pcc"                 # arm model: "pcc" (the PCC Lagrangian) or "rod" (elastic rods)
     [mocap]                       # rate_hz, latency_s, position_noise_m, rotation_noise_rad,
                                   # dropout_prob, seed
     [valves]                      # tau_s, dead_time_s, supply_bar
@@ -27,6 +28,7 @@ from typing import Any
 
 from drivers.protocol import DEFAULT_WATCHDOG_S, MAX_WIRE_LIMIT_BAR
 from sim_bus.faults import FaultCommand, Status, fault_from_fields, is_number
+from sim_bus.plant import PLANT_KINDS
 from sim_bus.plant.mocap import MocapConfig
 from softarmd.daemon.config import ArmConfig, CanConfig, ConfigError, DaemonConfig, ZenohConfig
 
@@ -115,6 +117,7 @@ class SimConfig:
         listen=(), connect=("tcp/127.0.0.1:7447",)))
     payload_kg: float | None = None  # true payload; None = arm.payload_kg
     mismatch: bool = True
+    plant: str = "pcc"  # arm model, one of sim_bus.plant.PLANT_KINDS
     mocap: MocapConfig = field(default_factory=MocapConfig)
     valves: ValveSettings = field(default_factory=ValveSettings)
     node: NodeSettings = field(default_factory=NodeSettings)
@@ -136,6 +139,9 @@ class SimConfig:
                               f"got {self.arm.payload_kg!r}")
         if type(self.mismatch) is not bool:
             raise ConfigError(f"mismatch: expected true or false, got {self.mismatch!r}")
+        if self.plant not in PLANT_KINDS:
+            raise ConfigError(f"plant: must be one of {', '.join(PLANT_KINDS)}, got "
+                              f"{self.plant!r}")
         if not self.zenoh.connect and not self.zenoh.listen:
             raise ConfigError("zenoh: connect and listen are both empty: with multicast "
                               "scouting off nothing could reach the plant")
@@ -186,7 +192,7 @@ def _reachable(endpoint: str) -> str:
 
 _SECTIONS = {"mocap": MocapConfig, "valves": ValveSettings, "node": NodeSettings,
              "timing": TimingSettings}
-_TOP_KEYS = ("payload_kg", "mismatch", *_SECTIONS, "zenoh", "faults")
+_TOP_KEYS = ("payload_kg", "mismatch", "plant", *_SECTIONS, "zenoh", "faults")
 
 
 def _table(raw: Any, path: str) -> dict[str, Any]:
@@ -221,7 +227,7 @@ def parse_sim(data: dict[str, Any], daemon: DaemonConfig) -> SimConfig:
         raise ConfigError(f"{unknown[0]}: unknown key (expected one of: {', '.join(_TOP_KEYS)})")
     base = SimConfig.from_daemon(daemon)
     kwargs: dict[str, Any] = {}
-    for name in ("payload_kg", "mismatch"):
+    for name in ("payload_kg", "mismatch", "plant"):
         if name in data:
             kwargs[name] = data[name]
     for name, cls in _SECTIONS.items():

@@ -2,7 +2,8 @@
 
     softarm-sim --config /etc/softarm/softarm.toml [--sim-config sim.toml]
                 [--can socketcan:vcan0] [--connect tcp/127.0.0.1:7447] [--listen EP]
-                [--payload-g 25] [--mocap-rate-hz 120] [--duration S] [--status-every S]
+                [--payload-g 25] [--plant pcc|rod] [--mocap-rate-hz 120] [--duration S]
+                [--status-every S]
     softarm-sim fault NAME ['{"on": true}'] [--config FILE] [--connect EP] [--prefix P]
 
 The first form runs until SIGTERM/SIGINT (or --duration), then vents the valves, closes the
@@ -27,6 +28,7 @@ from typing import Any
 import can
 
 from sim_bus.config import SimConfig, load_sim_config
+from sim_bus.plant import PLANT_KINDS
 from softarmd.daemon.config import ConfigError, DaemonConfig, load_config
 from softarmd.wire.session import SessionError
 
@@ -67,6 +69,8 @@ def build_config(args: argparse.Namespace) -> SimConfig:
         cfg = replace(cfg, payload_kg=args.payload_g / 1000.0)
     if args.mocap_rate_hz is not None:
         cfg = replace(cfg, mocap=replace(cfg.mocap, rate_hz=args.mocap_rate_hz))
+    if args.plant is not None:
+        cfg = replace(cfg, plant=args.plant)
     return cfg
 
 
@@ -88,6 +92,9 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--payload-g", type=float, metavar="G", help="true tip payload [g]")
+    p.add_argument("--plant", choices=PLANT_KINDS,
+                   help="arm model: pcc (the PCC Lagrangian) or rod (elastic rods, MuJoCo); "
+                        "default: the sim TOML's plant, else pcc")
     p.add_argument("--mocap-rate-hz", type=float, metavar="HZ", help="mocap rate (default 120)")
     p.add_argument("--duration", type=float, metavar="S", help="exit 0 after S seconds")
     p.add_argument("--status-every", type=float, metavar="S",
@@ -186,7 +193,8 @@ def run_main(argv: Sequence[str]) -> int:
         _print_json({"event": "ready", "can": f"{cfg.can.interface}:{cfg.can.channel}",
                      "node_id": cfg.can.node_id, "prefix": cfg.zenoh.prefix,
                      "connect": list(cfg.zenoh.connect), "listen": list(cfg.zenoh.listen),
-                     "payload_kg": plant.payload_kg, "mocap_rate_hz": cfg.mocap.rate_hz})
+                     "payload_kg": plant.payload_kg, "mocap_rate_hz": cfg.mocap.rate_hz,
+                     "plant": cfg.plant})
         t_end = None if args.duration is None else time.monotonic() + args.duration
         t_status = None if args.status_every is None else time.monotonic() + args.status_every
         while not stop.is_set():

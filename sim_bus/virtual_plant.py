@@ -4,7 +4,8 @@
   recovery, feedback at 100 Hz, heartbeat at 20 Hz) on the configured python-can bus;
 - valves: the node's outputs drive `ValveBank` (dead time, first-order lag); the chamber
   pressures drive the arm and are what the node's feedback frames report;
-- arm: `ArmPlant` with the true parameters (`true_params(payload)`), one RK4 step per tick;
+- arm: the configured `plant` ("pcc": `ArmPlant`, one RK4 step per tick; "rod": `RodPlant`),
+  with the true parameters (`true_params(payload)`), used only through the `Plant` protocol;
 - mocap: `MocapModel` (rate, noise, latency, dropouts) captures base and segment tips in the
   world frame (base pose from the daemon's arm.base_to_world) and `MocapPublisher` puts them
   on Zenoh once their latency has elapsed, stamped with the CLOCK_REALTIME of the capture.
@@ -45,7 +46,7 @@ from sim_bus.faults import (
     Status,
 )
 from sim_bus.mocap_publisher import MocapPublisher
-from sim_bus.plant import ArmPlant, MocapModel, ValveBank, true_params
+from sim_bus.plant import MocapModel, Plant, ValveBank, make_plant, true_params
 from sim_bus.plant.mocap import MocapFrame
 from sim_bus.valve_node import ValveNode
 from softarmd.daemon.config import CanConfig, DaemonConfig, ZenohConfig
@@ -173,9 +174,10 @@ class VirtualPlant:
         self.step_s = cfg.timing.step_s
         self._step_ns = round(self.step_s * 1e9)
         self._max_catchup_ns = round(cfg.timing.max_catchup_s * 1e9)
-        self._plant = ArmPlant(params, dt=self.step_s)
+        # The PCC plant integrates one RK4 step per tick; the rod sub-steps on its own.
+        self._plant: Plant = make_plant(cfg.plant, params,
+                                        dt=self.step_s if cfg.plant == "pcc" else None)
         self._plant.set_payload(payload)
-        self._frames_fn = self._plant.library["frames"]
         self.n_chambers = params.n_chambers
         v = cfg.valves
         self._valves = ValveBank(self.n_chambers, tau_s=v.tau_s, dead_time_s=v.dead_time_s,
@@ -226,6 +228,7 @@ class VirtualPlant:
         nq = self._plant.nq
         self._snap_q, self._snap_dq = np.zeros(nq), np.zeros(nq)
         self._snap_p, self._snap_sp = np.zeros(self.n_chambers), np.zeros(self.n_chambers)
+        self._snap_frames = self._plant.frames_base()
         self._snap_t_s = 0.0
 
         self._apply_lock = threading.Lock()
@@ -487,11 +490,12 @@ class VirtualPlant:
         node.step(t_ns)
         p = self._valves.step(node.setpoints_bar)
         self._plant.step(p, self.step_s)
+        frames = self._plant.frames_base()
         node.send_feedback(p, t_ns)
         mocap = self._mocap
         if mocap.due(t_ns):
             self._captures += 1
-            mocap.capture(t_ns, self._plant.frames_base())
+            mocap.capture(t_ns, frames)
         for frame in mocap.deliver(t_ns):
             self._publish(frame)
         self._ticks += 1
@@ -505,6 +509,7 @@ class VirtualPlant:
         with self._snap_lock:
             np.copyto(self._snap_q, self._plant.q)
             np.copyto(self._snap_dq, self._plant.dq)
+            np.copyto(self._snap_frames, frames)
             np.copyto(self._snap_p, p)
             np.copyto(self._snap_sp, node.setpoints_bar)
             self._snap_t_s = t_s + self.step_s
@@ -576,9 +581,9 @@ class VirtualPlant:
 
     def body_poses_world(self) -> tuple[np.ndarray, np.ndarray]:
         """True (noise-free) world poses of base, seg1..segN: positions (nb, 3) m, quats (nb, 4)."""
-        q = self.true_q()
+        with self._snap_lock:
+            F = self._snap_frames.copy()
         nb = len(self.bodies)
-        F = np.array(self._frames_fn(q)).reshape(4, nb, 4).transpose(1, 0, 2)
         pos = F[:, :3, 3] @ self.base_rotation.T + self.base_position
         quat = np.array([quat_from_matrix(self.base_rotation @ F[b, :3, :3]) for b in range(nb)])
         return pos, quat

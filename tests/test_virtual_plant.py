@@ -236,10 +236,10 @@ def test_without_setpoints_the_node_stays_vented_and_the_arm_hangs_straight(make
     np.testing.assert_allclose(np.abs(quat[0]), [0, 1, 0, 0], atol=1e-2)  # base: z down
 
 
-@pytest.mark.parametrize("chamber", [0, 4])
-def test_setpoints_at_500_hz_make_pressures_follow_and_bend_the_arm_away(make_rig,
-                                                                         chamber: int) -> None:
-    r = make_rig(node=TOLERANT)
+@pytest.mark.parametrize(("chamber", "plant"), [(0, "pcc"), (4, "pcc"), (0, "rod"), (4, "rod")])
+def test_setpoints_at_500_hz_make_pressures_follow_and_bend_the_arm_away(make_rig, chamber: int,
+                                                                         plant: str) -> None:
+    r = make_rig(node=TOLERANT, plant=plant)
     w = r.writer(pressurize(chamber))
     wait_active(r, w)
     assert wait_until(lambda: abs(r.plant.chamber_pressures_bar()[chamber] - 0.6) < 0.01)
@@ -619,6 +619,7 @@ def test_plant_from_a_daemon_config_uses_its_base_pose_and_channel() -> None:
     ({"payload_kg": 2.0}, r"payload_kg: must be in \[0, 1\]"),
     ({"payload_kg": math.nan}, "payload_kg: expected a finite number"),
     ({"mismatch": "yes"}, "mismatch: expected true or false"),
+    ({"plant": "cosserat"}, "plant: must be one of pcc, rod"),
     ({"zenoh": ZenohConfig(connect=(), listen=())}, "connect and listen are both empty"),
     ({"faults": ("payload",)}, "expected ScheduledFault"),
 ])
@@ -644,6 +645,7 @@ def test_sim_toml_is_parsed_and_every_mistake_named(tmp_path: Path) -> None:
     path = tmp_path / "sim.toml"
     path.write_text("""
 payload_kg = 0.025
+plant = "rod"
 [mocap]
 rate_hz = 240.0
 dropout_prob = 0.0
@@ -666,6 +668,7 @@ kg = 0.0
 """)
     cfg = load_sim_config(DaemonConfig(), path)
     assert cfg.true_payload_kg == 0.025 and cfg.mocap.rate_hz == 240.0
+    assert cfg.plant == "rod" and load_sim_config(DaemonConfig()).plant == "pcc"
     assert cfg.mocap.latency_s == MocapConfig().latency_s  # untouched fields keep defaults
     assert cfg.valves.tau_s == 0.02 and cfg.timing.step_s == 0.0005
     assert cfg.zenoh.connect == ("tcp/127.0.0.1:7555",) and cfg.zenoh.listen == ()
@@ -675,6 +678,7 @@ kg = 0.0
     daemon = DaemonConfig()
     bad = [
         ({"colour": 1}, "colour: unknown key"),
+        ({"plant": "cosserat"}, "plant: must be one of pcc, rod"),
         ({"mocap": {"rate": 100}}, "mocap.rate: unknown key"),
         ({"mocap": {"rate_hz": -5}}, "mocap.rate_hz: must be in"),
         ({"valves": {"tau_s": "fast"}}, "valves.tau_s: expected a finite number"),
@@ -739,8 +743,9 @@ def _next_json(q: queue.Queue, event: str, timeout_s: float = 30.0) -> dict:
     raise AssertionError(f"no {event!r} line from softarm-sim")
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_process_publishes_answers_faults_and_exits_0_on_signal(tmp_path: Path, sig) -> None:
+@pytest.mark.parametrize(("sig", "plant"), [(signal.SIGTERM, "pcc"), (signal.SIGINT, "rod")])
+def test_process_publishes_answers_faults_and_exits_0_on_signal(tmp_path: Path, sig,
+                                                                plant: str) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
     daemon_toml = tmp_path / "softarm.toml"
     daemon_toml.write_text('[can]\nchannel = "in-process-only"\n')
@@ -749,12 +754,13 @@ def test_process_publishes_answers_faults_and_exits_0_on_signal(tmp_path: Path, 
     log = PoseLog(router, keys)
     proc = subprocess.Popen(
         [sys.executable, "-m", "sim_bus.main", "--config", str(daemon_toml), "--connect", ep,
-         "--payload-g", "25", "--duration", "60"],
+         "--payload-g", "25", "--duration", "60", "--plant", plant],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         lines = _lines(proc)
         ready = _next_json(lines, "ready")
         assert ready["payload_kg"] == 0.025 and ready["connect"] == [ep]
+        assert ready["plant"] == plant
         assert ready["can"] == "virtual:in-process-only"
         assert wait_until(lambda: log.count("seg2") >= 10, 10.0)
         reply = call_fault(router, keys.prefix, "status")
