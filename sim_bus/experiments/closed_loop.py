@@ -85,22 +85,6 @@ def _make_plant(kind: str, params: ArmParams):
     return make_plant(kind, params)
 
 
-def _tip_velocity(plant) -> np.ndarray:
-    """The plant's exact tip velocity (base frame), for "truth" runs."""
-    vel = getattr(plant, "tip_velocity_base", None)
-    if vel is not None:
-        return vel()
-    from softarmd.model import ArmModel
-
-    key = plant.params.key()
-    if key not in _truth_models:
-        _truth_models[key] = ArmModel(plant.params, coords="uv")
-    return _truth_models[key].jacobian(plant.q) @ plant.dq
-
-
-_truth_models: dict = {}
-
-
 def run(sc: Scenario, nominal: ArmParams | None = None, plant_params: ArmParams | None = None,
         controller: Controller | None = None) -> RunLog:
     nominal = nominal or ArmParams.paper()
@@ -145,7 +129,9 @@ def run(sc: Scenario, nominal: ArmParams | None = None, plant_params: ArmParams 
         if sc.state == "truth":
             np.copyto(q, plant.q)
             np.copyto(dq, plant.dq)
-            tip[:3], tip[3:] = plant.tip_base(), _tip_velocity(plant)
+            x_now = plant.tip_base()  # exact; the rate by a backward difference (any plant)
+            tip[3:] = 0.0 if k == 0 else (x_now - tip[:3]) / dt
+            tip[:3] = x_now
             have = True
         elif sc.state == "mocap_uv":
             have = est.estimate_bending_into(t_ns, q, dq)

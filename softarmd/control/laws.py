@@ -228,6 +228,9 @@ def _previewed(ref: ca.SX, h: ca.SX) -> ca.SX:
 
 IK_ITERATIONS = 2  # per cycle, warm-started from the last cycle's posture (the reference moves
 # a fraction of a millimetre per cycle, so two damped Gauss-Newton steps keep up with it)
+# Damping of the IK's pseudo-inverse [m]. Against the null-space pull it leaves a task-space
+# bias ~ IK_DAMPING^2 ik_null: 0.1 mm at the law's jac_damping (0.01), ~1 um here.
+IK_DAMPING = 1e-3
 
 
 def _static_pid(ex: ArmExpressions, sym: LawSymbols, layout: CoefficientLayout, x_d: ca.SX,
@@ -245,15 +248,15 @@ def _static_pid(ex: ArmExpressions, sym: LawSymbols, layout: CoefficientLayout, 
     integ, q_k = sym.w[0:3], sym.w[3:]
     tip_fk, q = ex.tip(), ex.q
     bend = ca.gradient(0.5 * sum(w for _, _, w in ex.bending), q)
-    jd, k_ik = _gain(g, "jac_damping"), _gain(g, "ik_null")
+    k_ik = _gain(g, "ik_null")
     for _ in range(IK_ITERATIONS):
         f_k, J_k = ca.substitute([tip_fk, J], [q], [q_k])
-        Jp_k = damped_pinv(J_k, jd)
+        Jp_k = damped_pinv(J_k, IK_DAMPING)
         N_k = ca.SX.eye(nq) - Jp_k @ J_k
         q_k = q_k + Jp_k @ (x_d - f_k) - N_k @ (k_ik * ca.substitute(bend, q, q_k))
     c1, c2 = ca.SX.sym("dq_r", nq), ca.SX.sym("ddq_r", nq)
     Y0 = ca.substitute(ex.regressor(c1, c2, layout), ca.vertcat(c1, c2, q, ex.dq),
-                       ca.vertcat(ca.SX.zeros(3 * nq), q_k))
+                       ca.vertcat(ca.SX.zeros(2 * nq), q_k, ca.SX.zeros(nq)))
     a_0 = sym.adapt[3 * r:4 * r]
     e, de = x_d - x, v_d - xdot
     force = _gain(g, "pid_Kp") * e + _gain(g, "pid_Ki") * integ + _gain(g, "pid_Kd") * de
