@@ -10,7 +10,11 @@ Choices that the paper leaves open:
   flat far beyond the 0.25 Hz of the fastest experiment, zero phase). phi is unwrapped first.
   The same filter smooths the pressures, so every signal has the same (zero) delay.
 - Pressures are the *measured* chamber pressures, not the setpoints: the valves lag the
-  setpoints by tens of ms, which would bias k_d (it is identified from a phase lag).
+  setpoints by tens of ms, which would bias k_d (it is identified from a phase lag). They are
+  the node's feedback as the daemon records it, so `softarm identify` shifts them back by half
+  a feedback period (`FEEDBACK_HOLD_S`).
+- The simulated experiments run through the daemon's own loop (`sim_loop.py`) with a pressure
+  program in place of the control law: q is the daemon's estimate at its cycle instants.
 - Rows: the theta equations of every sample; the phi equations only where theta_i >= 0.1 rad
   (phi is undefined at theta = 0 and its equation scales with theta), divided by theta_i so
   they weigh like the theta equations. Then each of the 2n equation kinds is weighted by the
@@ -33,16 +37,15 @@ import itertools
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 from scipy.signal import savgol_filter
 
-from sim_bus.experiments.closed_loop import BASE_POSITION, BASE_ROTATION
-from sim_bus.plant import ArmPlant, MocapConfig, MocapModel, ValveBank, true_params
-from softarmd.estimate import ConfigurationEstimator
+from drivers import protocol
+from sim_bus.plant import MocapConfig, true_params
 from softarmd.model import ArmModel, ArmParams, CoefficientLayout
 from softarmd.recording import CycleLayout, Recorder, read_log
 from softarmd.recording.layout import RUNNING_STATE
@@ -57,6 +60,10 @@ SETTLE_S = 1.0  # dropped at the start of every run
 ROW_RATE_HZ = 50.0
 THETA_MIN_RAD = 0.1  # phi equations below this bending are not used
 GAP_FACTOR = 5.0  # a time step this many times the median starts a new run
+# The daemon records the node's measured pressures as they arrive, at the node's feedback
+# rate (the DBC's cycle time), held between frames: on average half a feedback period older
+# than the cycle that records them. Without this shift k_d1 comes out ~11 % low.
+FEEDBACK_HOLD_S = protocol.layout().feedback_period_s / 2
 
 
 def sin2_pressures(t: float, amplitude_bar: float, period_s: float, chambers: int = 3
@@ -259,11 +266,12 @@ def simulate_experiments(amplitudes_bar: tuple[float, ...] = AMPLITUDES_BAR,
                          params: ArmParams | None = None, periods_per_run: float = PERIODS_PER_RUN,
                          mocap: MocapConfig | None = None, record_dir: Path | None = None,
                          progress=None) -> list[Run]:
-    """Run the sinusoidal experiments on the simulated arm (true parameters, valves, mocap and
-    the daemon's estimator at 500 Hz). With `record_dir` the cycles also go to an MCAP log
+    """Run the sinusoidal experiments through the daemon's loop (`sim_loop.py`) on the
+    simulated arm (true parameters, valves, mocap): the loop runs a pressure program instead
+    of a control law, so q is the daemon's estimate and the pressures are the node's measured
+    feedback, as in a recorded lab run. With `record_dir` the cycles also go to an MCAP log
     there, one recording with a 1 s time gap and an event before each experiment."""
     params = params or true_params()
-    plant = ArmPlant(params)
     n, nc = params.n, params.n_chambers
     rec = None
     queue_len = 8192
@@ -281,7 +289,7 @@ def simulate_experiments(amplitudes_bar: tuple[float, ...] = AMPLITUDES_BAR,
                 label = f"A={A:g} bar, T={T:g} s"
                 if rec is not None:
                     rec.event("experiment", label, {"amplitude_bar": A, "period_s": T})
-                run = _one_experiment(plant, params, A, T, periods_per_run * T,
+                run = _one_experiment(params, A, T, periods_per_run * T,
                                       mocap or MocapConfig(), label)
                 runs.append(run)
                 if rec is not None:
@@ -308,42 +316,79 @@ def simulate_experiments(amplitudes_bar: tuple[float, ...] = AMPLITUDES_BAR,
     return runs
 
 
-def _one_experiment(plant: ArmPlant, params: ArmParams, A: float, T: float, duration_s: float,
-                    mocap_cfg: MocapConfig, label: str) -> Run:
-    n, nc = params.n, params.n_chambers
-    plant.set_pcc(np.zeros(2 * n))
-    plant.t = 0.0
-    valves = ValveBank(nc, dt=CONTROL_DT_S)
-    mocap = MocapModel(mocap_cfg, BASE_ROTATION, BASE_POSITION)
-    est = ConfigurationEstimator(n)
-    steps = round(duration_s / CONTROL_DT_S)
-    t = np.arange(steps) * CONTROL_DT_S
-    q_log, q_true = np.full((steps, 2 * n), np.nan), np.zeros((steps, 2 * n))
-    p_cmd, p_meas = np.zeros((steps, nc)), np.zeros((steps, nc))
-    q, dq = np.zeros(2 * n), np.zeros(2 * n)
-    chambers = [s.chambers for s in params.segments]
-    held_prev = np.zeros(nc)
-    for k in range(steps):
-        tk = t[k]
-        t_ns = round(tk * 1e9)
-        if mocap.due(t_ns):
-            mocap.capture(t_ns, plant.frames_base())
-        for fr in mocap.deliver(t_ns):
-            est.add_sample(fr.quats_wxyz, fr.t_capture_ns)
-        if est.estimate_into(t_ns, q, dq):
-            q_log[k] = q
-        q_true[k] = plant.pcc()[0]
+@dataclass
+class _ProgramStep:
+    p_bar: np.ndarray
+    finite: bool = True
+    saturated: bool = False
+
+
+class PressureProgram:
+    """Stands where the loop's compiled controller stands and ignores the state: the chamber
+    pressures of one experiment, as a function of the time since the run command (the loop's
+    own clock and run start, bound with `bind`)."""
+
+    def __init__(self, params: ArmParams, amplitude_bar: float, period_s: float) -> None:
+        self.n, self.nq, self.n_chambers = params.n, 2 * params.n, params.n_chambers
+        self.r = CoefficientLayout.build(params.n).size
+        self.a_hat, self.b_hat, self.s = np.zeros(self.r), np.zeros(self.nq), np.zeros(self.nq)
+        self.gains = self.id_gains = None
+        self.chambers = [s.chambers for s in params.segments]
+        self.A, self.T = amplitude_bar, period_s
+        self._out = _ProgramStep(np.zeros(self.n_chambers))
+        self._loop = None
+
+    def bind(self, loop) -> None:
+        self._loop = loop
+
+    def select(self, law: str) -> None:
+        pass
+
+    def reset_adaptation(self) -> None:
+        pass
+
+    def step(self, *state) -> _ProgramStep:
+        lp = self._loop
+        t = (lp.clock() - lp.t0_ns) * 1e-9
         col = 0
-        for c in chambers:
-            p_cmd[k, col:col + c] = sin2_pressures(tk, A, T, c)
+        for c in self.chambers:
+            self._out.p_bar[col:col + c] = sin2_pressures(t, self.A, self.T, c)
             col += c
-        held = valves.step(p_cmd[k])
-        # The valve model holds each pressure for a cycle; a sensor sampled at t_k reads the
-        # pressure at that instant, between the value held before and the one held after.
-        p_meas[k] = 0.5 * (held_prev + held)
-        held_prev[:] = held
-        plant.step(held, CONTROL_DT_S)
-    return Run(t, q_log, p_meas, label, p_cmd, q_true)
+        return self._out
+
+
+def _one_experiment(params: ArmParams, A: float, T: float, duration_s: float,
+                    mocap_cfg: MocapConfig, label: str) -> Run:
+    from sim_bus.experiments.sim_loop import SimLoop, make_plant, run_log
+    from softarmd.daemon.config import DaemonConfig
+    from softarmd.trajectory import Trajectory
+
+    cfg = DaemonConfig.default()
+    cfg = replace(cfg, loop=replace(cfg.loop, rate_hz=1.0 / CONTROL_DT_S))
+    program = PressureProgram(params, A, T)
+    sim = SimLoop(cfg, make_plant("pcc", params), controller=program, mocap=mocap_cfg,
+                  capacity_s=duration_s + 3.0)
+    program.bind(sim.loop)
+    sim.start()
+    reply = sim.arm()
+    if not reply.ok:
+        raise RuntimeError(f"{label}: simulated daemon refused arm: {reply.reason}")
+    # The reference is irrelevant to the program: the straight pose for the whole run.
+    k = round(duration_s / CONTROL_DT_S) + 1
+    straight = np.tile(sim.loop.R_wb @ np.array([0.0, 0.0, sum(g.length for g in params.segments)])
+                       + sim.loop.p_wb, (k, 1))
+    hold = Trajectory("identify", CONTROL_DT_S, straight, np.zeros((k, 3)), np.zeros((k, 3)),
+                      0.0)
+    t_run = sim.now_ns
+    reply = sim.run(hold, label)
+    if not reply.ok:
+        raise RuntimeError(f"{label}: simulated daemon refused run: {reply.reason}")
+    end = sim.until_finished(duration_s + 1.0)
+    sim.finish()
+    log = run_log(sim, t_run, 0.0, end)
+    if log.end_state != "ARMED":
+        raise RuntimeError(f"{label}: the loop ended {log.end_state} {log.faults}")
+    return Run(log.t, log.q, log.p_meas, label, log.p_cmd)
 
 
 # -- report ---------------------------------------------------------------------------------------
@@ -376,8 +421,6 @@ def validation_figure(runs: list[Run], ident: Identification, params: ArmParams,
     run = next((r for r in runs if r.label == which), None)
     if run is None:
         return None
-    from dataclasses import replace
-
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -428,7 +471,7 @@ def main(log: Path | str | None = None, out_dir: Path | str = Path("runs/identif
                                                              flush=True))
         # Identify from what was recorded, as from a real run; a1 and the actuator gains are
         # the plant's (measured, in the paper: weighed, measured, calibrated).
-        ident = identify_from_mcap(log_dir, truth)
+        ident = identify_from_mcap(log_dir, truth, pressure_delay_s=FEEDBACK_HOLD_S)
         print(f"\nidentified from {log_dir} (9 sinusoidal experiments, measured pressures):")
         print(format_table(ident, truth))
         worst = max(abs(ident.a2[k] - ref) / ref for k, ref in enumerate(
@@ -438,7 +481,7 @@ def main(log: Path | str | None = None, out_dir: Path | str = Path("runs/identif
         params = truth
     else:
         params = ArmParams.paper()
-        ident = identify_from_mcap(log, params)
+        ident = identify_from_mcap(log, params, pressure_delay_s=FEEDBACK_HOLD_S)
         print(f"identified from {log} (masses, lengths, actuator gains: the paper's arm):")
         print(format_table(ident, params, "paper"))
         runs = runs_from_mcap(log)

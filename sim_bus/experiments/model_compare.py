@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_bus.experiments.closed_loop import BASE_POSITION, BASE_ROTATION
+from sim_bus.experiments.sim_loop import BASE_POSITION, BASE_ROTATION
 from sim_bus.plant import ArmPlant, ValveBank, true_params
 from softarmd.model import ArmParams
 

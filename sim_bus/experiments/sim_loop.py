@@ -273,6 +273,7 @@ class RunLog:
     a_hat: np.ndarray
     path_start_s: float
     x_meas: np.ndarray | None = None  # the mocap's tip, as the loop recorded it
+    q: np.ndarray | None = None  # the loop's configuration estimate
     saturated: np.ndarray | None = None  # per cycle: some chamber at the ceiling
     end_state: str = ""
     faults: list[str] = field(default_factory=list)
@@ -356,6 +357,7 @@ def run_log(sim: SimLoop, t_run_ns: int, path_start_s: float, end: State) -> Run
     return RunLog(t=(c["t_mono_ns"][sel] - t_run_ns) * 1e-9, x=sim.tip_true[idx],
                   x_d=c["x_d"][sel], p_cmd=p_cmd, p_meas=c["pressure_meas_bar"][sel],
                   a_hat=c["a_hat"][sel], path_start_s=path_start_s, x_meas=c["x"][sel],
+                  q=c["q"][sel],
                   saturated=(p_cmd >= p_max - SATURATION_TOL_BAR).any(axis=1).astype(float),
                   end_state=end.name, faults=_fault_list(sim.loop))
 
