@@ -133,6 +133,7 @@ class SimMocap:
         self._seq = np.full(n_bodies, -1, dtype=np.int64)
         self._rx_mono_ns = np.zeros(n_bodies, dtype=np.int64)
         self.frames = 0
+        self.last_frame = None  # the latest delivered MocapFrame
 
     def tick(self, now_ns: int, frames_base) -> None:
         """Capture the plant's bodies if a sample is due, deliver what has arrived by now_ns.
@@ -147,6 +148,7 @@ class SimMocap:
             self._seq[:] = self.frames
             self._rx_mono_ns[:] = fr.t_deliver_ns
             self.frames += 1
+            self.last_frame = fr
 
     def read_into(self, out_pos: np.ndarray, out_quat: np.ndarray, out_t_ns: np.ndarray,
                   out_seq: np.ndarray, *, out_rx_mono_ns: np.ndarray | None = None,
