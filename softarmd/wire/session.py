@@ -13,8 +13,9 @@ from typing import Any
 import zenoh
 
 MODES = ("peer", "router", "client")
-# <protocol>/<address>[?<metadata>][#<config>], e.g. tcp/127.0.0.1:7447
-_ENDPOINT_RE = re.compile(r"^[a-z][a-z0-9\-]*/[^\s/][^\s]*$")
+# <protocol>/<address>[?<metadata>][#<config>], e.g. tcp/127.0.0.1:7447; a Unix socket's
+# address is its absolute path (unixsock-stream//run/softarm/zenoh.sock).
+_ENDPOINT_RE = re.compile(r"^(?:unixsock-stream//|[a-z][a-z0-9\-]*/[^\s/])[^\s]*$")
 
 
 def config_path(name: str) -> Path:

@@ -47,6 +47,7 @@ from softarmd.wire.rpc import CommandClient, NoReplyError
 from softarmd.wire.session import open_session
 
 from .conftest import in_vcan_guest as in_guest
+from .netns_bus import NetnsBus, unix_endpoint
 
 REPO = Path(__file__).resolve().parents[2]
 NODE_ID = 1
@@ -260,16 +261,16 @@ class ChildProcess:
             t.join(timeout_s)
 
 
-def daemon_argv(config: Path, channel: str, listen: str, record_dir: Path) -> list[str]:
+def daemon_argv(config: Path, can_spec: str, listen: str, record_dir: Path) -> list[str]:
     return [sys.executable, "-m", "softarmd.daemon.main", "--config", str(config),
-            "--can", f"socketcan:{channel}", "--listen", listen,
+            "--can", can_spec, "--listen", listen,
             "--record-dir", str(record_dir)]
 
 
-def plant_argv(config: Path, sim_config: Path, channel: str, connect: str,
+def plant_argv(config: Path, sim_config: Path, can_spec: str, connect: str,
                payload_g: float, mocap_rate_hz: float | None = None) -> list[str]:
     argv = [sys.executable, "-m", "sim_bus.main", "--config", str(config),
-            "--sim-config", str(sim_config), "--can", f"socketcan:{channel}",
+            "--sim-config", str(sim_config), "--can", can_spec,
             "--connect", connect, "--payload-g", repr(float(payload_g))]
     if mocap_rate_hz is not None:
         argv += ["--mocap-rate-hz", repr(float(mocap_rate_hz))]
@@ -522,7 +523,9 @@ class Rig:
     """One daemon and one plant process on SocketCAN and loopback Zenoh, and the test's views.
 
     Each daemon start records into its own directory (`recordings[i]`), so one run's log is
-    never mixed with the next one's.
+    never mixed with the next one's. With `netns` both children run inside that private
+    network namespace on its udp_multicast bus (`channel` is then its group), Zenoh on a Unix
+    socket the test reaches from outside, and there is no `CanMonitor` (netns_bus.py).
     """
 
     channel: str
@@ -533,12 +536,18 @@ class Rig:
     prefix: str
     payload_g: float = 0.0
     daemon_overrides: dict[str, Any] = field(default_factory=dict)
+    netns: NetnsBus | None = None
 
     def __post_init__(self) -> None:
         self.keys = WireKeys(self.prefix)
-        self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.workdir.mkdir(parents=True, exist_ok=True)
+        if self.netns is None:
+            self.port = free_port()
+            self.endpoint = f"tcp/127.0.0.1:{self.port}"
+            self.can_spec = f"socketcan:{self.channel}"
+        else:
+            self.endpoint = unix_endpoint(self.workdir / "zenoh.sock")
+            self.can_spec = self.netns.can_spec
         self.config_path = self.workdir / "softarm.toml"
         self.sim_path = self.workdir / "sim.toml"
         self.config = daemon_config(channel=self.channel, listen=self.endpoint,
@@ -560,11 +569,13 @@ class Rig:
     def start(self) -> Rig:
         """Both processes at once (the plant's peer keeps retrying until the daemon listens),
         then the test's views; returns once the daemon sees mocap and the node's heartbeat."""
-        self.monitor = CanMonitor(self.channel)
+        if self.netns is None:
+            self.monitor = CanMonitor(self.channel)
         self._spawn_daemon()
         self.plant = ChildProcess(
-            "plant", plant_argv(self.config_path, self.sim_path, self.channel, self.endpoint,
-                                self.payload_g, self.timing.mocap_rate_hz), self.log_dir)
+            "plant", self._argv(plant_argv(self.config_path, self.sim_path, self.can_spec,
+                                           self.endpoint, self.payload_g,
+                                           self.timing.mocap_rate_hz)), self.log_dir)
         self._await_daemon()
         if self.plant.wait_line(lambda ln: '"event":"ready"' in ln, self.io_timeout_s,
                                 stream="out") is None:
@@ -581,8 +592,12 @@ class Rig:
         n = len(self.recordings) + 1
         self.recordings.append(self.workdir / f"recording{n}")
         self.daemon = ChildProcess(f"daemon{n}",
-                                   daemon_argv(self.config_path, self.channel, self.endpoint,
-                                               self.record_dir), self.log_dir)
+                                   self._argv(daemon_argv(self.config_path, self.can_spec,
+                                                          self.endpoint, self.record_dir)),
+                                   self.log_dir)
+
+    def _argv(self, argv: list[str]) -> list[str]:
+        return argv if self.netns is None else self.netns.wrap(argv)
 
     def _await_daemon(self) -> None:
         """Waits for the daemon's 'running at' log line, then opens the test's session."""
