@@ -359,7 +359,8 @@ class PressureProgram:
 
 def _one_experiment(params: ArmParams, A: float, T: float, duration_s: float,
                     mocap_cfg: MocapConfig, label: str) -> Run:
-    from sim_bus.experiments.sim_loop import SimLoop, make_plant, run_log
+    from sim_bus.experiments.sim_loop import SimLoop, run_log
+    from sim_bus.plant import make_plant
     from softarmd.daemon.config import DaemonConfig
     from softarmd.trajectory import Trajectory
 

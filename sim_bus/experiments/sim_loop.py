@@ -21,7 +21,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from sim_bus.experiments.sim_devices import SimMocap, SimValves
-from sim_bus.plant import MocapConfig, MocapModel, true_params
+from sim_bus.plant import PLANT_KINDS, MocapConfig, MocapModel, make_plant, true_params
 from softarmd.control import Controller
 from softarmd.daemon.commands import _arm, _select
 from softarmd.daemon.config import DaemonConfig
@@ -37,7 +37,6 @@ from softarmd.wire.commands import Reply
 
 T0_NS = 10**12  # simulated CLOCK_MONOTONIC at the first cycle
 WALL_OFFSET_NS = 1_700_000_000 * 10**9  # simulated CLOCK_REALTIME - CLOCK_MONOTONIC
-PLANT_KINDS = ("pcc", "rod")
 ARM_TIMEOUT_S = 1.0  # mocap and the node's heartbeat must be live by then
 FINISH_MARGIN_S = 2.0  # past the trajectory's duration, a run that did not end is an error
 SATURATION_TOL_BAR = 1e-6
@@ -46,22 +45,6 @@ SATURATION_TOL_BAR = 1e-6
 _DEFAULT_POSE = DaemonConfig.default().arm.base_to_world
 BASE_ROTATION = matrix_from_quat(np.asarray(_DEFAULT_POSE.quaternion_wxyz, float))
 BASE_POSITION = np.asarray(_DEFAULT_POSE.position, float)
-
-
-def make_plant(kind: str, params: ArmParams, dt: float = 1e-3):
-    """The simulated arm of `kind` ("pcc": the model's Lagrangian, "rod": an independent
-    rod model) with `params` (true parameters, payload included)."""
-    try:
-        from sim_bus.plant import make_plant as factory
-    except ImportError:  # before the plant factory exists: the PCC plant only
-        factory = None
-    if factory is not None:
-        return factory(kind, params, dt=dt)
-    if kind != "pcc":
-        raise ValueError(f"plant: {kind!r} is not available here (only 'pcc')")
-    from sim_bus.plant import ArmPlant
-
-    return ArmPlant(params, dt=dt)
 
 
 class SimClock:

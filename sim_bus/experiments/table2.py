@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sim_bus.plant import PLANT_KINDS as PLANTS
 from softarmd.daemon.loop import LAW_OF
 
 # Reproduction targets per plant. PCC (the paper's): AC's mean error at most 0.62 x ID's in
@@ -29,7 +30,6 @@ AC_MEAN_MAX_CM = {"pcc": {"circle": 0.5, "star": 1.5}, "rod": {"circle": 0.3, "s
 AC_SATURATED_MAX = {"pcc": 1.0, "rod": 0.05}
 PRESSURE_MAX_BAR = 1.2
 
-PLANTS = ("pcc", "rod")
 TRAJECTORIES = ("circle", "star")
 CONTROLLERS = tuple(LAW_OF)  # AC, ID and whatever else the daemon can run
 LOADS_G = (0, 12, 25)

@@ -15,9 +15,8 @@ import json
 import sys
 from pathlib import Path
 
+from sim_bus.plant import PLANT_KINDS as PLANTS
 from softarmd.daemon.loop import LAW_OF
-
-PLANTS = ("pcc", "rod")  # sim_bus.experiments.sim_loop.PLANT_KINDS, without importing the plant
 
 
 def _table2(args: argparse.Namespace) -> int:
