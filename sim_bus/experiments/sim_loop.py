@@ -351,12 +351,14 @@ def _fault_list(lp: ControlLoop) -> list[str]:
     return fault_names(int(lp.faults))
 
 
-def reference_tracking(name: str, speed: str, rate_hz: float,
-                       payload_change: tuple[float, float] | None = None) -> dict[str, float]:
-    """The offline figure of a vcan tracking case: the daemon's loop on the simulated PCC
-    plant, same trajectory, controller (the default), valves, mocap and loop rate."""
+def reference_tracking(name: str, rate_hz: float,
+                       payload_change: tuple[float, float] | None = None, *,
+                       speed: str = "high", plant: str = "pcc") -> dict[str, float]:
+    """The offline figure of a vcan tracking case (the inputs and outputs of
+    tests/integration/tracking_cases.py `offline_tracking`): the daemon's loop on the simulated
+    plant, same trajectory, default controller, valves, mocap and loop rate."""
     log = run(Scenario(paper_trajectory(name, speed), rate_hz=rate_hz,
-                       payload_change=payload_change))
+                       payload_change=payload_change, plant=plant))
     if log.end_state != State.ARMED.name:
         raise RuntimeError(f"reference run of {name}-{speed} ended {log.end_state} "
                            f"{log.faults}")
