@@ -19,10 +19,19 @@ actuation effects).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from sim_bus.plant import ArmPlant, MocapConfig, MocapModel, ValveBank, true_params
+from sim_bus.plant import (
+    PLANT_KINDS,
+    ArmPlant,
+    MocapConfig,
+    MocapModel,
+    ValveBank,
+    make_plant,
+    true_params,
+)
 from softarmd.control import Controller
 from softarmd.estimate import ConfigurationEstimator
 from softarmd.model import ArmParams
@@ -72,17 +81,10 @@ class Scenario:
     plant: str = "pcc"  # "pcc" or "rod"
 
 
-PLANTS = ("pcc", "rod")
-
-
 def _make_plant(kind: str, params: ArmParams):
-    if kind not in PLANTS:
-        raise ValueError(f"Scenario.plant: must be one of {PLANTS}, got {kind!r}")
-    if kind == "pcc":
-        return ArmPlant(params)
-    from sim_bus.plant import make_plant  # the rod model and its engine load only when asked
-
-    return make_plant(kind, params)
+    if kind not in PLANT_KINDS:
+        raise ValueError(f"Scenario.plant: must be one of {PLANT_KINDS}, got {kind!r}")
+    return ArmPlant(params) if kind == "pcc" else make_plant(kind, params)
 
 
 def run(sc: Scenario, nominal: ArmParams | None = None, plant_params: ArmParams | None = None,
@@ -155,3 +157,122 @@ def run(sc: Scenario, nominal: ArmParams | None = None, plant_params: ArmParams 
             r += 1
     return RunLog(log_t[:r], log_x[:r], log_xd[:r], log_p[:r], log_pm[:r], log_a[:r],
                   sc.trajectory.path_start_s, saturated=log_sat[:r])
+
+
+# -- figures from the command line -------------------------------------------------------------
+CELL_TRAJECTORIES, CELL_LOADS_G, CELL_SPEEDS = ("circle", "star"), (0, 12, 25), ("low", "high")
+RECOVERY_WINDOW_S = 0.5  # error averaged over this window when judging a payload recovery
+
+
+def _cell(args: tuple) -> dict:
+    from softarmd.control import StaticPidGains
+    from softarmd.trajectory import paper_trajectory
+
+    plant, ctl, traj, load_g, speed, tip_source, pid = args
+    c = Controller(ArmParams.paper(), tip_source=tip_source,
+                   pid_gains=StaticPidGains(**pid) if pid else None)
+    log = run(Scenario(paper_trajectory(traj, speed), controller=ctl, payload_kg=load_g / 1000,
+                       plant=plant), controller=c)
+    return {"plant": plant, "controller": ctl, "trajectory": traj, "load_g": load_g,
+            "speed": speed, "tip": tip_source, **{k: round(v, 4) for k, v in
+                                                   log.tracking().items()}}
+
+
+def payload_step(plant: str = "rod", change_after_s: float = 15.0, load_g: float = 25.0,
+                 tip_source: str = "measured") -> dict:
+    """AC on the slow circle, payload 0 -> load_g once change_after_s of the path has run.
+
+    steady: mean error over the 5 s before the change; recovery_s: time after the change from
+    which the error (mean over RECOVERY_WINDOW_S windows) stays within 1.5x steady."""
+    from softarmd.trajectory import paper_trajectory
+
+    traj = paper_trajectory("circle", "low")
+    t_change = traj.path_start_s + change_after_s
+    c = Controller(ArmParams.paper(), tip_source=tip_source)
+    log = run(Scenario(traj, controller="AC", plant=plant,
+                       payload_change=(t_change, load_g / 1000), log_every=1), controller=c)
+    err = np.linalg.norm(log.x - log.x_d, axis=1) * 100.0
+    steady = float(err[(log.t >= t_change - 5.0) & (log.t < t_change)].mean())
+    w = max(1, round(RECOVERY_WINDOW_S / (log.t[1] - log.t[0])))
+    after = np.flatnonzero(log.t >= t_change)
+    smooth = np.convolve(err, np.ones(w) / w, mode="full")[w - 1:len(err) + w - 1]
+    bad = after[smooth[after] > 1.5 * steady]
+    last_bad = log.t[bad[-1]] if bad.size else t_change
+    return {"plant": plant, "steady_cm": round(steady, 4),
+            "peak_cm": round(float(err[after].max()), 4),
+            "recovery_s": round(float(last_bad - t_change), 3),
+            "end_s": round(float(log.t[-1] - t_change), 1)}
+
+
+def tune_baseline(grid: dict[str, tuple[float, ...]], plant: str = "rod", workers: int = 2,
+                  base: dict | None = None) -> list[dict]:
+    """The baseline's gain search: every combination of `grid` (StaticPidGains fields) on the
+    one tuning cell (circle, low speed, 0 g), sorted by mean error."""
+    import itertools
+    from concurrent.futures import ProcessPoolExecutor
+
+    names = list(grid)
+    combos = [{**(base or {}), **dict(zip(names, vals, strict=True))}
+              for vals in itertools.product(*grid.values())]
+    cells = [(plant, "PID", "circle", 0, "low", "measured", pid) for pid in combos]
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        rows = [{**pid, **r} for pid, r in zip(combos, pool.map(_cell, cells), strict=True)]
+    return sorted(rows, key=lambda r: r["mean_error_cm"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Every Table II cell for AC, ID and the baseline on one plant, in this module's loop:
+    python -m sim_bus.experiments.closed_loop --plant rod [--tip model] [--json PATH]"""
+    import argparse
+    import json
+    from concurrent.futures import ProcessPoolExecutor
+
+    ap = argparse.ArgumentParser(prog="python -m sim_bus.experiments.closed_loop")
+    ap.add_argument("--plant", choices=PLANT_KINDS, default="pcc")
+    ap.add_argument("--controllers", default="AC,ID,PID")
+    ap.add_argument("--tip", choices=("measured", "model"), default="measured")
+    ap.add_argument("--trajectories", default=",".join(CELL_TRAJECTORIES))
+    ap.add_argument("--speeds", default=",".join(CELL_SPEEDS))
+    ap.add_argument("--loads", default=",".join(map(str, CELL_LOADS_G)))
+    ap.add_argument("--pid", default="", help="baseline gains, e.g. Kp=2,Ki=10")
+    ap.add_argument("--payload-step", action="store_true", help="only the 0 -> 25 g step")
+    ap.add_argument("--tune", default="", help="baseline search, e.g. 'Kp=2:5:10;Ki=10:50'")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--json", default="")
+    a = ap.parse_args(argv)
+    if a.payload_step:
+        print(json.dumps(payload_step(a.plant, tip_source=a.tip)))
+        return 0
+    pid = {k: float(v) for k, v in (kv.split("=") for kv in a.pid.split(",") if kv)}
+    if a.tune:
+        grid = {k: tuple(float(x) for x in v.split(":"))
+                for k, v in (kv.split("=") for kv in a.tune.split(";") if kv)}
+        for r in tune_baseline(grid, a.plant, a.workers, pid):
+            print(json.dumps(r))
+        return 0
+    cells = [(a.plant, ctl, traj, int(load), speed, a.tip, pid)
+             for traj in a.trajectories.split(",") for load in a.loads.split(",")
+             for speed in a.speeds.split(",") for ctl in a.controllers.split(",")]
+    with ProcessPoolExecutor(max_workers=a.workers) as pool:
+        rows = list(pool.map(_cell, cells))
+    by = {(r["trajectory"], r["load_g"], r["speed"], r["controller"]): r for r in rows}
+    ctls = a.controllers.split(",")
+    print(f"plant {a.plant}, tip {a.tip}: mean / max error [cm], saturated [%], p_max [bar]")
+    print(f"{'cell':18} | " + " | ".join(f"{c:>3}  mean   max  sat%  pmax" for c in ctls))
+    for traj in a.trajectories.split(","):
+        for load in a.loads.split(","):
+            for speed in a.speeds.split(","):
+                cols = []
+                for c in ctls:
+                    r = by[(traj, int(load), speed, c)]
+                    cols.append(f"     {r['mean_error_cm']:5.3f} {r['max_error_cm']:5.2f} "
+                                f"{100 * r['saturated_fraction']:5.1f} "
+                                f"{r['max_pressure_bar']:5.2f}")
+                print(f"{traj:6} {load:>2} g {speed:5} | " + " | ".join(cols))
+    if a.json:
+        Path(a.json).write_text(json.dumps({"rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
