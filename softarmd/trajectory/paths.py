@@ -37,6 +37,7 @@ CIRCLE_LAPS = 2
 STAR_RADIUS_M = 0.14
 BOWL = (0.262, 2.3)  # z(r) = -(BOWL[0] - BOWL[1] r^2)
 APPROACH_SPEED_M_S = 0.02
+APPROACH_HOLD_S = 1.0  # at rest before and after the approach line
 
 
 def bowl_z(r: np.ndarray | float) -> np.ndarray | float:
@@ -57,6 +58,22 @@ class Trajectory:
 
     def __post_init__(self) -> None:
         self.table = np.ascontiguousarray(np.hstack([self.x, self.v, self.a]))
+
+    @classmethod
+    def from_table(cls, name: str, dt: float, table: np.ndarray, path_start_s: float,
+                   frame: str = "world") -> Trajectory:
+        """A trajectory whose x, v, a are views of `table` (N, 9): nothing is copied."""
+        traj = cls.__new__(cls)
+        traj.name, traj.dt, traj.path_start_s, traj.frame = name, dt, path_start_s, frame
+        traj.table = table
+        traj.x, traj.v, traj.a = table[:, 0:3], table[:, 3:6], table[:, 6:9]
+        return traj
+
+    def __reduce__(self):
+        # Only the table crosses a process boundary (x, v, a are rebuilt as its views): half
+        # the bytes of pickling the fields, and one copy on the receiving side.
+        return (Trajectory.from_table,
+                (self.name, self.dt, self.table, self.path_start_s, self.frame))
 
     @property
     def duration_s(self) -> float:
@@ -112,10 +129,19 @@ def _assemble(name: str, pieces: list[np.ndarray], dt: float, path_start_s: floa
     return Trajectory(name, dt, x, v, a, path_start_s)
 
 
-def _approach(start: np.ndarray, target: np.ndarray, dt: float, hold_s: float = 1.0
-              ) -> np.ndarray:
-    dist = float(np.linalg.norm(target - start))
-    T = max(2.0, 1.875 * dist / APPROACH_SPEED_M_S)  # min-jerk peak speed = 1.875 d / T
+def _approach_move_s(start: np.ndarray, target: np.ndarray) -> float:
+    dist = float(np.linalg.norm(np.asarray(target, float) - np.asarray(start, float)))
+    return max(2.0, 1.875 * dist / APPROACH_SPEED_M_S)  # min-jerk peak speed = 1.875 d / T
+
+
+def approach_duration_s(start: np.ndarray, target: np.ndarray) -> float:
+    """Time from the start of a path to its first point: hold, min-jerk line, hold."""
+    return 2 * APPROACH_HOLD_S + _approach_move_s(start, target)
+
+
+def _approach(start: np.ndarray, target: np.ndarray, dt: float,
+              hold_s: float = APPROACH_HOLD_S) -> np.ndarray:
+    T = _approach_move_s(start, target)
     tau = min_jerk(T, dt)
     line = start + np.outer(tau, target - start)
     hold = np.repeat(target[None, :], round(hold_s / dt), axis=0)
