@@ -42,13 +42,14 @@ def _case(args: tuple[str, str, str, int, str]) -> dict:
     from softarmd.trajectory import paper_trajectory
 
     plant, traj, ctl, load_g, speed = args
-    t0 = time.monotonic()
+    t0, cpu0 = time.monotonic(), time.process_time()
     log = run(Scenario(paper_trajectory(traj, speed), controller=ctl, payload_kg=load_g / 1000,
                        plant=plant))
     row = {"plant": plant, "trajectory": traj, "controller": ctl, "load_g": load_g,
            "speed": speed, **{k: round(v, 3) for k, v in log.tracking().items()},
            "end_state": log.end_state, "faults": log.faults,
-           "wall_s": round(time.monotonic() - t0, 1)}
+           "wall_s": round(time.monotonic() - t0, 1),
+           "cpu_s": round(time.process_time() - cpu0, 1)}
     sel = log.t >= log.path_start_s
     trace = {"x": log.x[sel][::4].tolist(), "x_d": log.x_d[sel][::4].tolist()}
     return {"row": row, "trace": trace}
@@ -202,18 +203,20 @@ def main(as_json: bool = False, out_dir: Path = Path("runs/table2"), plant: str 
 
     rows, traces = run_table(plant, workers=workers, progress=progress)
     elapsed = time.monotonic() - t0
+    cpu = sum(r["cpu_s"] for r in rows)
     figs = plot_figures(traces, out_dir, plant)
     out_dir.mkdir(parents=True, exist_ok=True)
     pcc_path = out_dir / "table2_pcc.json"
     pcc_rows = (json.loads(pcc_path.read_text())["rows"]
                 if plant == "rod" and pcc_path.exists() else None)
     (out_dir / f"table2_{plant}.json").write_text(json.dumps(
-        {"plant": plant, "wall_s": round(elapsed, 1), "rows": rows}, indent=1))
+        {"plant": plant, "wall_s": round(elapsed, 1), "cpu_s": round(cpu, 1), "rows": rows},
+        indent=1))
     if as_json:
         print(json.dumps({"plant": plant, "rows": rows}))
     else:
         print(format_table(rows))
         print("\n".join(check_targets(rows, plant, pcc_rows)))
-        print(f"{len(rows)} cells in {elapsed:.0f} s; figures: "
+        print(f"{len(rows)} cells in {elapsed:.0f} s ({cpu:.0f} s of CPU in the cells); figures: "
               + ", ".join(str(p) for p in figs))
     return 0
