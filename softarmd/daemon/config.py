@@ -38,6 +38,7 @@ from drivers.protocol import MAX_NODE_ID as CAN_NODE_ID_MAX
 from softarmd.control import AdaptiveGains, InverseDynamicsGains, StaticPidGains
 from softarmd.estimate import ConfigurationEstimator
 from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams, SegmentParams
+from softarmd.wire.commands import MAX_TRAJECTORY_DURATION_S, MAX_WAYPOINTS
 
 DEFAULT_CONFIG_PATH = Path("/etc/softarm/softarm.toml")
 # The commented example installed with the package; it parses to `DaemonConfig.default()`.
@@ -674,6 +675,12 @@ class LimitsConfig(_Table):
     valve_heartbeat_timeout_s: float = _spec(0.2, _Float(gt=0, le=1.0))
     pressure_tracking_tolerance_bar: float = _spec(0.3, _Float(gt=0, le=PRESSURE_LIMIT_BAR))
     pressure_tracking_time_s: float = _spec(0.5, _Float(gt=0, le=10.0))
+    # References the arm can follow (docs/config.md gives the paper's figures behind them).
+    reference_speed_max_m_s: float = _spec(0.2, _Float(gt=0, le=2.0))
+    reference_accel_max_m_s2: float = _spec(0.5, _Float(gt=0, le=20.0))
+    trajectory_duration_max_s: float = _spec(120.0, _Float(gt=0, le=MAX_TRAJECTORY_DURATION_S))
+    waypoints_max: int = _spec(MAX_WAYPOINTS, _Int(ge=1, le=MAX_WAYPOINTS, why=(
+        f"a run command carries at most {MAX_WAYPOINTS} waypoints")))
 
 
 @dataclass(frozen=True)
