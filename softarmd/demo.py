@@ -100,8 +100,8 @@ def run_demo(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     cfg = demo_config(args, out)
     endpoint = f"tcp/127.0.0.1:{args.port}"
-    print(f"softarm demo: {args.controller} tracking the {args.speed}-speed {args.trajectory}, "
-          f"{args.payload_g:g} g payload unknown to the controller")
+    print(f"softarm demo: {args.controller} tracking the {args.speed}-speed {args.trajectory} "
+          f"on the {args.plant} plant, {args.payload_g:g} g payload unknown to the controller")
     print(f"  CAN {cfg.can.interface}:{cfg.can.channel}, Zenoh {endpoint}, log {out}")
     print("  building/loading the compiled controller and plant ...", flush=True)
     daemon = Daemon(cfg)
@@ -111,13 +111,15 @@ def run_demo(args: argparse.Namespace) -> int:
         cfg_path.write_text(cfg.to_toml())
         proc = subprocess.Popen(
             [sys.executable, "-m", "sim_bus.main", "--config", str(cfg_path),
-             "--connect", endpoint, "--payload-g", str(args.payload_g)],
+             "--connect", endpoint, "--payload-g", str(args.payload_g),
+             "--plant", args.plant],
             stdin=subprocess.DEVNULL)
     else:
         from sim_bus.config import NodeSettings, SimConfig
         from sim_bus.virtual_plant import VirtualPlant
 
         plant = VirtualPlant(SimConfig.from_daemon(cfg, payload_kg=args.payload_g / 1000.0,
+                                                   plant=args.plant,
                                                    node=NodeSettings(watchdog_s=DEMO_STALE_S)))
     daemon.start()
     if plant is not None:
@@ -180,7 +182,7 @@ def run_demo(args: argparse.Namespace) -> int:
     f = figures(cycles, mask)
     print()
     print(f"  Tracking ({args.trajectory}, {args.speed} speed, {args.controller}, "
-          f"{args.payload_g:g} g), Euclidean tip error on the path:")
+          f"{args.payload_g:g} g, {args.plant} plant), Euclidean tip error on the path:")
     print(f"    {'Me [cm]':>8} {'mu_e [cm]':>10} {'sigma_e [cm]':>13} {'p_max [bar]':>12}")
     print(f"    {f['max_error_cm']:8.2f} {f['mean_error_cm']:10.2f} {f['std_error_cm']:13.2f} "
           f"{f['max_pressure_bar']:12.2f}")
