@@ -12,7 +12,8 @@ at its start gives theta_i (angle between them) and phi_i (direction), as an est
 only sees the segment tips' orientations would. Twist and uneven curvature are not in q.
 A segment's end frame: position = the end of its last link; orientation = the last link's,
 turned on by half the last joint's relative rotation (the half link of rod beyond the last
-link's chord, the segment's local curvature extrapolated): exact on a PCC arc.
+link's chord, the segment's local curvature extrapolated): exact on a PCC arc. Its angular
+velocity is extrapolated the same way (the last link's plus half the last joint's rate).
 """
 
 from __future__ import annotations
@@ -79,23 +80,19 @@ class RodPlant:
         self._h = self.dt
         self._payload_id = self.model.body("payload").id
         N = s.links
-        # body ids of each segment's last two links (end-frame extrapolation)
-        self._last = [1 + i * N + N - 1 for i in range(self.n)]
-        self._prev = [b - 1 for b in self._last]
+        self._last = [1 + i * N + N - 1 for i in range(self.n)]  # body of each segment's last link
         self._l = self.layout.link_length_m
         self.p = np.zeros(params.n_chambers)
-        J = self.n * N
-        self._m_local = np.zeros((J, 3))  # section moments at the joints [N m]
-        self._R_sec = np.zeros((J, 3, 3))
-        self._m_world = np.zeros((J, 3))
-        self._tau = np.zeros((J, 3))
-        self._R_rel = np.zeros((J, 3, 3))
-        self._rho = np.zeros((J, 3))
-        self._m_total = np.zeros((J, 3))
-        lay = self.layout
-        self._K = np.stack([lay.bend_stiffness, lay.bend_stiffness, lay.twist_stiffness], axis=1)
+        if self.model.nu != self.n * N or self.model.nv != 3 * self.n * N:
+            raise RuntimeError("rod model: unexpected joint or actuator layout")
+        self._k_extra = self.layout.bend_stiffness - self.layout.twist_stiffness
         self._q, self._dq = np.zeros(self.nq), np.zeros(self.nq)
         self._frames = np.zeros((self.n + 1, 4, 4))
+        self._frames[:, :3, :3] = np.eye(3)
+        self._frames[:, 3, 3] = 1.0
+        self._qh, self._qe, self._mat9 = np.zeros(4), np.zeros(4), np.zeros(9)
+        self._last_joint = [4 * (i * N + N - 1) for i in range(self.n)]  # qpos address
+        self._last_dof = [3 * (i * N + N - 1) for i in range(self.n)]
         self._omega = np.zeros((self.n + 1, 3))
         self._fresh = False
         self.t = 0.0
@@ -116,22 +113,21 @@ class RodPlant:
 
     # ---- state ----------------------------------------------------------------------------
 
-    def _joint_angles(self, q_uv: np.ndarray) -> np.ndarray:
-        """qpos that lays every segment on the PCC arc of the bending vectors q_uv."""
-        N, n = self.settings.links, self.n
-        qpos = np.zeros(self.model.nq)
-        for i in range(n):
+    def _joint_rotations(self, q_uv: np.ndarray) -> list[np.ndarray]:
+        """Relative rotation of every joint that lays each segment on its PCC arc (q_uv)."""
+        N = self.settings.links
+        out = []
+        for i in range(self.n):
             u, v = q_uv[2 * i], q_uv[2 * i + 1]
             sub = _pcc_rotation(u / N, v / N)
             half = _pcc_rotation(u / (2 * N), v / (2 * N))
             if i == 0:
-                first = half
+                out.append(half)
             else:
                 up, vp = q_uv[2 * i - 2], q_uv[2 * i - 1]
-                first = _pcc_rotation(up / (2 * N), vp / (2 * N)) @ half
-            for k in range(N):
-                qpos[3 * (i * N + k):3 * (i * N + k) + 3] = _xyz_angles(first if k == 0 else sub)
-        return qpos
+                out.append(_pcc_rotation(up / (2 * N), vp / (2 * N)) @ half)
+            out.extend([sub] * (N - 1))
+        return out
 
     def set_pcc(self, q_pcc: np.ndarray, dq_pcc: np.ndarray | None = None) -> None:
         """Lay each segment on the arc of the paper's (phi, theta) configuration, untwisted."""
@@ -145,10 +141,13 @@ class RodPlant:
         duv[1::2] = dq_pcc[1::2] * np.sin(phi) + th * np.cos(phi) * dq_pcc[0::2]
         d = self.data
         mujoco.mj_resetData(self.model, d)
-        d.qpos[:] = self._joint_angles(uv)
         eps = 1e-6
-        d.qvel[:] = (self._joint_angles(uv + eps * duv) - self._joint_angles(uv - eps * duv)) / (
-            2 * eps)
+        R0 = self._joint_rotations(uv)
+        Rm, Rp = self._joint_rotations(uv - eps * duv), self._joint_rotations(uv + eps * duv)
+        for k, R in enumerate(R0):
+            mujoco.mju_mat2Quat(d.qpos[4 * k:4 * k + 4], R.reshape(-1))
+            # ball-joint velocity: angular velocity of the child in its own frame
+            d.qvel[3 * k:3 * k + 3] = _rotvec(Rm[k].T @ Rp[k]) / (2 * eps)
         mujoco.mj_forward(self.model, d)
         self._fresh = False
 
@@ -160,21 +159,28 @@ class RodPlant:
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         mujoco.mj_comVel(m, d)
-        F = self._frames
-        F[0] = np.eye(4)
+        F, w, qh, qe = self._frames, self._omega, self._qh, self._qe
         for i in range(self.n):
-            b, a = self._last[i], self._prev[i]
+            b, j = self._last[i], self._last_joint[i]
+            # half the last joint's rotation: the unit quaternion's square root (q + 1) / |q + 1|
+            qj = d.qpos[j:j + 4]
+            sign = 1.0 if qj[0] >= 0 else -1.0
+            np.multiply(qj, sign, out=qh)
+            qh[0] += 1.0
+            qh /= math.sqrt(float(qh @ qh))
+            mujoco.mju_mulQuat(qe, d.xquat[b], qh)
+            mujoco.mju_quat2Mat(self._mat9, qe)
             Rb = d.xmat[b].reshape(3, 3)
-            Ra = d.xmat[a].reshape(3, 3)
-            F[i + 1, :3, :3] = Rb @ _expm(0.5 * _rotvec(Ra.T @ Rb))
+            F[i + 1, :3, :3] = self._mat9.reshape(3, 3)
             F[i + 1, :3, 3] = d.xpos[b] + self._l[i] * Rb[:, 2]
-            F[i + 1, 3] = (0.0, 0.0, 0.0, 1.0)
-            wb, wa = d.cvel[b, :3], d.cvel[a, :3]
-            self._omega[i + 1] = 1.5 * wb - 0.5 * wa
+            # and its rate: the last link's, plus half the last joint's relative rate
+            w[i + 1] = d.cvel[b, :3] + 0.5 * (Rb @ d.qvel[self._last_dof[i]:self._last_dof[i] + 3])
         for i in range(self.n):
-            R0, R1 = F[i, :3, :3], F[i + 1, :3, :3]
-            z = R0.T @ R1[:, 2]
-            zdot = R0.T @ np.cross(self._omega[i + 1] - self._omega[i], R1[:, 2])
+            R0, z1 = F[i, :3, :3], F[i + 1, :3, 2]
+            z = R0.T @ z1
+            a = w[i + 1] - w[i]
+            zdot = R0.T @ (a[1] * z1[2] - a[2] * z1[1], a[2] * z1[0] - a[0] * z1[2],
+                           a[0] * z1[1] - a[1] * z1[0])  # np.cross costs ~50x more here
             self._q[2 * i:2 * i + 2] = _bend_of_tangent(z)
             eps = 1e-6
             up, vp = _bend_of_tangent(z + eps * zdot)
@@ -212,63 +218,18 @@ class RodPlant:
         """Hold the chamber pressures for `duration_s`, in equal steps of at most `dt`."""
         np.copyto(self.p, pressures_bar)
         m, d = self.model, self.data
-        np.matmul(self.layout.moment_map, self.p, out=self._m_local)
+        # Chamber moments are joint torques in the child links' frames: constant over the step.
+        np.matmul(self.layout.moment_map, self.p, out=d.qfrc_applied)
         steps = max(1, math.ceil(duration_s / self.dt - 1e-9))
         h = duration_s / steps
         if h != self._h:
             m.opt.timestep = h
             self._h = h
-        for _ in range(steps):
-            mujoco.mj_step1(m, d)  # kinematics of the current state
-            self._apply_moments()
-            mujoco.mj_step2(m, d)
+        mujoco.mj_step(m, d, steps)
         self.t += duration_s
         self._fresh = False
         if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
             raise FloatingPointError("plant state became non-finite")
-
-    def _apply_moments(self) -> None:
-        """Joint torques of the section moments: tau = (R_sec M) . axis for each hinge.
-
-        M = chamber moment - K rho at each joint, rho the rotation vector of the joint's
-        relative rotation and K = diag(EI, EI, GJ) / length (the rod's elastic law, written in
-        the rotation vector: MuJoCo's hinge springs would act on the Rx Ry Rz angles, whose
-        third angle is not the twist and would twist the rod under pure bending). The section
-        frame R_sec is the mean of the two links' frames: for a moment about the joint's own
-        rotation axis (the PCC arc) it is exact, otherwise within 1 - cos(angle / 2).
-        """
-        d = self.data
-        xmat = d.xmat.reshape(-1, 3, 3)
-        Rp, Rc = xmat[:-2], xmat[1:-1]  # bodies: world, links..., payload
-        Rr = self._R_rel
-        np.einsum("kji,kjl->kil", Rp, Rc, out=Rr)
-        rho = self._rho
-        rho[:, 0] = Rr[:, 2, 1] - Rr[:, 1, 2]
-        rho[:, 1] = Rr[:, 0, 2] - Rr[:, 2, 0]
-        rho[:, 2] = Rr[:, 1, 0] - Rr[:, 0, 1]
-        cos_a = np.clip((Rr[:, 0, 0] + Rr[:, 1, 1] + Rr[:, 2, 2] - 1.0) * 0.5, -1.0, 1.0)
-        sin_2a = np.linalg.norm(rho, axis=1)  # 2 sin(angle)
-        a = np.arctan2(sin_2a * 0.5, cos_a)
-        rho *= np.where(a < 1e-6, 0.5, a / np.maximum(sin_2a, 1e-300))[:, None]
-        M = self._m_total
-        np.multiply(rho, self._K, out=M)
-        np.subtract(self._m_local, M, out=M)
-        np.add(Rp, Rc, out=self._R_sec)
-        np.einsum("kij,kj->ki", self._R_sec, M, out=self._m_world)
-        self._m_world *= 0.5
-        axes = d.xaxis.reshape(-1, 3, 3)
-        np.einsum("kdj,kj->kd", axes, self._m_world, out=self._tau)
-        d.qfrc_applied[:] = self._tau.reshape(-1)
-
-    def elastic_energy(self) -> float:
-        """1/2 rho^T K rho summed over the joints [J] (of the last computed kinematics)."""
-        d = self.data
-        xmat = d.xmat.reshape(-1, 3, 3)
-        total = 0.0
-        for k in range(self._K.shape[0]):
-            rho = _rotvec(xmat[k].T @ xmat[k + 1])
-            total += 0.5 * float(rho @ (self._K[k] * rho))
-        return total
 
     # ---- outputs --------------------------------------------------------------------------
 
@@ -281,10 +242,17 @@ class RodPlant:
         self._refresh()
         return self._frames[self.n, :3, 3].copy()
 
-    def energy(self) -> tuple[float, float, float]:
-        """(gravity, elastic, kinetic) energy [J] of the current state."""
+    def energy(self) -> tuple[float, float]:
+        """(potential: gravity + elastic, kinetic) energy [J] of the current state."""
         m, d = self.model, self.data
-        mujoco.mj_forward(m, d)  # kinematics and mass matrix of the current state
-        mujoco.mj_energyPos(m, d)  # gravity only: the hinges carry no MuJoCo springs
+        mujoco.mj_forward(m, d)  # kinematics, mass matrix, actuator lengths of this state
+        mujoco.mj_energyPos(m, d)  # gravity + the joints' isotropic springs
         mujoco.mj_energyVel(m, d)
-        return float(d.energy[0]), self.elastic_energy(), float(d.energy[1])
+        rho_z = d.actuator_length  # the twist springs' remainder, 1/2 (k_t - k_b) rho_z^2
+        twist = -0.5 * float(self._k_extra @ (rho_z * rho_z))
+        return float(d.energy[0]) + twist, float(d.energy[1])
+
+    def dissipation_w(self) -> float:
+        """Power [W] the joint dampers take from the current state."""
+        lay, v = self.layout, self.data.qvel.reshape(-1, 3)
+        return float(lay.damping @ np.einsum("ki,ki->k", v, v))

@@ -4,9 +4,9 @@ Structure (deliberately not the controller's PCC Lagrangian):
 - segment i is `links` rigid links of length l_i = L_i / links, each a solid cylinder of mass
   m_i / links (radius `radii_m[i]`) with its centre of mass at mid-link, so mass and rotational
   inertia are spread along the segment and curvature is free to vary within it;
-- consecutive links are joined by three hinges (bend about the section's x, bend about y, twist
-  about z, in that order: R = Rx(a) Ry(b) Rz(c)), each a linear spring and damper; the first
-  joint of the arm sits at the clamped base;
+- consecutive links are joined by a ball joint with the rod's elastic law on the rotation
+  vector rho of the joint (child frame): moment -K rho, K = diag(k_b, k_b, k_t) (bending,
+  bending, twist), and a damper; the first joint of the arm sits at the clamped base;
 - the tip payload is a point mass at the end of the last link; gravity is `params.gravity` in
   the base frame {S0} (the arm hangs: +9.81 along the straight arm's z); no contacts.
 
@@ -19,10 +19,18 @@ between segments i and i+1 half a link of each (compliances in series:
 exactly those of the chord polygon of the PCC arc (theta / links between links, half of it at
 each segment end); only the chords are shorter than the arc by (theta / links)^2 / 24.
 
+In MuJoCo: the ball joint's own spring is isotropic (k_b); the twist difference k_t - k_b is a
+bias-only actuator on the joint's z axis (a ball-joint actuator's length is rho . gear), so the
+whole elastic law runs in MuJoCo's C code. (Three hinges with MuJoCo's hinge springs would put
+the springs on Euler angles, whose third angle is not the twist: pure bending would twist the
+rod by ~0.1 rad per segment at the paper's pressures.)
+
 Damping: the PCC Rayleigh term 1/2 k_d |d(u, v)/dt|^2 is, for a rod with a uniform curvature
-rate, 1/2 c theta'^2 / L with c = k_d L, so every joint's damping is its stiffness times the
-segment's k_d / k_s (a boundary joint: the compliance-weighted mean of both segments' ratios).
-Torsion takes the same ratio.
+rate, 1/2 c theta'^2 / L with c = k_d L, so every joint's damping is its bending stiffness
+times the segment's k_d / k_s (a boundary joint: the compliance-weighted mean of both
+segments' ratios). MuJoCo's ball-joint damping is isotropic, so twist rates see the same
+damper (a twist time constant k_b / k_t times the bending one); it is integrated implicitly,
+which the short, heavily overdamped links need at millisecond steps.
 
 Torsion stiffness GJ = G pi r^4 / 2 with the silicone shear modulus `shear_modulus_pa`
 (0.15 MPa: platinum-cure silicones of the Ecoflex 00-50 / Dragon Skin 10 class have a Young's
@@ -33,9 +41,12 @@ for a solid section of the same radius, consistent with that G.
 Chamber moments: chamber j of segment i (angle psi_j from `chamber_angles`) at pressure p_j
 gives the moment m = G_i p_j (sin psi_j, -cos psi_j, 0) about the section's own axes (the axis
 perpendicular to the chamber direction; G_i the PCC actuator gain). It is uniform along the
-segment and carried by the sections, i.e. it is the joint torque on each bending hinge of the
-segment, so it turns with the section. Virtual work fixes its share of a boundary joint: the
+segment and carried by the sections: the torque of every joint of the segment, in the joint's
+child frame, so it turns with the section (joint torques act equal and opposite on the two
+links, so the moment is internal). Virtual work fixes its share of a boundary joint: the
 compliance-weighted mean of both segments' moments, and the whole of segment 1's at the base.
+On a PCC arc the child frame and the mid-joint section differ by a rotation about the joint's
+axis, which leaves that moment unchanged: the limit is exact.
 That reproduces the PCC generalized force A(q) p: with (u, v) = theta (cos phi, sin phi), the
 relative rotation of a PCC segment is the rotation vector (-v, u, 0), whose work-conjugate
 moment (m_x, m_y) = (-f_v, f_u) for f = -G p_j (cos psi_j, sin psi_j).
@@ -86,7 +97,8 @@ class RodLayout:
     """What the plant needs to know about the compiled model besides MuJoCo's own arrays.
 
     Joints are numbered along the arm: joint k (k = 0 .. n * links - 1) sits at the base of
-    link k, with dofs 3k (bend x), 3k + 1 (bend y), 3k + 2 (twist).
+    link k (body k + 1), a ball joint with qpos 4k .. 4k + 3 (quaternion w, x, y, z) and dofs
+    3k .. 3k + 2 (rotation about the child link's x, y, z).
     """
 
     n: int
@@ -94,9 +106,8 @@ class RodLayout:
     link_length_m: np.ndarray  # (n,)
     bend_stiffness: np.ndarray  # (n * links,) N m / rad per joint
     twist_stiffness: np.ndarray
-    bend_damping: np.ndarray  # N m s / rad per joint
-    twist_damping: np.ndarray
-    moment_map: np.ndarray  # (n links, 3, chambers): section moment at each joint [N m / bar]
+    damping: np.ndarray  # N m s / rad per joint (isotropic)
+    moment_map: np.ndarray  # (3 n links, chambers): joint torques [N m] = moment_map @ p [bar]
     xml: str
 
     def link(self, seg: int, k: int) -> int:
@@ -130,28 +141,25 @@ def build(params: ArmParams, settings: RodSettings | None = None) -> RodLayout:
     k_bend = 1.0 / c_bend.sum(axis=1)
     k_twist = 1.0 / c_twist.sum(axis=1)
     share = c_bend * k_bend[:, None]  # rows sum to 1
-    share_t = c_twist * k_twist[:, None]
     d_bend = k_bend * (share @ tau)
-    d_twist = k_twist * (share_t @ tau)
     # section-frame moment at each joint per bar: the segment moments weighted by the shares
     chambers = params.n_chambers
-    B = np.zeros((J, 3, chambers))
+    B = np.zeros((3 * J, chambers))
     col = 0
     for i, seg in enumerate(params.segments):
         for psi in chamber_angles(seg.chambers):
-            B[:, 0, col] = share[:, i] * seg.actuator_gain * math.sin(psi)
-            B[:, 1, col] = -share[:, i] * seg.actuator_gain * math.cos(psi)
+            B[0::3, col] = share[:, i] * seg.actuator_gain * math.sin(psi)
+            B[1::3, col] = -share[:, i] * seg.actuator_gain * math.cos(psi)
             col += 1
-    xml = _mjcf(params, s, l, r, d_bend, d_twist)
-    return RodLayout(n, N, l, k_bend, k_twist, d_bend, d_twist, B, xml)
+    xml = _mjcf(params, s, l, r, k_bend, k_twist, d_bend)
+    return RodLayout(n, N, l, k_bend, k_twist, d_bend, B, xml)
 
 
 def _mjcf(params: ArmParams, s: RodSettings, l: np.ndarray, r: np.ndarray,
-          d_bend: np.ndarray, d_twist: np.ndarray) -> str:
+          k_bend: np.ndarray, k_twist: np.ndarray, damping: np.ndarray) -> str:
     n, N = params.n, s.links
     g = " ".join(f"{x!r}" for x in params.gravity)
-    body = []
-    close = []
+    body, close, twist = [], [], []
     for i, seg in enumerate(params.segments):
         m = seg.mass / N
         it = m * (r[i] ** 2 / 4 + l[i] ** 2 / 12)
@@ -161,10 +169,10 @@ def _mjcf(params: ArmParams, s: RodSettings, l: np.ndarray, r: np.ndarray,
             pos = 0.0 if j == 0 else (l[i - 1] if k == 0 else l[i])
             ind = "  " * (j + 2)
             body.append(f'{ind}<body name="link{j}" pos="0 0 {pos:.17g}">')
-            for ax, name, dd in (("1 0 0", "bx", d_bend[j]), ("0 1 0", "by", d_bend[j]),
-                                 ("0 0 1", "tw", d_twist[j])):
-                body.append(f'{ind}  <joint name="{name}{j}" type="hinge" axis="{ax}" '
-                            f'damping="{dd:.17g}"/>')
+            body.append(f'{ind}  <joint name="j{j}" type="ball" stiffness="{k_bend[j]:.17g}" '
+                        f'damping="{damping[j]:.17g}"/>')
+            twist.append(f'    <general joint="j{j}" gear="0 0 1 0 0 0" gainprm="0" '
+                         f'biastype="affine" biasprm="0 {k_bend[j] - k_twist[j]:.17g} 0"/>')
             body.append(f'{ind}  <inertial pos="0 0 {l[i] / 2:.17g}" mass="{m:.17g}" '
                         f'diaginertia="{it:.17g} {it:.17g} {ia:.17g}"/>')
             close.append(f"{ind}</body>")
@@ -182,5 +190,8 @@ def _mjcf(params: ArmParams, s: RodSettings, l: np.ndarray, r: np.ndarray,
         *body,
         *reversed(close),
         "  </worldbody>",
+        "  <actuator>",
+        *twist,
+        "  </actuator>",
         "</mujoco>",
     ])
