@@ -65,6 +65,55 @@ def test_bad_can_override_is_a_usage_error(capsys) -> None:
     assert "--can" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("level", ["BOGUS", "", "INFO2", "warn"])
+def test_bad_log_level_is_a_usage_error_without_traceback(capsys, level: str) -> None:
+    with pytest.raises(SystemExit) as exc:
+        daemon_main.main(["--log-level", level])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--log-level" in err and "DEBUG, INFO, WARNING, ERROR, CRITICAL" in err
+    assert "Traceback" not in err
+
+
+def test_log_level_is_case_insensitive() -> None:
+    assert daemon_main.build_parser().parse_args(["--log-level", "debug"]).log_level == "DEBUG"
+
+
+def test_superscript_port_exits_2_without_traceback(tmp_path: Path) -> None:
+    path = tmp_path / "softarm.toml"
+    path.write_text('[zenoh]\nlisten = ["tcp/127.0.0.1:7447\u00b2"]\n', encoding="utf-8")
+    proc = subprocess.run(_daemon_cmd(path), cwd=ROOT, capture_output=True, text=True,
+                          timeout=START_TIMEOUT_S)
+    assert proc.returncode == 2, proc.stderr
+    assert "zenoh.listen[0]" in proc.stderr and "ASCII" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_unwritable_recording_directory_exits_2_promptly(tmp_path: Path) -> None:
+    """The recorder fails in start(), after the bus and session are open: those must be closed
+    too, or the process outlives main() (it used to, deaf to SIGTERM, until SIGKILL)."""
+    config = tmp_path / "softarm.toml"
+    config.write_text(
+        "[can]\n"
+        'interface = "virtual"\n'
+        f'channel = "test-daemon-recdir-{os.getpid()}"\n'
+        "[zenoh]\n"
+        f'listen = ["tcp/127.0.0.1:{free_port()}"]\n'
+        "[recording]\n"
+        'directory = "/proc/softarm-rec"\n')
+    proc = subprocess.Popen(_daemon_cmd(config), cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = proc.communicate(timeout=START_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate(timeout=STOP_TIMEOUT_S)
+        pytest.fail(f"the daemon did not exit by itself: {err}")
+    assert proc.returncode == 2, err
+    assert "recording.directory" in err and "/proc/softarm-rec" in err
+    assert "Traceback" not in err
+
+
 def _daemon_cmd(config: Path) -> list[str]:
     return [sys.executable, "-m", "softarmd.daemon.main", "--config", str(config)]
 

@@ -1,4 +1,9 @@
-"""`softarmd`: the real-time control daemon's command line."""
+"""`softarmd`: the real-time control daemon's command line.
+
+Exit codes: 0 after a clean stop (SIGTERM/SIGINT), 2 for a configuration or usage problem found
+before the loop runs (invalid file, bad option, unwritable recording directory), 1 when a part
+could not be built (CAN interface, Zenoh session, compiled controller). No traceback in either.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +17,15 @@ from pathlib import Path
 from softarmd.daemon.config import DEFAULT_CONFIG_PATH, ConfigError, load_config
 
 log = logging.getLogger("softarmd")
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+
+def parse_log_level(name: str) -> str:
+    level = name.upper()
+    if level not in LOG_LEVELS:
+        raise argparse.ArgumentTypeError(
+            f"must be one of {', '.join(LOG_LEVELS)} (any case), got {name!r}")
+    return level
 
 
 def parse_can(spec: str) -> tuple[str, str]:
@@ -31,13 +45,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--connect", action="append", help="override zenoh.connect (repeatable)")
     ap.add_argument("--record-dir", type=Path, help="override recording.directory")
     ap.add_argument("--no-record", action="store_true", help="disable MCAP recording")
-    ap.add_argument("--log-level", default="INFO")
+    ap.add_argument("--log-level", type=parse_log_level, default="INFO",
+                    help=f"one of {', '.join(LOG_LEVELS)} (INFO)")
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(),
+    logging.basicConfig(level=args.log_level,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         cfg = load_config(args.config)
@@ -53,10 +68,10 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"softarmd: invalid configuration:\n{e}", file=sys.stderr)
         return 2
-    from softarmd.daemon.daemon import Daemon
+    from softarmd.daemon.daemon import Daemon, StartupError
 
     try:
-        daemon = Daemon(cfg)
+        daemon = Daemon(cfg)  # closes what it opened if a later part fails
     except Exception as e:
         print(f"softarmd: start-up failed: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
@@ -67,7 +82,14 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    daemon.start()
+    try:
+        daemon.start()
+    except StartupError as e:
+        # start() stopped whatever it had started; closing the rest lets the process exit
+        # (an open session or bus left behind kept it alive, deaf to SIGTERM).
+        daemon.stop()
+        print(f"softarmd: invalid configuration:\n{e}", file=sys.stderr)
+        return 2
     log.info("running at %.0f Hz, CAN %s:%s, zenoh %s, prefix %s", cfg.loop.rate_hz,
              cfg.can.interface, cfg.can.channel, list(cfg.zenoh.listen or cfg.zenoh.connect),
              cfg.zenoh.prefix)
