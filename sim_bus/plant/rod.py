@@ -19,6 +19,7 @@ velocity is extrapolated the same way (the last link's plus half the last joint'
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import mujoco
 import numpy as np
@@ -51,7 +52,14 @@ def _xyz_angles(R: np.ndarray) -> tuple[float, float, float]:
     return math.atan2(-R[1, 2], R[2, 2]), b, math.atan2(-R[0, 1], R[0, 0])
 
 
-def _bend_of_tangent(z: np.ndarray) -> tuple[float, float]:
+def _quat_mat(w: float, x: float, y: float, z: float) -> tuple[tuple[float, ...], ...]:
+    """Rotation matrix (rows) of a unit quaternion."""
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+
+
+def _bend_of_tangent(z: Sequence[float]) -> tuple[float, float]:
     """(u, v) = theta (cos phi, sin phi) of a unit tangent z in the segment's start frame."""
     s = math.hypot(z[0], z[1])
     th = math.atan2(s, z[2])
@@ -81,7 +89,6 @@ class RodPlant:
         self._payload_id = self.model.body("payload").id
         N = s.links
         self._last = [1 + i * N + N - 1 for i in range(self.n)]  # body of each segment's last link
-        self._l = self.layout.link_length_m
         self.p = np.zeros(params.n_chambers)
         if self.model.nu != self.n * N or self.model.nv != 3 * self.n * N:
             raise RuntimeError("rod model: unexpected joint or actuator layout")
@@ -90,10 +97,11 @@ class RodPlant:
         self._frames = np.zeros((self.n + 1, 4, 4))
         self._frames[:, :3, :3] = np.eye(3)
         self._frames[:, 3, 3] = 1.0
-        self._qh, self._qe, self._mat9 = np.zeros(4), np.zeros(4), np.zeros(9)
+        d = self.data
+        self._views = (d.qpos, d.qvel, d.xquat, d.xpos, d.cvel)  # fixed buffers of MjData
+        self._l_list = [float(x) for x in self.layout.link_length_m]
         self._last_joint = [4 * (i * N + N - 1) for i in range(self.n)]  # qpos address
         self._last_dof = [3 * (i * N + N - 1) for i in range(self.n)]
-        self._omega = np.zeros((self.n + 1, 3))
         self._fresh = False
         self.t = 0.0
         self.set_payload(params.payload_mass)
@@ -152,40 +160,60 @@ class RodPlant:
         self._fresh = False
 
     def _refresh(self) -> None:
-        """Frames, q and dq from MuJoCo's state (after a step, positions are a step behind)."""
+        """Frames, q and dq from MuJoCo's state (after a step, positions are a step behind).
+
+        Plain floats rather than numpy: on 3-vectors numpy's per-call cost dominates, and
+        this runs once per control step.
+        """
         if self._fresh:
             return
         m, d = self.model, self.data
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         mujoco.mj_comVel(m, d)
-        F, w, qh, qe = self._frames, self._omega, self._qh, self._qe
+        qpos, qvel, xquat, xpos, cvel = self._views
+        R0 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+        w0 = (0.0, 0.0, 0.0)
+        F = self._frames
         for i in range(self.n):
-            b, j = self._last[i], self._last_joint[i]
+            b, j, v = self._last[i], self._last_joint[i], self._last_dof[i]
             # half the last joint's rotation: the unit quaternion's square root (q + 1) / |q + 1|
-            qj = d.qpos[j:j + 4]
-            sign = 1.0 if qj[0] >= 0 else -1.0
-            np.multiply(qj, sign, out=qh)
-            qh[0] += 1.0
-            qh /= math.sqrt(float(qh @ qh))
-            mujoco.mju_mulQuat(qe, d.xquat[b], qh)
-            mujoco.mju_quat2Mat(self._mat9, qe)
-            Rb = d.xmat[b].reshape(3, 3)
-            F[i + 1, :3, :3] = self._mat9.reshape(3, 3)
-            F[i + 1, :3, 3] = d.xpos[b] + self._l[i] * Rb[:, 2]
+            hw, hx, hy, hz = qpos[j:j + 4].tolist()
+            if hw < 0:
+                hw, hx, hy, hz = -hw, -hx, -hy, -hz
+            hw += 1.0
+            f = 1.0 / math.sqrt(hw * hw + hx * hx + hy * hy + hz * hz)
+            hw, hx, hy, hz = hw * f, hx * f, hy * f, hz * f
+            aw, ax, ay, az = xquat[b].tolist()
+            ew = aw * hw - ax * hx - ay * hy - az * hz
+            ex = aw * hx + ax * hw + ay * hz - az * hy
+            ey = aw * hy - ax * hz + ay * hw + az * hx
+            ez = aw * hz + ax * hy - ay * hx + az * hw
+            R1 = _quat_mat(ew, ex, ey, ez)
+            Rb = _quat_mat(aw, ax, ay, az)
+            px, py, pz = xpos[b].tolist()
+            li = self._l_list[i]
+            F[i + 1, :3, :3] = R1
+            F[i + 1, :3, 3] = (px + li * Rb[0][2], py + li * Rb[1][2], pz + li * Rb[2][2])
             # and its rate: the last link's, plus half the last joint's relative rate
-            w[i + 1] = d.cvel[b, :3] + 0.5 * (Rb @ d.qvel[self._last_dof[i]:self._last_dof[i] + 3])
-        for i in range(self.n):
-            R0, z1 = F[i, :3, :3], F[i + 1, :3, 2]
-            z = R0.T @ z1
-            a = w[i + 1] - w[i]
-            zdot = R0.T @ (a[1] * z1[2] - a[2] * z1[1], a[2] * z1[0] - a[0] * z1[2],
-                           a[0] * z1[1] - a[1] * z1[0])  # np.cross costs ~50x more here
+            gx, gy, gz = qvel[v:v + 3].tolist()
+            ox, oy, oz = cvel[b, :3].tolist()
+            w1 = (ox + 0.5 * (Rb[0][0] * gx + Rb[0][1] * gy + Rb[0][2] * gz),
+                  oy + 0.5 * (Rb[1][0] * gx + Rb[1][1] * gy + Rb[1][2] * gz),
+                  oz + 0.5 * (Rb[2][0] * gx + Rb[2][1] * gy + Rb[2][2] * gz))
+            # the tangent z1 at the segment's end in its start frame, and its rate
+            z1 = (R1[0][2], R1[1][2], R1[2][2])
+            a = (w1[0] - w0[0], w1[1] - w0[1], w1[2] - w0[2])
+            c = (a[1] * z1[2] - a[2] * z1[1], a[2] * z1[0] - a[0] * z1[2],
+                 a[0] * z1[1] - a[1] * z1[0])
+            z = [R0[0][k] * z1[0] + R0[1][k] * z1[1] + R0[2][k] * z1[2] for k in range(3)]
+            zd = [R0[0][k] * c[0] + R0[1][k] * c[1] + R0[2][k] * c[2] for k in range(3)]
             self._q[2 * i:2 * i + 2] = _bend_of_tangent(z)
             eps = 1e-6
-            up, vp = _bend_of_tangent(z + eps * zdot)
-            um, vm = _bend_of_tangent(z - eps * zdot)
+            up, vp = _bend_of_tangent([z[k] + eps * zd[k] for k in range(3)])
+            um, vm = _bend_of_tangent([z[k] - eps * zd[k] for k in range(3)])
             self._dq[2 * i:2 * i + 2] = (up - um) / (2 * eps), (vp - vm) / (2 * eps)
+            R0, w0 = R1, w1
         self._fresh = True
 
     @property
