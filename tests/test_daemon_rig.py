@@ -322,7 +322,7 @@ class Rig:
         """A command through CommandHandler from another thread, as the Zenoh callback does;
         the loop cycles once per request the handler queues (none for early refusals)."""
         assert self.handler is not None, "build the rig with kinematics= to send commands"
-        fut = self._pool.submit(self.handler, cmd)
+        fut = self._pool.submit(_settled, self.handler, cmd)
         deadline = time.monotonic() + REAL_TIME_BOUND_S
         while not fut.done():
             assert time.monotonic() < deadline, f"{cmd} got no reply"
@@ -358,6 +358,12 @@ class Rig:
         self.driver.close()
         for bus in (self.driver_bus, self.node_bus, self.spy.bus):
             bus.shutdown()
+
+
+def _settled(handler, cmd: wc.Command) -> wc.Reply:
+    """The handler's reply; a run answers through a Future, resolved once its plan is in."""
+    reply = handler(cmd)
+    return reply.result(timeout=REAL_TIME_BOUND_S) if isinstance(reply, Future) else reply
 
 
 class SteppedSleeper:

@@ -1,92 +1,180 @@
 """Daemon-side command handling: validated wire commands -> requests applied by the loop.
 
-Runs in the Zenoh callback thread. Work that takes time (tabulating a trajectory, checking that
-it is reachable) happens here, never in the loop; the loop only swaps in the result between two
-cycles. Every refusal says why and changes nothing.
+Runs in the Zenoh callback threads and must never hold them: quick commands become loop
+requests answered within a cycle; a `run` is planned by the planner (a worker process in the
+daemon, softarmd/daemon/planner.py) and answered when its reference is in place, through a
+Future, so estop, stop and disarm are served meanwhile (and cancel the plan). The loop only
+swaps the finished table in between two cycles. Every refusal says why and changes nothing.
+
+A command whose requester gave up (its deadline, set from the client's `timeout_s`, has
+passed) is not started; estop, stop and disarm are always carried out, late or not.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 import time
+from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
-from dataclasses import replace
-
-import numpy as np
+from dataclasses import dataclass, replace
 
 from softarmd.control import AdaptiveGains, InverseDynamicsGains
 from softarmd.daemon.faults import Fault, fault_names
 from softarmd.daemon.loop import LAW_OF, ControlLoop
+from softarmd.daemon.planner import Plan, PlanRequest, ThreadPlanner, check_request
 from softarmd.daemon.states import State
 from softarmd.model import ArmModel
-from softarmd.trajectory import (
-    UnreachableError,
-    check_reachable,
-    circle,
-    star,
-    waypoints,
-)
+from softarmd.trajectory import PlanCancelled, ReferenceLimits
 from softarmd.wire import commands as wc
 
 REPLY_TIMEOUT_S = 1.0
+# Status replies are rebuilt at most this often; a flood is served from the same snapshot.
+STATUS_SNAPSHOT_S = 0.02
 # Gains on the wire -> fields of the controller's gain dataclasses.
 AC_FIELDS = {"Lambda": "Lambda", "alpha": "alpha", "K_D": "K_D", "Psi": "Psi",
              "boundary_layer": "boundary"}
 GAMMA_FIELDS = ("gamma_inertial", "gamma_gravity", "gamma_stiffness", "gamma_damping",
                 "gamma_payload")
+# Commands that lead to the safe side: always carried out, and they cancel a plan in flight.
+SAFETY_COMMANDS = (wc.EStop, wc.Stop, wc.Disarm)
+
+
+def reference_limits(cfg_limits) -> ReferenceLimits:
+    """The `[limits]` of the daemon configuration that bound a reference."""
+    return ReferenceLimits(cfg_limits.reference_speed_max_m_s,
+                           cfg_limits.reference_accel_max_m_s2,
+                           cfg_limits.trajectory_duration_max_s, cfg_limits.waypoints_max)
+
+
+def _expired(cmd: wc.Command) -> bool:
+    return cmd.deadline_ns is not None and time.monotonic_ns() > cmd.deadline_ns
+
+
+def _late(cmd: wc.Command) -> wc.Reply:
+    return wc.Reply(False, f"{cmd.verb}: the requester's timeout ({cmd.timeout_s:g} s) passed "
+                           "before the command could start; nothing was done")
+
+
+@dataclass
+class _Pending:
+    """The one run being planned."""
+
+    name: str
+    reply: Future
+    since: float
+    generation: int = -1
+    cancelled: str = ""  # why, once cancelled
+
+
+class _Handoff:
+    """A loop request that either runs or is abandoned by the waiting thread, never both."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.started = False
+        self.abandoned = False
 
 
 class CommandHandler:
-    def __init__(self, loop: ControlLoop, kinematics: ArmModel, gamma_scale: float = 1.0) -> None:
+    def __init__(self, loop: ControlLoop, kinematics: ArmModel | None = None,
+                 gamma_scale: float = 1.0, *, planner=None,
+                 limits: ReferenceLimits | None = None) -> None:
         self.loop = loop
-        self.kinematics = kinematics  # for reachability checks (not the loop's objects)
+        if planner is None:
+            if kinematics is None:
+                raise ValueError("CommandHandler needs a planner or the kinematics")
+            planner = ThreadPlanner(kinematics)
+        self.planner = planner
+        self.limits = limits or reference_limits(loop.cfg.limits)
         # Gamma_scale on the wire is absolute: it multiplies the controller's default rates.
         defaults = AdaptiveGains()
         self.base_gammas = {f: getattr(defaults, f) for f in GAMMA_FIELDS}
         self.gamma_scale = gamma_scale
+        self._plan_lock = threading.Lock()
+        self._pending: _Pending | None = None
+        self._status_cache: tuple[float, dict] | None = None
 
-    def __call__(self, cmd: wc.Command) -> wc.Reply:
+    def __call__(self, cmd: wc.Command) -> wc.Reply | Future:
         if isinstance(cmd, wc.Status):
             return wc.Reply(True, "", self.status())
-        if isinstance(cmd, wc.EStop):
-            return self._in_loop(_estop)
+        if isinstance(cmd, SAFETY_COMMANDS):
+            cancelled = self.cancel_plan(f"{cmd.verb} command")
+            if isinstance(cmd, wc.EStop):
+                return self._in_loop(_estop, cmd)
+            reply = self._in_loop(_disarm if isinstance(cmd, wc.Disarm) else _stop, cmd)
+            if cancelled and not reply.ok and isinstance(cmd, wc.Stop):
+                # Nothing was moving yet: cancelling the run being planned is the stop.
+                return wc.Reply(True, f"cancelled the run being planned ({cancelled})",
+                                {"state": self.loop.state.name, "cancelled": cancelled})
+            if cancelled and reply.ok:
+                reply = replace(reply, data={**reply.data, "cancelled": cancelled})
+            return reply
+        if _expired(cmd):
+            return _late(cmd)
         if isinstance(cmd, wc.Arm):
-            return self._in_loop(_arm)
-        if isinstance(cmd, wc.Disarm):
-            return self._in_loop(_disarm)
-        if isinstance(cmd, wc.Stop):
-            return self._in_loop(_stop)
+            return self._in_loop(_arm, cmd)
         if isinstance(cmd, wc.Reset):
-            return self._in_loop(_reset)
+            return self._in_loop(_reset, cmd)
         if isinstance(cmd, wc.ResetAdaptation):
-            return self._in_loop(_reset_adaptation)
+            return self._in_loop(_reset_adaptation, cmd)
         if isinstance(cmd, wc.SelectController):
             name = cmd.controller
-            return self._in_loop(lambda lp, now: _select(lp, name))
+            return self._in_loop(lambda lp, now: _select(lp, name), cmd)
         if isinstance(cmd, wc.SetGains):
-            return self._set_gains(cmd.as_dict())
+            return self._set_gains(cmd)
         if isinstance(cmd, wc.RunCircle | wc.RunStar | wc.RunWaypoints):
             return self._run(cmd)
         return wc.Reply(False, f"unsupported command {type(cmd).__name__}")
 
-    def _in_loop(self, fn) -> wc.Reply:
-        fut = self.loop.submit(fn)
+    def _in_loop(self, fn, cmd: wc.Command | None = None) -> wc.Reply:
+        """Apply `fn` in the loop between two cycles and wait (bounded) for its reply. A
+        request the loop has not started when the wait ends is dropped, so a refusal for
+        "no answer" never hides a change made later."""
+        h = _Handoff()
+        deadline = None if cmd is None or isinstance(cmd, SAFETY_COMMANDS) else cmd.deadline_ns
+
+        def guarded(lp: ControlLoop, now: int) -> wc.Reply:
+            with h.lock:
+                if h.abandoned:
+                    return wc.Reply(False, "abandoned: nobody waits for this reply")
+                h.started = True
+            if deadline is not None and time.monotonic_ns() > deadline:
+                return _late(cmd)
+            return fn(lp, now)
+
+        fut = self.loop.submit(guarded)
         try:
             return fut.result(timeout=REPLY_TIMEOUT_S)
         except FutureTimeout:
+            with h.lock:
+                h.abandoned = not h.started
+            if not h.abandoned:  # being applied right now: its reply is a moment away
+                try:
+                    return fut.result(timeout=REPLY_TIMEOUT_S)
+                except FutureTimeout:
+                    pass
             return wc.Reply(False, "the control loop did not answer within "
-                                   f"{REPLY_TIMEOUT_S} s (is it running?)")
+                                   f"{REPLY_TIMEOUT_S} s (is it running?); nothing was done")
 
     def status(self) -> dict:
+        """The status object, rebuilt at most every STATUS_SNAPSHOT_S from the loop's
+        telemetry snapshot; nothing here waits for the loop or takes its locks."""
+        now = time.monotonic()
+        cached = self._status_cache
+        if cached is not None and now - cached[0] < STATUS_SNAPSHOT_S:
+            return cached[1]
         lp = self.loop
-        with lp.tele_lock:
-            snap = dict(lp.tele)
+        snap = lp.tele  # replaced whole by the loop, never mutated: reading it needs no lock
         g, gi = lp.controller.gains, lp.controller.id_gains
         decoder = getattr(lp.mocap.source, "decoder", None)  # fakes in tests may have none
-        return {
-            "state": lp.state.name, "controller": lp.controller_name,
-            "armed": lp.state in (State.ARMED, State.RUNNING),
+        pending = self._pending
+        state = lp.state
+        status = {
+            "state": state.name, "controller": lp.controller_name,
+            "armed": state in (State.ARMED, State.RUNNING),
             "trajectory": lp.trajectory_name if lp.trajectory is not None else None,
+            "planning": pending.name if pending is not None else None,
             "faults": fault_names(int(lp.faults)),
             "uptime_s": (time.monotonic_ns() - lp.started_ns) * 1e-9,
             "gains": {"Lambda": g.Lambda, "alpha": g.alpha, "K_D": g.K_D, "Psi": g.Psi,
@@ -97,8 +185,11 @@ class CommandHandler:
             "cycle": lp.cycle, "overruns": lp.overruns,
             "tip_error_m": snap.get("tip_error_m"),
         }
+        self._status_cache = (now, status)
+        return status
 
-    def _set_gains(self, gains: dict[str, float]) -> wc.Reply:
+    def _set_gains(self, cmd: wc.SetGains) -> wc.Reply:
+        gains = cmd.as_dict()
         ctrl = self.loop.controller
         ac = {AC_FIELDS[k]: v for k, v in gains.items() if k in AC_FIELDS}
         scale = gains.get("Gamma_scale")
@@ -117,43 +208,105 @@ class CommandHandler:
             lp.controller.set_gains(new_ac, new_id)
             return wc.Reply(True, "", {"gains": gains})
 
-        reply = self._in_loop(apply)
+        reply = self._in_loop(apply, cmd)
         if reply.ok and scale is not None:
             self.gamma_scale = scale
         return reply
 
-    def _run(self, cmd) -> wc.Reply:
+    # -- run: planned off the command path, applied between cycles ----------------------------
+    def _plan_request(self, cmd) -> PlanRequest:
+        lp = self.loop
+        x = lp.tele.get("x")
+        rest = tuple(float(v) for v in x) if x is not None and all(
+            v is not None and math.isfinite(v) for v in x) else None
+        common = {"rest_m": rest, "base_rotation": tuple(map(tuple, lp.R_wb.tolist())),
+                  "base_position": tuple(lp.p_wb.tolist()), "limits": self.limits}
+        if isinstance(cmd, wc.RunWaypoints):
+            return PlanRequest("waypoints", points_m=cmd.points_m, times_s=cmd.times_s, **common)
+        kind = "circle" if isinstance(cmd, wc.RunCircle) else "star"
+        return PlanRequest(kind, cmd.speed, **common)
+
+    def _run(self, cmd) -> wc.Reply | Future:
         lp = self.loop
         if lp.state != State.ARMED:
             return wc.Reply(False, f"run needs state ARMED, the daemon is {lp.state.name}")
-        with lp.tele_lock:
-            x = lp.tele.get("x")
-        rest = np.asarray(x, float) if x is not None and all(
-            v is not None and math.isfinite(v) for v in x) else None
+        req = self._plan_request(cmd)
         try:
-            if isinstance(cmd, wc.RunCircle):
-                traj, name = circle(cmd.speed, rest=rest), f"circle-{cmd.speed}"
-            elif isinstance(cmd, wc.RunStar):
-                traj, name = star(cmd.speed, rest=rest), f"star-{cmd.speed}"
-            else:
-                pts, ts = cmd.as_arrays()
-                traj, name = waypoints(pts, ts, rest=rest), "waypoints"
-            base = traj.to_base(lp.R_wb, lp.p_wb)
-            check_reachable(base, self.kinematics, stride_s=0.25)
-        except (UnreachableError, ValueError) as e:
+            check_request(req)  # exact and cheap: refuse before any planning
+        except ValueError as e:
             return wc.Reply(False, str(e))
+        with self._plan_lock:
+            busy = self._pending
+            if busy is not None:
+                return wc.Reply(False, f"a run ({busy.name}) is already being planned (for "
+                                       f"{time.monotonic() - busy.since:.1f} s): wait for its "
+                                       "reply, or cancel it with stop, estop or disarm")
+            pending = _Pending(req.name, Future(), time.monotonic())
+            plan_fut, pending.generation = self.planner.submit(req)
+            self._pending = pending
+        plan_fut.add_done_callback(lambda f: self._planned(pending, cmd, req, f))
+        return pending.reply
+
+    def cancel_plan(self, why: str) -> str:
+        """Cancel the run being planned, if any; returns its name ("" if there was none)."""
+        with self._plan_lock:
+            pending, self._pending = self._pending, None
+            if pending is None:
+                return ""
+            pending.cancelled = why
+            self.planner.cancel()
+        return pending.name
+
+    def _finish(self, pending: _Pending, reply: wc.Reply) -> None:
+        with self._plan_lock:
+            if self._pending is pending:
+                self._pending = None
+        if not pending.reply.done():
+            pending.reply.set_result(reply)
+
+    def _cancelled(self, pending: _Pending) -> wc.Reply:
+        return wc.Reply(False, f"run {pending.name} cancelled while being planned "
+                               f"({pending.cancelled or 'cancelled'}); nothing was started")
+
+    def _planned(self, pending: _Pending, cmd, req: PlanRequest, fut: Future) -> None:
+        """The plan is done (a planner thread): hand it to the loop, or say why not."""
+        if pending.cancelled:
+            self._finish(pending, self._cancelled(pending))
+            return
+        try:
+            plan: Plan = fut.result()
+        except PlanCancelled:
+            self._finish(pending, self._cancelled(pending))
+            return
+        except ValueError as e:  # unreachable, beyond the limits, malformed
+            self._finish(pending, wc.Reply(False, str(e)))
+            return
+        except Exception as e:  # the worker died, or a bug: a refusal, never a crash
+            self._finish(pending, wc.Reply(False, f"planning failed: {type(e).__name__}: {e}"))
+            return
 
         def apply(lp: ControlLoop, now: int) -> wc.Reply:
+            if pending.cancelled:
+                return self._cancelled(pending)
+            if _expired(cmd):
+                return _late(cmd)
             if lp.state != State.ARMED:
                 return wc.Reply(False, f"run needs state ARMED, the daemon is {lp.state.name}")
-            lp.trajectory, lp.trajectory_world, lp.trajectory_name = base, traj, name
+            lp.trajectory, lp.trajectory_world, lp.trajectory_name = plan.base, None, plan.name
             lp.t0_ns = now
             lp.tracking_bad = 0
-            lp.transition(State.RUNNING, f"running {name}")
-            return wc.Reply(True, "", {"trajectory": name, "duration_s": traj.duration_s,
-                                       "path_start_s": traj.path_start_s})
+            lp.transition(State.RUNNING, f"running {plan.name}")
+            return wc.Reply(True, "", {"trajectory": plan.name, "duration_s": plan.duration_s,
+                                       "path_start_s": plan.path_start_s,
+                                       "start_m": list(req.rest_m) if req.rest_m else None,
+                                       "plan_s": round(plan.plan_s, 3)})
 
-        return self._in_loop(apply)
+        loop_fut = self.loop.submit(apply)
+        loop_fut.add_done_callback(lambda f: self._finish(pending, f.result()))
+
+    def close(self) -> None:
+        self.cancel_plan("daemon stopping")
+        self.planner.close()
 
 
 def _estop(lp: ControlLoop, now: int) -> wc.Reply:

@@ -20,6 +20,7 @@ from softarmd.daemon.commands import CommandHandler
 from softarmd.daemon.config import DaemonConfig
 from softarmd.daemon.loop import ControlLoop
 from softarmd.daemon.notify import Notifier
+from softarmd.daemon.planner import ProcessPlanner
 from softarmd.daemon.rt import apply_realtime
 from softarmd.daemon.states import STATE_NAMES, State
 from softarmd.daemon.telemetry_thread import TelemetryThread
@@ -86,7 +87,10 @@ class Daemon:
                                     controller=self.controller, estimator=self.estimator,
                                     recorder=self.recorder, notifier=self.notifier)
             gamma = ac.Gamma if isinstance(ac.Gamma, int | float) else 1.0
-            self.handler = CommandHandler(self.loop, self.kinematics, gamma_scale=float(gamma))
+            # Runs are planned in a worker process, started now so it is ready for the first.
+            self.planner = ProcessPlanner(params)
+            self.handler = CommandHandler(self.loop, gamma_scale=float(gamma),
+                                          planner=self.planner)
             self.server = CommandServer(self.session, self.keys, self.handler)
             self.publisher = TelemetryPublisher(self.session, self.keys)
             self.telemetry = TelemetryThread(self.loop, self.publisher, self.handler.status,
@@ -160,7 +164,7 @@ class Daemon:
 
     def _close_interfaces(self) -> None:
         """Undeclare, vent, close the bus and the session; for parts that exist."""
-        for name in ("server", "publisher", "mocap"):
+        for name in ("server", "handler", "publisher", "mocap"):
             part = getattr(self, name, None)
             try:
                 if part is not None:

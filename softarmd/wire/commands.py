@@ -10,7 +10,7 @@ so it changes nothing. Ranges of gains are sanity bounds for the wire, not tunin
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar, Literal
 
 import numpy as np
@@ -24,7 +24,9 @@ MAX_WAYPOINTS = 1000
 MAX_ABS_WAYPOINT_M = 2.0
 MAX_TRAJECTORY_DURATION_S = 3600.0
 MAX_REASON_CHARS = 500
+MAX_COMMAND_TIMEOUT_S = 3600.0
 
+COMMON_FIELDS = ("timeout_s",)  # admitted by every verb
 Speed = Literal["low", "high"]
 Controller = Literal["AC", "ID", "PID"]
 SPEEDS = ("low", "high")
@@ -93,30 +95,42 @@ class Reply:
 # --- command types -----------------------------------------------------------------------
 
 
+@dataclass(frozen=True, kw_only=True)
+class _Command:
+    """Fields every command may carry; not part of a command's identity (equality)."""
+
+    # The requester's timeout [s], optional wire field "timeout_s": the daemon starts nothing
+    # for a command after the requester has given up (docs/zenoh.md, "Timeouts").
+    timeout_s: float | None = field(default=None, compare=False)
+    # Set by the command server on receipt: CLOCK_MONOTONIC ns after which the command must
+    # not start. None: no deadline.
+    deadline_ns: int | None = field(default=None, compare=False, repr=False)
+
+
 @dataclass(frozen=True)
-class Arm:
+class Arm(_Command):
     verb: ClassVar[str] = "arm"
 
 
 @dataclass(frozen=True)
-class Disarm:
+class Disarm(_Command):
     verb: ClassVar[str] = "disarm"
 
 
 @dataclass(frozen=True)
-class RunCircle:
+class RunCircle(_Command):
     verb: ClassVar[str] = "run"
     speed: Speed = "low"
 
 
 @dataclass(frozen=True)
-class RunStar:
+class RunStar(_Command):
     verb: ClassVar[str] = "run"
     speed: Speed = "low"
 
 
 @dataclass(frozen=True)
-class RunWaypoints:
+class RunWaypoints(_Command):
     """Tip waypoints in the world frame (m), reached at strictly increasing times (s)."""
 
     verb: ClassVar[str] = "run"
@@ -129,34 +143,34 @@ class RunWaypoints:
 
 
 @dataclass(frozen=True)
-class Stop:
+class Stop(_Command):
     """Finish the current motion gracefully (hold position); stays armed."""
 
     verb: ClassVar[str] = "stop"
 
 
 @dataclass(frozen=True)
-class EStop:
+class EStop(_Command):
     """Emergency stop: vent to safe pressures and latch ESTOP until ``reset``."""
 
     verb: ClassVar[str] = "estop"
 
 
 @dataclass(frozen=True)
-class Reset:
+class Reset(_Command):
     """Leave FAULT/ESTOP (back to disarmed)."""
 
     verb: ClassVar[str] = "reset"
 
 
 @dataclass(frozen=True)
-class SelectController:
+class SelectController(_Command):
     verb: ClassVar[str] = "select_controller"
     controller: Controller
 
 
 @dataclass(frozen=True)
-class SetGains:
+class SetGains(_Command):
     """A non-empty set of named gains; names and ranges from :data:`GAIN_SPECS`."""
 
     verb: ClassVar[str] = "set_gains"
@@ -170,12 +184,12 @@ class SetGains:
 
 
 @dataclass(frozen=True)
-class ResetAdaptation:
+class ResetAdaptation(_Command):
     verb: ClassVar[str] = "reset_adaptation"
 
 
 @dataclass(frozen=True)
-class Status:
+class Status(_Command):
     verb: ClassVar[str] = "status"
 
 
@@ -213,7 +227,7 @@ def _describe(x: Any) -> str:
 def _check_fields(
     obj: dict[str, Any], required: tuple[str, ...], optional: tuple[str, ...]
 ) -> None:
-    allowed = {"v", *required, *optional}
+    allowed = {"v", *COMMON_FIELDS, *required, *optional}
     unknown = sorted(k for k in obj if k not in allowed)
     if unknown:
         raise _Bad(unknown[0], f"unknown field(s) {unknown}; allowed: {sorted(allowed - {'v'})}")
@@ -337,7 +351,13 @@ def parse_fields(verb: str, obj: Any) -> Command | Refusal:
             f"{verb}.v: unsupported or missing wire version, got {_describe(obj.get('v'))}", "v"
         )
     try:
-        return parser(obj)
+        cmd = parser(obj)
+        if "timeout_s" in obj:
+            t = _number(obj["timeout_s"], "timeout_s")
+            if not 0 < t <= MAX_COMMAND_TIMEOUT_S:
+                raise _Bad("timeout_s", f"must be in (0, {MAX_COMMAND_TIMEOUT_S:g}] s, got {t!r}")
+            cmd = replace(cmd, timeout_s=t)
+        return cmd
     except _Bad as bad:
         return Refusal(f"{verb}.{bad.field}: {bad.problem}"[:MAX_REASON_CHARS], bad.field)
     except RecursionError:
@@ -367,6 +387,13 @@ def parse_command(
 
 def command_fields(cmd: Command) -> dict[str, Any]:
     """The JSON fields (without ``"v"``) that :func:`parse_command` turns back into ``cmd``."""
+    fields = _own_fields(cmd)
+    if cmd.timeout_s is not None:
+        fields["timeout_s"] = cmd.timeout_s
+    return fields
+
+
+def _own_fields(cmd: Command) -> dict[str, Any]:
     if isinstance(cmd, RunCircle | RunStar):
         return {
             "trajectory": "circle" if isinstance(cmd, RunCircle) else "star",

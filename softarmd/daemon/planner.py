@@ -1,0 +1,210 @@
+"""Run planning off the command path: tabulate a reference, check its limits and reachability.
+
+Planning a `run` (tabulation, reference limits, inverse kinematics of every row) takes up to a
+few seconds. It happens in a worker process (`ProcessPlanner`, created at daemon start with the
+`spawn` context, the compiled kinematics loaded there once), so it neither holds the Zenoh
+callback threads that answer other commands nor competes with the loop thread for the
+interpreter lock; the worker also runs at a lower CPU priority than the daemon. The finished
+base-frame table comes back through the future and the loop swaps it in between cycles.
+
+Cancelling (estop, stop, disarm) bumps a shared generation counter; the worker polls it between
+batches and abandons a plan whose generation is no longer current, so the worker is free again
+within milliseconds and the result of a cancelled plan never reaches the loop.
+
+`ThreadPlanner` runs the same `plan()` in a thread of the calling process: for tests and tools
+that drive a loop on a fake clock, where a second interpreter is not wanted.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import threading
+import time
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from softarmd.model import ArmModel
+from softarmd.model.params import ArmParams
+from softarmd.trajectory import (
+    ReferenceLimits,
+    Trajectory,
+    approach_duration_s,
+    check_reachable,
+    check_reference,
+    check_waypoint_request,
+    circle,
+    star,
+    waypoints,
+)
+
+WORKER_NICE = 10  # below the daemon's threads: the loop keeps both cores when it needs them
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    """Everything a plan needs, as plain values (it crosses a process boundary)."""
+
+    kind: str  # "circle", "star" or "waypoints"
+    speed: str = "low"
+    points_m: tuple[tuple[float, float, float], ...] = ()
+    times_s: tuple[float, ...] = ()
+    rest_m: tuple[float, float, float] | None = None  # measured tip (world); None: straight
+    base_rotation: tuple[tuple[float, ...], ...] = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0),
+                                                   (0.0, 0.0, -1.0))
+    base_position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    limits: ReferenceLimits = field(default_factory=ReferenceLimits)
+    generation: int = 0
+
+    @property
+    def name(self) -> str:
+        return "waypoints" if self.kind == "waypoints" else f"{self.kind}-{self.speed}"
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A reference ready for the loop: the base-frame table and what the run reply reports."""
+
+    name: str
+    base: Trajectory
+    duration_s: float
+    path_start_s: float
+    plan_s: float  # wall time the planning took
+
+
+def check_request(req: PlanRequest) -> None:
+    """The cheap, exact checks of a request: raise ValueError before any planning starts."""
+    if req.kind == "waypoints":
+        pts, ts = np.asarray(req.points_m, float), np.asarray(req.times_s, float)
+        rest = np.array([0.0, 0.0, -0.27]) if req.rest_m is None else np.asarray(req.rest_m)
+        check_waypoint_request(pts, ts, approach_duration_s(rest, pts[0]), req.limits)
+
+
+def plan(req: PlanRequest, model: ArmModel, current_generation=None) -> Plan:
+    """Tabulate, check limits and reachability of every row; raise ValueError (UnreachableError,
+    ReferenceLimitError) saying why a reference is refused, PlanCancelled if cancelled."""
+    t0 = time.monotonic()
+    check_request(req)
+    rest = None if req.rest_m is None else np.asarray(req.rest_m, float)
+    if req.kind == "circle":
+        traj = circle(req.speed, rest=rest)
+    elif req.kind == "star":
+        traj = star(req.speed, rest=rest)
+    elif req.kind == "waypoints":
+        traj = waypoints(np.asarray(req.points_m, float), np.asarray(req.times_s, float),
+                         rest=rest)
+    else:
+        raise ValueError(f"unknown trajectory {req.kind!r}")
+    check_reference(traj, req.limits)
+    base = traj.to_base(np.asarray(req.base_rotation, float),
+                        np.asarray(req.base_position, float))
+    gen = current_generation
+
+    def cancelled() -> bool:
+        return gen is not None and gen.value != req.generation
+
+    check_reachable(base, model, should_stop=cancelled)
+    return Plan(req.name, base, traj.duration_s, traj.path_start_s, time.monotonic() - t0)
+
+
+# -- the worker process -------------------------------------------------------------------------
+
+_worker_model: ArmModel | None = None
+_worker_generation = None
+
+
+def _init_worker(params: ArmParams, generation) -> None:
+    global _worker_model, _worker_generation
+    try:
+        os.nice(WORKER_NICE)
+    except OSError:
+        pass
+    _worker_model = ArmModel(params)  # loaded from the compiled cache, once
+    _worker_generation = generation
+
+
+def _plan_in_worker(req: PlanRequest) -> Plan:
+    assert _worker_model is not None
+    return plan(req, _worker_model, _worker_generation)
+
+
+def _ready() -> bool:
+    return _worker_model is not None
+
+
+class ProcessPlanner:
+    """One worker process; one plan at a time (the command handler enforces it)."""
+
+    def __init__(self, params: ArmParams) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self._generation = ctx.Value("q", 0, lock=False)
+        self._params = params
+        self._ctx = ctx
+        self._lock = threading.Lock()
+        self._pool = self._new_pool()
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        pool = ProcessPoolExecutor(1, mp_context=self._ctx, initializer=_init_worker,
+                                   initargs=(self._params, self._generation))
+        pool.submit(_ready)  # start the worker and load the kinematics now, not on first run
+        return pool
+
+    def submit(self, req: PlanRequest) -> tuple[Future, int]:
+        """Start planning `req` under a fresh generation; returns (future, generation)."""
+        with self._lock:
+            gen = int(self._generation.value)
+            try:
+                return self._pool.submit(_plan_in_worker, _with_generation(req, gen)), gen
+            except RuntimeError:  # a broken pool (the worker died): start a new one
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = self._new_pool()
+                return self._pool.submit(_plan_in_worker, _with_generation(req, gen)), gen
+
+    def cancel(self) -> None:
+        """Abandon whatever is being planned (its result is discarded by generation)."""
+        with self._lock:
+            self._generation.value += 1
+
+    def current(self, generation: int) -> bool:
+        return int(self._generation.value) == generation
+
+    def close(self) -> None:
+        self.cancel()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+class ThreadPlanner:
+    """The same planning in a thread of this process (tests, tools on a fake clock)."""
+
+    class _Counter:
+        def __init__(self) -> None:
+            self.value = 0
+
+    def __init__(self, model: ArmModel) -> None:
+        self._model = model
+        self._generation = self._Counter()
+        self._lock = threading.Lock()
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="softarmd-plan")
+
+    def submit(self, req: PlanRequest) -> tuple[Future, int]:
+        with self._lock:
+            gen = self._generation.value
+            return self._pool.submit(plan, _with_generation(req, gen), self._model,
+                                     self._generation), gen
+
+    def cancel(self) -> None:
+        with self._lock:
+            self._generation.value += 1
+
+    def current(self, generation: int) -> bool:
+        return self._generation.value == generation
+
+    def close(self) -> None:
+        self.cancel()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _with_generation(req: PlanRequest, gen: int) -> PlanRequest:
+    return replace(req, generation=gen)
