@@ -1,7 +1,9 @@
 """softarmctl: command and watch a running softarmd over Zenoh.
 
 Exit codes: 0 accepted, 1 refused (reason printed), 2 no reply / timeout / cannot connect,
-64 usage error. ``watch`` exits 0 once it has shown telemetry, 2 if none arrived.
+64 usage error. ``watch`` exits 0 once it has shown telemetry, 2 if none arrived. A timeout
+never reads as a refusal: the command carries --timeout, the daemon starts nothing once it has
+passed, and softarmctl says the state is unknown (check status).
 """
 
 from __future__ import annotations
@@ -72,7 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=CLIENT_CONFIG,
         help="zenoh json5 client config (credentials go here; default: the shipped one)",
     )
-    p.add_argument("--timeout", type=float, default=2.0, help="reply timeout in s (2)")
+    p.add_argument("--timeout", type=float, default=2.0,
+                   help="reply timeout in s (2); sent with the command: the daemon starts "
+                   "nothing once it has passed")
     p.add_argument("--json", action="store_true", help="print replies as JSON")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -342,7 +346,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             reply = CommandClient(session, keys).call(verb, timeout_s=args.timeout, **fields)
         except NoReplyError as e:
-            print(f"no reply: {e}", file=sys.stderr)
+            print(f"timed out, no reply: {e}", file=sys.stderr)
             return EXIT_NO_REPLY
         except ValueError as e:  # e.g. a non-finite gain: refused before sending
             print(f"refused: {e}", file=sys.stderr)

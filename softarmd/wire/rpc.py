@@ -295,6 +295,8 @@ class CommandClient:
                 else:
                     err = r.err
                     text = err.payload.to_bytes().decode("utf-8", "replace") if err else "?"
+                    if text == "Timeout":
+                        return  # Zenoh's own query timeout: no answer, not a refusal
                     box.append(Reply(False, f"error reply: {text}"[:MAX_REASON_CHARS]))
             except Exception as e:  # a malformed reply is an answer, just not a valid one
                 box.append(Reply(False, f"malformed reply: {e}"[:MAX_REASON_CHARS]))
