@@ -71,7 +71,7 @@ PAYLOAD_FLOOR_KG = 1e-9  # MuJoCo wants a positive mass on every body; 1 ng is n
 class RodSettings:
     """Discretization and the rod's own material data (the PCC parameters carry the rest)."""
 
-    links: int = 8  # rigid links per segment
+    links: int = 10  # rigid links per segment (docs/sim_bus.md: the accuracy-speed trade-off)
     timestep_s: float = 1e-3  # largest internal integration step
     shear_modulus_pa: float = SHEAR_MODULUS_PA
     radii_m: tuple[float, ...] = SEGMENT_RADII_M  # per segment; the last repeats beyond
