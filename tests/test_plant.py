@@ -179,3 +179,18 @@ def test_valves_dead_time_then_first_order_lag() -> None:
     assert v.pressure_bar.max() < 1e-3
     with pytest.raises(ValueError, match="tau_s > 0"):
         ValveBank(1, tau_s=0.0)
+
+
+def test_make_plant_pcc_is_the_arm_plant_unchanged() -> None:
+    from sim_bus.plant import make_plant
+
+    params = true_params(PAYLOAD_KG)
+    made, direct = make_plant("pcc", params), ArmPlant(params)
+    assert isinstance(made, ArmPlant) and made.dt == direct.dt == 1e-3
+    assert make_plant("pcc", params, dt=5e-4).dt == 5e-4
+    p = np.array([0.4, 0.3, 0.0, 1.1, 0.8, 0.0])
+    for _ in range(200):
+        made.step(p, 0.002)
+        direct.step(p, 0.002)
+    np.testing.assert_array_equal(made.q, direct.q)
+    np.testing.assert_array_equal(made.frames_base(), direct.frames_base())
