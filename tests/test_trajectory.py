@@ -4,15 +4,23 @@ and the reachability check."""
 from __future__ import annotations
 
 import math
+import pickle
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from softarmd.model import ArmModel, ArmParams
 from softarmd.trajectory import (
     SPEEDS,
+    ReferenceLimitError,
+    ReferenceLimits,
+    Trajectory,
     UnreachableError,
     check_reachable,
+    check_reference,
+    check_waypoint_request,
     circle,
     star,
     star_vertices,
@@ -197,3 +205,65 @@ def test_unreachable_target_raises_with_a_clear_message(model: ArmModel) -> None
     assert isinstance(err.value, ValueError)  # callers catching ValueError see it too
     with pytest.raises(ValueError, match="base frame"):
         check_reachable(waypoints(far[:1], np.array([0.0])), model)
+
+
+# -- issue 8 item 2: every tabulated row is checked; reference limits -----------------------
+
+_HOLD_BASE = waypoints(np.array([[0.05, 0.0, -0.25]]), np.array([0.5]),
+                       name="hold").to_base(BASE_ROTATION, np.zeros(3))
+
+
+@settings(max_examples=12, deadline=None)
+@given(row=st.integers(0, len(_HOLD_BASE.x) - 1), out_m=st.floats(0.01, 0.3))
+def test_one_unreachable_row_anywhere_is_found(model: ArmModel, row: int, out_m: float) -> None:
+    # A single row pushed radially outwards beyond the arm's length, between any two strides.
+    x = _HOLD_BASE.x.copy()
+    x[row] = x[row] / np.linalg.norm(x[row]) * (0.27 + out_m)
+    tr = Trajectory("spike", _HOLD_BASE.dt, x, _HOLD_BASE.v, _HOLD_BASE.a, 0.0, "base")
+    with pytest.raises(UnreachableError, match=f"t = {row * tr.dt:.3f} s"):
+        check_reachable(tr, model, stride_s=0.25)
+
+
+def test_paper_trajectories_are_within_the_default_limits() -> None:
+    lim = ReferenceLimits()
+    for make in (circle, star):
+        for speed in ("low", "high"):
+            check_reference(make(speed), lim)
+
+
+@settings(max_examples=60, deadline=None)
+@given(d_m=st.floats(0.001, 0.3), dt_s=st.floats(0.002, 10.0))
+def test_a_waypoint_segment_passes_iff_its_peaks_are_within_the_limits(d_m: float,
+                                                                       dt_s: float) -> None:
+    lim = ReferenceLimits()
+    pts = np.array([[0.0, 0.0, -0.25], [d_m, 0.0, -0.25]])
+    ts = np.array([1.0, 1.0 + dt_s])
+    v, a = 1.875 * d_m / dt_s, 5.7735 * d_m / dt_s**2
+    admitted = v <= lim.speed_max_m_s and a <= lim.accel_max_m_s2 * (1 - 1e-4)
+    if v > lim.speed_max_m_s * (1 + 1e-6) or a > lim.accel_max_m_s2 * (1 + 1e-4):
+        with pytest.raises(ReferenceLimitError, match=r"limits\.reference_"):
+            check_waypoint_request(pts, ts, 3.0, lim)
+    elif admitted:
+        check_waypoint_request(pts, ts, 3.0, lim)
+        # The tabulated reference agrees with the analytic peaks.
+        check_reference(waypoints(pts, ts, rest=pts[0]), lim)
+
+
+def test_duration_and_count_limits_name_their_config_fields() -> None:
+    lim = ReferenceLimits(duration_max_s=10.0, waypoints_max=3)
+    pts = np.array([[0.0, 0.0, -0.25]] * 4)
+    with pytest.raises(ReferenceLimitError, match=r"limits\.waypoints_max"):
+        check_waypoint_request(pts, np.arange(4.0), 3.0, lim)
+    with pytest.raises(ReferenceLimitError, match=r"limits\.trajectory_duration_max_s"):
+        check_waypoint_request(pts[:2], np.array([0.0, 8.0]), 3.0, lim)
+    with pytest.raises(ReferenceLimitError, match=r"limits\.trajectory_duration_max_s"):
+        check_reference(circle("low"), lim)
+
+
+def test_a_trajectory_crosses_processes_as_its_table() -> None:
+    tr = circle("high")
+    back = pickle.loads(pickle.dumps(tr))
+    np.testing.assert_array_equal(back.table, tr.table)
+    np.testing.assert_array_equal(back.v, tr.v)
+    assert back.x.base is back.table and back.path_start_s == tr.path_start_s
+    assert len(pickle.dumps(tr)) < 1.1 * tr.table.nbytes

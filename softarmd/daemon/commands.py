@@ -216,9 +216,10 @@ class CommandHandler:
     # -- run: planned off the command path, applied between cycles ----------------------------
     def _plan_request(self, cmd) -> PlanRequest:
         lp = self.loop
-        x = lp.tele.get("x")
-        rest = tuple(float(v) for v in x) if x is not None and all(
-            v is not None and math.isfinite(v) for v in x) else None
+        # The measured tip of the last cycle (a torn read mixes two cycles' coordinates,
+        # sub-millimetre apart): the approach starts from where the arm is.
+        x = lp.x_w.tolist()
+        rest = tuple(x) if all(math.isfinite(v) for v in x) else None
         common = {"rest_m": rest, "base_rotation": tuple(map(tuple, lp.R_wb.tolist())),
                   "base_position": tuple(lp.p_wb.tolist()), "limits": self.limits}
         if isinstance(cmd, wc.RunWaypoints):
