@@ -293,3 +293,23 @@ def test_waypoint_times_accepted_iff_strictly_increasing_and_in_range(times):
     result = cmd("run", trajectory="waypoints", points_m=[[0, 0, -0.2]] * len(times), times_s=times)
     ok = all(0 <= t <= 3600 for t in times) and all(b > a for a, b in itertools.pairwise(times))
     assert isinstance(result, RunWaypoints) == ok
+
+
+# -- the requester's timeout travels with every command (issue 8 item 3) --------------------
+
+
+@SETTINGS
+@given(verb=st.sampled_from(VERBS), t=st.floats(allow_nan=True, allow_infinity=True))
+def test_every_verb_carries_a_timeout_admitted_iff_positive_finite_and_bounded(verb, t):
+    fields = {"trajectory": "circle"} if verb == "run" else (
+        {"controller": "AC"} if verb == "select_controller" else (
+            {"gains": {"alpha": 0.7}} if verb == "set_gains" else {}))
+    result = cmd(verb, timeout_s=t, **fields)
+    if math.isfinite(t) and 0 < t <= 3600:
+        assert not isinstance(result, Refusal), result
+        assert result.timeout_s == t and result.deadline_ns is None
+        # Not part of the command's identity, and round-trips through command_fields.
+        assert result == cmd(verb, **fields)
+        assert parse_command(verb, json.dumps({"v": 1, **command_fields(result)})).timeout_s == t
+    else:
+        refused(result, "timeout_s")

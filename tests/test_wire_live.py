@@ -4,16 +4,19 @@ import json
 import threading
 import time
 import tracemalloc
+from concurrent.futures import Future
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from support import free_port, wait_until
 
 from sim_bus.mocap_publisher import MocapPublisher
 from softarmd.wire.commands import Arm, Reply, RunStar, SetGains
 from softarmd.wire.keys import WireKeys
 from softarmd.wire.mocap import MocapSubscriber
-from softarmd.wire.rpc import CommandClient, CommandServer, NoReplyError
+from softarmd.wire.rpc import CommandClient, CommandServer, NoReplyError, RateLimiter
 from softarmd.wire.session import (
     CLIENT_CONFIG,
     DAEMON_CONFIG,
@@ -306,3 +309,109 @@ def test_a_malformed_reply_is_reported_not_raised(sessions):
         assert not r.ok and "malformed reply" in r.reason
     finally:
         q.undeclare()
+
+
+# -- issue 8: timeouts, deferred replies, status rate limits ------------------------------------
+
+
+def _resolve_later(delay_s: float, reply: Reply) -> Future:
+    fut: Future = Future()
+    threading.Timer(delay_s, fut.set_result, (reply,)).start()
+    return fut
+
+
+def test_a_command_slower_than_the_timeout_is_a_timeout_not_a_refusal(sessions):
+    daemon, client = sessions
+    seen = []
+
+    def handler(cmd):
+        seen.append((cmd, time.monotonic_ns()))
+        return _resolve_later(1.5, Reply(True, "", {"state": "RUNNING"}))
+
+    with CommandServer(daemon, KEYS, handler):
+        cli = CommandClient(client, KEYS)
+        t0 = time.monotonic()
+        with pytest.raises(NoReplyError, match="state unknown: check status"):
+            cli.call("run", timeout_s=0.4, trajectory="circle")
+        assert time.monotonic() - t0 < WAIT_S
+        (cmd, rx_ns), = seen
+        # The requester's timeout arrived with the command, as a deadline from its receipt.
+        assert cmd.timeout_s == 0.4
+        assert 0 < cmd.deadline_ns - rx_ns <= 400_000_000
+
+
+def test_a_blocking_handler_past_the_timeout_is_a_timeout_too(sessions):
+    daemon, client = sessions
+
+    def handler(cmd):
+        time.sleep(1.0)
+        return Reply(True)
+
+    with CommandServer(daemon, KEYS, handler):
+        with pytest.raises(NoReplyError):
+            CommandClient(client, KEYS).call("arm", timeout_s=0.3)
+
+
+def test_a_deferred_reply_leaves_the_server_free_for_other_commands(sessions):
+    daemon, client = sessions
+    order = []
+
+    def handler(cmd):
+        if isinstance(cmd, RunStar):
+            return _resolve_later(1.0, Reply(True, "", {"trajectory": "star-high"}))
+        return Reply(True, "", {"state": "ESTOP"})
+
+    with CommandServer(daemon, KEYS, handler) as server:
+        cli = CommandClient(client, KEYS)
+        box = []
+        th = threading.Thread(target=lambda: box.append(
+            cli.call("run", timeout_s=5.0, trajectory="star", speed="high")))
+        th.start()
+        time.sleep(0.1)
+        assert cli.call("estop").data == {"state": "ESTOP"}
+        order.append("estop")
+        th.join(WAIT_S)
+        order.append("run")
+        assert box and box[0].ok and box[0].data == {"trajectory": "star-high"}
+        assert order == ["estop", "run"] and server.counts["accepted"] == 2
+
+
+def test_status_is_rate_limited_per_session_and_the_reply_says_so():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    daemon = open_session(DAEMON_CONFIG, listen=[endpoint])
+    a = open_session(CLIENT_CONFIG, connect=[endpoint])
+    b = open_session(CLIENT_CONFIG, connect=[endpoint])
+    calls = []
+    try:
+        # A frozen clock: no refill, so the budget is exactly one second's worth.
+        with CommandServer(daemon, KEYS, lambda c: calls.append(c) or Reply(True),
+                           clock=lambda: 100.0) as server:
+            cli = CommandClient(a, KEYS)
+            replies = [cli.call("status") for _ in range(30)]
+            answered = [r for r in replies if r.ok]
+            limited = [r for r in replies if not r.ok]
+            assert len(answered) == 20 and len(calls) == 20
+            assert all(r.data["rate_limited"] and "rate limited" in r.reason for r in limited)
+            assert server.counts["rate_limited"] == 10
+            # Another session has its own budget; other verbs are not limited.
+            assert CommandClient(b, KEYS).call("status").ok
+            assert cli.call("arm").ok
+    finally:
+        for s in (a, b, daemon):
+            s.close()
+
+
+@settings(max_examples=50, deadline=None)
+@given(steps=st.lists(st.tuples(st.sampled_from("abc"), st.floats(0, 0.05)), max_size=300))
+def test_rate_limiter_never_admits_more_than_its_rates(steps):
+    lim = RateLimiter(per_source_hz=20.0, total_hz=50.0)
+    now = 0.0
+    admitted: dict[str, int] = {}
+    for src, dt in steps:
+        now += dt
+        if lim.allow(src, now):
+            admitted[src] = admitted.get(src, 0) + 1
+    for n in admitted.values():
+        assert n <= 20.0 * now + 20.0 + 1e-9  # one second of burst, then the rate
+    assert sum(admitted.values()) <= 50.0 * now + 50.0 + 1e-9
+    assert sum(admitted.values()) + lim.limited == len(steps)

@@ -263,3 +263,32 @@ def test_subprocess_exit_codes(daemon):
         [*cmd, "set-gains", "Psi=-1"], cwd=REPO, env=env, capture_output=True, text=True, timeout=60
     )
     assert bad.returncode == EXIT_REFUSED and "gains.Psi" in bad.stderr
+
+
+def test_a_timed_out_command_exits_2_and_says_the_state_is_unknown(capsys):
+    """Issue 8 item 3: `--timeout 1 run waypoints` read 'refused: error reply: Timeout'."""
+    from concurrent.futures import Future
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = open_session(DAEMON_CONFIG, listen=[endpoint])
+    seen = []
+
+    def slow(cmd):
+        seen.append(cmd)
+        fut: Future = Future()
+        threading.Timer(1.5, fut.set_result, (Reply(True, "", {"trajectory": "waypoints"}),)
+                        ).start()
+        return fut
+
+    server = CommandServer(session, KEYS, slow)
+    try:
+        rc = main(["--connect", endpoint, "--timeout", "0.5", "run", "waypoints",
+                   "--point", "0", "0", "0", "-0.25", "--point", "1200", "0", "0", "-0.25"])
+        err = capsys.readouterr().err
+        assert rc == EXIT_NO_REPLY
+        assert "timed out" in err and "state unknown: check status" in err
+        assert "refused" not in err
+        assert seen and seen[0].timeout_s == 0.5  # the daemon was told when to give up
+    finally:
+        server.close()
+        session.close()
