@@ -47,6 +47,7 @@ STATUS_FIELDS: dict[str, tuple[str, str]] = {
     "controller": ("str", "AC or ID"),
     "armed": ("bool", "valves enabled"),
     "trajectory": ("str|null", "running trajectory (circle, star, waypoints) or null"),
+    "planning": ("str|null", "the run being planned, or null"),
     "faults": ("list[str]", "active fault codes"),
     "uptime_s": ("float", "s since daemon start"),
     "gains": ("object", "current gains by name (see commands.GAIN_SPECS)"),
