@@ -1,8 +1,9 @@
 """The paper's reference trajectories, tabulated on a fixed time grid in the world frame.
 
 World frame: z up, origin at the arm's base; the arm hangs along -z (the straight tip is at
-(0, 0, -0.27) for the paper's arm). A trajectory starts at rest at the straight pose, approaches
-the path's first point along a minimum-jerk line, and then follows the path with the
+(0, 0, -0.27) for the paper's arm). A trajectory starts at rest where the tip is (`rest`: the
+daemon passes the measured tip; default the straight pose), holds 1 s, approaches the path's
+first point along a minimum-jerk line, holds 1 s there, and then follows the path with the
 trapezoidal velocity timing law of the paper (per edge, from rest to rest, for polylines).
 
 Sampling is a table look-up (`sample_into`), allocation-free for the control loop.
