@@ -74,12 +74,13 @@ class NetnsBus:
         assert self.holder is not None, "start() first"
         return self.holder.pid
 
-    def wrap(self, argv: Sequence[str]) -> list[str]:
-        """`argv` run inside the namespace (nsenter execs it: the child's pid is its own)."""
+    def wrap(self, argv: Sequence[str], realtime: bool = False) -> list[str]:
+        """`argv` run inside the namespace (nsenter and chrt exec it: the child's pid is its
+        own); `realtime`: under SCHED_FIFO where permitted (`rt_prefix`)."""
         enter = ["nsenter", "-t", str(self.pid), "-n"]
         if not self._root:  # the namespace belongs to our user namespace
             enter += ["-U", "--preserve-credentials"]
-        return [*enter, "--", *argv]
+        return [*enter, "--", *(rt_prefix() if realtime else []), *argv]
 
     def run(self, argv: Sequence[str], timeout_s: float) -> subprocess.CompletedProcess:
         return subprocess.run(self.wrap(argv), capture_output=True, text=True, timeout=timeout_s)
@@ -98,6 +99,24 @@ class NetnsBus:
             except subprocess.TimeoutExpired:
                 h.kill()
                 h.wait(self.timeout_s)
+
+
+RT_PRIORITY = 50  # below the daemon's own loop.priority default (80), above all normal work
+
+
+def rt_prefix() -> list[str]:
+    """`chrt -f 50` where SCHED_FIFO is permitted (root), else nothing.
+
+    Daemon and plant of the rig run at a real-time priority, as the lab's systemd unit runs
+    the daemon and as the plant's hardware is never starved by the host's other work: on a
+    2-core host shared with other jobs, normal priority left the loop and the mocap stream
+    stalled past the rig's limits (docs/integration.md). The kernel's RT throttling (95 % of
+    each second) bounds what they can take from the rest.
+    """
+    if shutil.which("chrt") is None:
+        return []
+    ok = subprocess.run(["chrt", "-f", str(RT_PRIORITY), "true"], capture_output=True)
+    return ["chrt", "-f", str(RT_PRIORITY)] if ok.returncode == 0 else []
 
 
 def unix_endpoint(path: Path) -> str:

@@ -124,6 +124,16 @@ class RigTiming:
                    flood_error_hz=50.0, flood_unknown_hz=200.0)
 
     @classmethod
+    def netns(cls) -> RigTiming:
+        """The namespace rig: the product's 500 Hz and flood rates; the limits that watch for
+        lateness at a few times the lab's, since CI's two cores are shared by daemon, plant,
+        the test and the host's other work, and one interpreter stall beyond 50 ms faults a
+        run at the lab limits (docs/integration.md; the core process of the real-time issue
+        is what meets those on a busy host). Faults themselves are tested in the vcan suite."""
+        return cls(mocap_stale_s=0.25, heartbeat_timeout_s=0.5, max_consecutive_overruns=100,
+                   node_watchdog_s=0.25)
+
+    @classmethod
     def current(cls, moving: bool = True) -> RigTiming:
         """The host's defaults, or the guest's relaxed limits; `moving`: whether the module
         may move the arm (it picks the guest plant's step)."""
@@ -597,7 +607,7 @@ class Rig:
                                    self.log_dir)
 
     def _argv(self, argv: list[str]) -> list[str]:
-        return argv if self.netns is None else self.netns.wrap(argv)
+        return argv if self.netns is None else self.netns.wrap(argv, realtime=True)
 
     def _await_daemon(self) -> None:
         """Waits for the daemon's 'running at' log line, then opens the test's session."""
@@ -807,11 +817,11 @@ class Rig:
 HOLD_POINT_M = (0.10, 0.0, -0.23)
 
 
-def go_active(rig: Rig, hold_s: float = 120.0, attempts: int = 3) -> str:
+def go_active(rig: Rig, hold_s: float = 90.0, attempts: int = 3) -> str:
     """Puts the daemon where a test starts from and returns that state's name.
 
     On a rig that keeps real time: RUNNING, holding HOLD_POINT_M, with non-zero pressures
-    commanded. Where it does not (the emulated guest): ARMED, the loop checking every limit
+    commanded (for `hold_s` after the approach: both within limits.trajectory_duration_max_s). Where it does not (the emulated guest): ARMED, the loop checking every limit
     with the valves at 0 bar, since closed-loop motion needs a plant that keeps up (and the
     `run` command's planning, seconds of CPU there, starves the loop into stale mocap).
     A limit tripped by the start itself (a starved guest) is reset and retried.

@@ -3,7 +3,7 @@
 Daemon and virtual plant are separate processes inside a private network namespace the test
 makes itself (netns_bus.py: `unshare -n`, or `unshare -rn` without root; `lo` only), CAN on
 python-can's `udp_multicast` there, Zenoh on a Unix socket the test reaches from outside. On
-that rig, with the product's default rates and limits (RigTiming.host()):
+that rig, at the product's 500 Hz (limits on lateness relaxed, RigTiming.netns()):
 
 - circle and star at high speed track like the offline simulation (tracking_cases.py);
 - a payload added mid-hold is adapted to;
@@ -37,8 +37,11 @@ pytestmark = pytest.mark.netns
 # Measured on this rig (docs/integration.md): the daemon's errors are the offline run's order.
 THRESHOLDS = Thresholds()
 FLOOD_WINDOW_S = 5.0
-FLOOD_ERROR_HZ, FLOOD_UNKNOWN_HZ = 1000.0, 4000.0
-FLOOD_RATE_RATIO = 0.9  # loop rate during the flood / before
+# A quarter of the SocketCAN rig's flood: every udp_multicast frame is unpacked in Python by
+# each bus, the plant's emulated node included (measured: at 1000 + 4000/s the plant, not the
+# daemon, fell behind and its node vented).
+FLOOD_ERROR_HZ, FLOOD_UNKNOWN_HZ = 250.0, 1000.0
+FLOOD_RATE_RATIO = 0.85  # loop rate during the flood / before (2 shared cores)
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +60,7 @@ def netns_bus(io_timeout_s: float):
 @pytest.fixture(scope="module")
 def rig(netns_bus: NetnsBus, io_timeout_s: float, tmp_path_factory):
     workdir = tmp_path_factory.mktemp("netns")
-    r = Rig(channel=GROUP, timing=RigTiming.host(), io_timeout_s=io_timeout_s,
+    r = Rig(channel=GROUP, timing=RigTiming.netns(), io_timeout_s=io_timeout_s,
             workdir=workdir, log_dir=log_root(workdir) / "netns",
             prefix=f"softarm/netns-{os.getpid()}", netns=netns_bus)
     try:
