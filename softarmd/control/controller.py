@@ -200,6 +200,7 @@ class Controller:
                 [self.p_bar, self._a_next, self._b_next, self._w_next, self.s, self.tau, self.x,
                  self.aux])
         self.law = "ac_task"
+        self._baseline = False
         self.dt = dt
         self.p_max_bar = min(p_max_bar, PRESSURE_LIMIT_BAR)
         self._fixed = {"dt": dt, "p_max": self.p_max_bar, "jac_damping": jac_damping,
@@ -272,6 +273,7 @@ class Controller:
         if law not in LAWS:
             raise ValueError(f"law: must be one of {LAWS}, got {law!r}")
         self.law = law
+        self._baseline = law == "static_pid"
 
     def reset_adaptation(self) -> None:
         """a_hat back to the nominal coefficients (payload columns to 0), b_hat to 0; the
@@ -317,10 +319,12 @@ class Controller:
         # The compiled law clips p to [0, p_max] with NaN -> 0 and flags non-finite outputs;
         # a non-finite step must not poison the adaptive state.
         res.finite = aux[2] > 0.5
-        if res.finite:
-            np.copyto(self.a_hat, self._a_next)
-            np.copyto(self.b_hat, self._b_next)
-            np.copyto(self.w, self._w_next)
+        if res.finite:  # each law changes only its own state: a_hat, b_hat or the baseline's w
+            if self._baseline:
+                np.copyto(self.w, self._w_next)
+            else:
+                np.copyto(self.a_hat, self._a_next)
+                np.copyto(self.b_hat, self._b_next)
         res.saturated = aux[0] > 0.5
         res.error_norm = aux[1]
         return res
