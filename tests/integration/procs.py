@@ -821,8 +821,9 @@ def go_active(rig: Rig, hold_s: float = 90.0, attempts: int = 3) -> str:
     """Puts the daemon where a test starts from and returns that state's name.
 
     On a rig that keeps real time: RUNNING, holding HOLD_POINT_M, with non-zero pressures
-    commanded (for `hold_s` after the approach: both within limits.trajectory_duration_max_s). Where it does not (the emulated guest): ARMED, the loop checking every limit
-    with the valves at 0 bar, since closed-loop motion needs a plant that keeps up (and the
+    commanded (for `hold_s` after the approach: both within limits.trajectory_duration_max_s).
+    Where it does not (the emulated guest): ARMED, the loop checking every limit with the
+    valves at 0 bar, since closed-loop motion needs a plant that keeps up (and the
     `run` command's planning, seconds of CPU there, starves the loop into stale mocap).
     A limit tripped by the start itself (a starved guest) is reset and retried.
     """
