@@ -138,6 +138,8 @@ class CommandServer:
                                                             STATUS_RATE_TOTAL)
         self.counts: dict[str, int] = {"accepted": 0, "refused": 0, "invalid": 0, "errors": 0,
                                        "rate_limited": 0}
+        self._limited_bytes = encode_reply(self._rate_limited())
+        self._last_encoded: tuple[dict, tuple[bool, str], bytes] | None = None
         self._queryable = session.declare_queryable(keys.cmd_all, self._on_query)
 
     def _count(self, name: str) -> None:
@@ -156,7 +158,7 @@ class CommandServer:
                 return
             if verb == "status" and not self.status_limiter.allow(_source(query), self._clock()):
                 self._count("rate_limited")
-                self._reply(query, key, self._rate_limited())
+                query.reply(key, self._limited_bytes, encoding=_REPLY_ENCODING)
                 return
             payload = query.payload
             cmd = parse_command(verb, None if payload is None else payload.to_bytes())
@@ -190,7 +192,13 @@ class CommandServer:
                      {"rate_limited": True, "retry_after_s": 1.0 / lim.per_source_hz})
 
     def _reply(self, query: zenoh.Query, key: str, reply: Reply) -> None:
-        query.reply(key, encode_reply(reply), encoding=_REPLY_ENCODING)
+        last = self._last_encoded
+        if last is not None and last[0] is reply.data and last[1] == (reply.ok, reply.reason):
+            payload = last[2]  # the same status snapshot as the last reply: encoded once
+        else:
+            payload = encode_reply(reply)
+            self._last_encoded = (reply.data, (reply.ok, reply.reason), payload)
+        query.reply(key, payload, encoding=_REPLY_ENCODING)
 
     def _reply_later(self, query: zenoh.Query, key: str, fut: Future) -> None:
         try:
