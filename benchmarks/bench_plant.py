@@ -70,7 +70,7 @@ def sweep_rows(sim_s: float) -> list[tuple[int, float, float, float]]:
     _, _, ref = drive(RodPlant(params, settings=RodSettings(links=32, timestep_s=1e-4)), steps,
                       with_outputs=False)
     rows = []
-    for links in (4, 6, 8, 12, 16):
+    for links in (4, 6, 8, 10, 12, 16):
         for dt in (2e-3, 1e-3, 5e-4):
             _, cpu, tips = drive(RodPlant(params, settings=RodSettings(links, dt)), steps)
             dev = float(np.linalg.norm(tips - ref, axis=1).max())
