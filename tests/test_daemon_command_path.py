@@ -1,0 +1,142 @@
+"""Issue 8 items 1 and 6 on a live daemon: virtual CAN, the in-process virtual plant, loopback
+Zenoh on a free port, the run planner in its worker process. Functional checks only; the
+latencies are measured by benchmarks/bench_command_path.py."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from support import free_port, wait_until
+
+from sim_bus.config import NodeSettings, SimConfig
+from sim_bus.virtual_plant import VirtualPlant
+from softarmd.daemon.config import DaemonConfig
+from softarmd.daemon.daemon import Daemon
+from softarmd.daemon.states import State
+from softarmd.wire.keys import WireKeys
+from softarmd.wire.rpc import CommandClient, NoReplyError
+from softarmd.wire.session import open_session
+
+pytestmark = pytest.mark.slow
+STALE_S = 0.5  # plant and daemon share one interpreter (as in the in-process demo)
+FLOOD_S = 2.0
+FLOOD = """
+import json, sys, threading, time
+from softarmd.wire.session import open_session
+ep, key, hz, dur = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4])
+s = open_session(connect=[ep], mode="client")
+lock, c = threading.Lock(), {"sent": 0, "answered": 0, "limited": 0}
+def on_reply(r):
+    if r.ok is None:
+        return
+    body = json.loads(r.ok.payload.to_bytes())
+    with lock:
+        c["answered" if body["ok"] else "limited"] += 1
+att, t0 = str(s.zid()), time.monotonic()
+nxt = t0
+while time.monotonic() < t0 + dur and c["sent"] < hz * dur:
+    s.get(key, on_reply, payload=b'{"v": 1}', attachment=att, timeout=2.0)
+    c["sent"] += 1
+    nxt += 1.0 / hz
+    time.sleep(max(0.0, nxt - time.monotonic()))
+time.sleep(1.0)
+s.close()
+print(json.dumps(c))
+"""
+
+
+@pytest.fixture(scope="module")
+def live():
+    port = free_port()
+    cfg = DaemonConfig.default()
+    cfg = replace(cfg, limits=replace(cfg.limits, mocap_stale_s=STALE_S,
+                                      valve_heartbeat_timeout_s=STALE_S),
+                  can=replace(cfg.can, interface="virtual", channel=f"test-cmd-path-{port}"),
+                  zenoh=replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{port}",), connect=()),
+                  recording=replace(cfg.recording, enabled=False))
+    daemon = Daemon(cfg)
+    plant = VirtualPlant(SimConfig.from_daemon(cfg, node=NodeSettings(watchdog_s=STALE_S)))
+    daemon.start()
+    plant.start()
+    ep = f"tcp/127.0.0.1:{port}"
+    sessions = [open_session(connect=[ep], mode="client") for _ in range(2)]
+    keys = WireKeys(cfg.zenoh.prefix, cfg.arm.params().n)
+    try:
+        yield daemon, ep, keys, [CommandClient(s, keys) for s in sessions]
+    finally:
+        for s in sessions:
+            s.close()
+        plant.stop()
+        daemon.stop()
+        plant.close()
+
+
+def _armed(daemon: Daemon, client: CommandClient) -> None:
+    if daemon.state in (State.FAULT, State.ESTOP):
+        assert client.call("reset").ok
+    t_end = time.monotonic() + 30.0
+    while daemon.state != State.ARMED and time.monotonic() < t_end:
+        try:
+            client.call("arm")
+        except NoReplyError:
+            pass
+        time.sleep(0.1)
+    assert daemon.state == State.ARMED, daemon.loop.events
+
+
+def maximal_run(daemon: Daemon) -> dict:
+    """As many waypoints as allowed, on a reachable circle, as long as the limit allows."""
+    lim = daemon.cfg.limits
+    ang = np.linspace(0.0, 2 * np.pi, lim.waypoints_max)
+    pts = np.column_stack([0.06 * np.cos(ang), 0.06 * np.sin(ang), np.full(len(ang), -0.255)])
+    times = np.linspace(0.0, lim.trajectory_duration_max_s - 10.0, len(ang))
+    return {"trajectory": "waypoints", "points_m": pts.round(5).tolist(),
+            "times_s": times.round(4).tolist()}
+
+
+@pytest.mark.parametrize(("verb", "state"), [("estop", State.ESTOP), ("disarm", State.IDLE)])
+def test_a_safety_command_is_answered_while_a_maximal_run_plans_and_cancels_it(
+        live, verb: str, state: State) -> None:
+    daemon, _, _, (planner_client, operator) = live
+    _armed(daemon, operator)
+    order: list[str] = []
+    box: list = []
+
+    def run() -> None:
+        box.append(planner_client.call("run", timeout_s=30.0, **maximal_run(daemon)))
+        order.append("run")
+
+    th = threading.Thread(target=run)
+    th.start()
+    assert wait_until(lambda: daemon.handler.status()["planning"] == "waypoints", 5.0)
+    reply = operator.call(verb)
+    order.append(verb)
+    assert reply.ok, reply.reason
+    assert daemon.state == state  # applied by the loop before the reply went out
+    th.join(30.0)
+    assert box, "the run got no reply"
+    assert not box[0].ok and "cancelled while being planned" in box[0].reason
+    assert order == [verb, "run"]
+    time.sleep(0.2)
+    assert daemon.state == state and daemon.loop.trajectory is None
+
+
+def test_a_status_flood_costs_answers_not_the_run(live) -> None:
+    daemon, ep, keys, (_, operator) = live
+    _armed(daemon, operator)
+    r = operator.call("run", timeout_s=30.0, trajectory="circle", speed="high")
+    assert r.ok, r.reason
+    proc = subprocess.run([sys.executable, "-c", FLOOD, ep, keys.cmd("status"), "1000",
+                           str(FLOOD_S)], capture_output=True, text=True, timeout=60)
+    counts = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert daemon.state == State.RUNNING, daemon.loop.events
+    assert daemon.loop.faults.name in (None, "NONE"), daemon.loop.events
+    assert counts["limited"] > counts["answered"] > 0
+    assert operator.call("stop").ok
