@@ -1,10 +1,11 @@
 """RodPlant: the arm as elastic rods (MuJoCo), a drop-in for `ArmPlant` (`Plant` protocol).
 
-Why MuJoCo: a compiled, well-kept rigid-body engine (recursive dynamics, implicit damping)
-steps this 16-link, 48-dof chain in microseconds, far inside the real-time budget of
-`softarm-sim`, whereas a hand-written rod integrator would be slower, unvalidated code of our
-own, and PyElastica (a Cosserat rod in numpy) needs sub-microsecond steps for a stiff silicone
-rod and runs far slower than real time. The model itself is in `rod_model.py`.
+Why MuJoCo: a compiled, well-kept rigid-body engine with implicit joint damping steps this
+20-link, 60-dof chain in tens of microseconds, inside the real-time budget of `softarm-sim`.
+The short links are heavily overdamped, so explicitly integrated dampers (a hand-written rod
+integrator, or PyElastica's explicit Cosserat rods) would need steps below ~15-30 us
+(damping / inertia up to 1.4e5 1/s).
+The model itself is in `rod_model.py`.
 
 State seen through the protocol: `q`, `dq` are PCC-equivalent bending vectors (u_i, v_i) fitted
 to each segment's end frames: the tangent (z axis) at the segment's end relative to the frame

@@ -17,7 +17,10 @@ EI_i = k_s,i L_i. A joint between two links of segment i spans one link length o
 between segments i and i+1 half a link of each (compliances in series:
 1 / k = l_i / (2 EI_i) + l_i+1 / (2 EI_i+1)). Under a uniform moment the joint angles are then
 exactly those of the chord polygon of the PCC arc (theta / links between links, half of it at
-each segment end); only the chords are shorter than the arc by (theta / links)^2 / 24.
+each segment end); only the chords are shorter than the arc by (theta / links)^2 / 24, and the
+joint between two segments bent in different planes (rotation exp(a) exp(b), a twist part
+|a x b| / 2 that its twist spring removes) turns the next segment about its axis by up to
+theta_i theta_i+1 / (8 links^2). Both are discretization errors (docs/sim_bus.md).
 
 In MuJoCo: the ball joint's own spring is isotropic (k_b); the twist difference k_t - k_b is a
 bias-only actuator on the joint's z axis (a ball-joint actuator's length is rho . gear), so the
