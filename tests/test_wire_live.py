@@ -16,7 +16,13 @@ from sim_bus.mocap_publisher import MocapPublisher
 from softarmd.wire.commands import Arm, Reply, RunStar, SetGains
 from softarmd.wire.keys import WireKeys
 from softarmd.wire.mocap import MocapSubscriber
-from softarmd.wire.rpc import CommandClient, CommandServer, NoReplyError, RateLimiter
+from softarmd.wire.rpc import (
+    STATUS_RATE_PER_SESSION,
+    CommandClient,
+    CommandServer,
+    NoReplyError,
+    RateLimiter,
+)
 from softarmd.wire.session import (
     CLIENT_CONFIG,
     DAEMON_CONFIG,
@@ -387,10 +393,11 @@ def test_status_is_rate_limited_per_session_and_the_reply_says_so():
         with CommandServer(daemon, KEYS, lambda c: calls.append(c) or Reply(True),
                            clock=lambda: 100.0) as server:
             cli = CommandClient(a, KEYS)
-            replies = [cli.call("status") for _ in range(30)]
+            budget = int(STATUS_RATE_PER_SESSION)
+            replies = [cli.call("status") for _ in range(budget + 10)]
             answered = [r for r in replies if r.ok]
             limited = [r for r in replies if not r.ok]
-            assert len(answered) == 20 and len(calls) == 20
+            assert len(answered) == budget and len(calls) == budget
             assert all(r.data["rate_limited"] and "rate limited" in r.reason for r in limited)
             assert server.counts["rate_limited"] == 10
             # Another session has its own budget; other verbs are not limited.

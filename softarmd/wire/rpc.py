@@ -50,7 +50,7 @@ MAX_REPLY_BYTES = 1024 * 1024
 REPLY_GRACE_S = 0.25
 _ZENOH_EXTRA_S = 1.0
 # Status queries answered per second: per requesting session, and in all.
-STATUS_RATE_PER_SESSION = 20.0
+STATUS_RATE_PER_SESSION = 50.0  # a poll every 20 ms; status snapshots are 20 ms apart anyway
 STATUS_RATE_TOTAL = 200.0
 MAX_SOURCE_CHARS = 64
 _MAX_SOURCES = 1024
