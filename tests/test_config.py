@@ -227,7 +227,7 @@ BOUND_CASES = [
     ("zenoh.listen", [7447], "expected a string endpoint"),
     ("zenoh.listen", ["tcp/127.0.0.1:7447"] * 65, "at most 64"),
     ("controller.default", "ac", "did you mean 'AC'?"),
-    ("controller.default", "PID", "must be one of 'AC', 'ID'"),
+    ("controller.default", "MPC", "must be one of 'AC', 'ID', 'PID'"),
     ("controller.space", "joint", "must be one of 'task', 'curvature'"),
     ("controller.ac.Lambda", 0, "must be > 0"),
     ("controller.ac.alpha", 1.0, "must be < 1"),

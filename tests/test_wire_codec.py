@@ -268,3 +268,64 @@ def test_dumps_and_loads_object_round_trip_with_version():
     ]:
         with pytest.raises(PayloadError, match=match):
             loads_object(bad, 1024)
+
+
+# --- physically impossible jumps (limits.mocap_speed_max_m_s) -------------------------------
+
+SPEED = 3.0  # m/s, the config default
+MS = 1_000_000
+
+
+@SETTINGS
+@given(
+    dt_ms=st.integers(1, 2000),
+    direction=st.lists(st.floats(-1, 1, allow_nan=False), min_size=3, max_size=3).filter(
+        lambda v: sum(c * c for c in v) > 1e-2),
+    factor=st.floats(1.05, 1e3),
+    seq_step=st.integers(1, 10**9),
+)
+def test_a_jump_faster_than_the_bound_is_rejected_and_keeps_the_source(dt_ms, direction, factor,
+                                                                       seq_step):
+    dec = PoseDecoder(BODIES, stale_s=5.0, speed_max_m_s=SPEED)
+    p0 = [0.01, -0.02, -0.25]
+    assert dec.decode(raw(pose_obj(p_m=p0)), RX, 1) is not None
+    n = math.sqrt(sum(c * c for c in direction))
+    # Beyond speed x time + the 1 cm slack, and inside the 10 m position range.
+    dist = min((SPEED * dt_ms * 1e-3 + 0.01) * factor, 9.0)
+    p1 = [a + dist * c / n for a, c in zip(p0, direction, strict=True)]
+    t1 = T0 + dt_ms * MS
+    jumped = raw(pose_obj(seq=1 + seq_step, t_ns=t1, p_m=p1))
+    assert dec.decode(jumped, t1 + MS, 1) is None
+    assert dec.rejected["jump"] == 1
+    # A rejected jump records nothing: the genuine next sample (seq 2) is still accepted.
+    genuine = raw(pose_obj(seq=2, t_ns=t1, p_m=p0))
+    assert dec.decode(genuine, t1 + MS, 1) is not None, dec.rejected
+
+
+@SETTINGS
+@given(dt_ms=st.integers(1, 2000), fraction=st.floats(0, 0.99),
+       direction=st.sampled_from([(1, 0, 0), (0, -1, 0), (0.6, 0, 0.8)]))
+def test_motion_within_the_bound_is_accepted(dt_ms, fraction, direction):
+    dec = PoseDecoder(BODIES, stale_s=5.0, speed_max_m_s=SPEED)
+    p0 = [0.01, -0.02, -0.25]
+    assert dec.decode(raw(pose_obj(p_m=p0)), RX, 1) is not None
+    dist = (SPEED * dt_ms * 1e-3 + 0.01) * fraction
+    p1 = [a + dist * c for a, c in zip(p0, direction, strict=True)]
+    t1 = T0 + dt_ms * MS
+    assert dec.decode(raw(pose_obj(seq=2, t_ns=t1, p_m=p1)), t1 + MS, 1) is not None
+    assert dec.rejected["jump"] == 0
+
+
+def test_one_metre_jump_is_rejected_and_no_bound_means_no_check():
+    for speed, rejected in ((SPEED, 1), (None, 0)):
+        dec = PoseDecoder(BODIES, speed_max_m_s=speed)
+        assert dec.decode(raw(pose_obj()), RX, 1) is not None
+        t1 = T0 + 10 * MS
+        dec.decode(raw(pose_obj(seq=2, t_ns=t1, p_m=[1.01, -0.02, -0.25])), t1 + MS, 1)
+        assert dec.rejected["jump"] == rejected
+
+
+@pytest.mark.parametrize("speed", [0.0, -1.0, math.nan, math.inf])
+def test_bad_speed_bound_is_refused(speed):
+    with pytest.raises(ValueError, match="speed_max_m_s"):
+        PoseDecoder(BODIES, speed_max_m_s=speed)

@@ -672,6 +672,9 @@ class LimitsConfig(_Table):
         gt=0, le=PRESSURE_LIMIT_BAR,
         why=f"{_fmt(PRESSURE_LIMIT_BAR)} bar gauge is the hard ceiling of the chambers"))
     mocap_stale_s: float = _spec(0.05, _Float(gt=0, le=1.0))
+    # Fastest a rigid body can move between two of its mocap samples; faster is rejected as a
+    # jump (another source or a tracking glitch), with 1 cm of slack for noise.
+    mocap_speed_max_m_s: float = _spec(3.0, _Float(gt=0, le=100.0))
     valve_heartbeat_timeout_s: float = _spec(0.2, _Float(gt=0, le=1.0))
     pressure_tracking_tolerance_bar: float = _spec(0.3, _Float(gt=0, le=PRESSURE_LIMIT_BAR))
     pressure_tracking_time_s: float = _spec(0.5, _Float(gt=0, le=10.0))

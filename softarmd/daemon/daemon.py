@@ -73,7 +73,8 @@ class Daemon:
                 z.config, listen=list(z.listen) or None, connect=list(z.connect) or None,
                 mode=z.mode)
             self.keys = WireKeys(z.prefix, n)
-            self.mocap = MocapSubscriber(self.session, self.keys, stale_s=cfg.limits.mocap_stale_s)
+            self.mocap = MocapSubscriber(self.session, self.keys, stale_s=cfg.limits.mocap_stale_s,
+                                         speed_max_m_s=cfg.limits.mocap_speed_max_m_s)
             self.recorder = None
             rc = cfg.recording
             self.recorder_dir = record_dir or rc.directory

@@ -53,7 +53,13 @@ REJECT_REASONS = (
     "stale",  # source timestamp older than stale_s vs. the receive clock
     "future",  # source timestamp ahead of the receive clock by more than future_s
     "out_of_order",  # seq not greater than the last accepted seq of that body
+    "jump",  # moved faster than speed_max_m_s since the body's last accepted sample
+    # A frame whose bodies never all carried its t_ns (a body's sample lost, or bodies stamped
+    # with different clocks); counted by MocapSubscriber, which sees every body.
+    "partial_frame",
 )
+# Slack on the speed bound for mocap noise and rounding of the source timestamps.
+JUMP_MARGIN_M = 0.01
 
 _NUMBER_TYPES = frozenset({float, int})
 
@@ -106,6 +112,7 @@ class PoseDecoder:
         future_s: float | None = None,
         max_abs_position_m: float = 10.0,
         quat_norm_tol: float = 0.01,
+        speed_max_m_s: float | None = None,
     ) -> None:
         if not bodies or len(set(bodies)) != len(bodies):
             raise ValueError(f"bodies must be a non-empty list of distinct names, got {bodies!r}")
@@ -116,6 +123,11 @@ class PoseDecoder:
         future_s = stale_s if future_s is None else future_s
         if not (math.isfinite(future_s) and future_s >= 0):
             raise ValueError(f"future_s must be finite and >= 0, got {future_s!r}")
+        if speed_max_m_s is not None and not (math.isfinite(speed_max_m_s) and speed_max_m_s > 0):
+            raise ValueError(f"speed_max_m_s must be None or > 0, got {speed_max_m_s!r}")
+        # Source ns -> m: a body moving further than this per ns (plus JUMP_MARGIN_M) since its
+        # last accepted sample is physically impossible: another source, or a glitch.
+        self._speed_m_per_ns = None if speed_max_m_s is None else speed_max_m_s * 1e-9
         self.bodies = tuple(bodies)
         self._index = {b: i for i, b in enumerate(self.bodies)}
         self._stale_ns = int(stale_s * 1e9)
@@ -126,6 +138,7 @@ class PoseDecoder:
         nb = len(self.bodies)
         self._last_seq = [-1] * nb
         self._last_t_ns = [0] * nb
+        self._last_p: list[tuple[float, float, float] | None] = [None] * nb
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         self.accepted = 0
         # Publisher restarts detected (seq went back, but the sample is fresh and newer than
@@ -137,6 +150,7 @@ class PoseDecoder:
         nb = len(self.bodies)
         self._last_seq = [-1] * nb
         self._last_t_ns = [0] * nb
+        self._last_p = [None] * nb
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] += 1
@@ -249,8 +263,18 @@ class PoseDecoder:
             else:
                 self._reject("out_of_order")
                 return None
+        last_p = self._last_p[idx]
+        if self._speed_m_per_ns is not None and last_p is not None:
+            # Checked before the sample's seq is recorded: a jumped sample with a high seq
+            # cannot lock the genuine source out as out_of_order.
+            dx, dy, dz = px - last_p[0], py - last_p[1], pz - last_p[2]
+            reach = self._speed_m_per_ns * max(0, t_ns - self._last_t_ns[idx]) + JUMP_MARGIN_M
+            if dx * dx + dy * dy + dz * dz > reach * reach:
+                self._reject("jump")
+                return None
         self._last_seq[idx] = seq
         self._last_t_ns[idx] = t_ns
+        self._last_p[idx] = (px, py, pz)
         self.accepted += 1
         inv = 1.0 / math.sqrt(n2)
         return PoseSample(idx, seq, t_ns, (px, py, pz), (qw * inv, qx * inv, qy * inv, qz * inv))

@@ -3,10 +3,17 @@
 Samples are decoded and validated in the Zenoh callback thread; the loop copies the latest
 accepted pose of every body out of preallocated arrays with :meth:`MocapSubscriber.read_into`,
 which allocates nothing and holds a lock only for the few array copies.
+
+Without an ACL any session may put on the mocap keys. Poses that jump faster than
+``speed_max_m_s`` are rejected ("jump"), and signs of a second publisher on a key (rejected
+jumps, out-of-order sequence numbers, a sequence number that leaps ahead of what the elapsed
+time allows) are counted and logged, at most once per LOG_INTERVAL_S, from this callback
+thread, never from the loop. Only an ACL (docs/zenoh.md) keeps other publishers out.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Sequence
@@ -16,6 +23,13 @@ import zenoh
 
 from softarmd.wire.codec import PoseDecoder
 from softarmd.wire.keys import WireKeys
+
+log = logging.getLogger("softarmd.mocap")
+LOG_INTERVAL_S = 5.0
+# A genuine source's seq advances by one per sample; more than this many per second of source
+# time (plus SEQ_SLACK) means another publisher took the key over with higher numbers.
+SEQ_RATE_MAX_HZ = 2000.0
+SEQ_SLACK = 10
 
 
 class MocapSubscriber:
@@ -31,12 +45,22 @@ class MocapSubscriber:
         keys: WireKeys,
         bodies: Sequence[str] | None = None,
         stale_s: float = 0.05,
+        speed_max_m_s: float | None = None,
     ) -> None:
         bodies = tuple(keys.bodies if bodies is None else bodies)
         for b in bodies:
             keys.body_index(b)  # raises ValueError naming an unknown body
         self.bodies = bodies
-        self.decoder = PoseDecoder(bodies, stale_s)
+        self.keys = [keys.mocap(b) for b in bodies]
+        self.decoder = PoseDecoder(bodies, stale_s, speed_max_m_s=speed_max_m_s)
+        # Accepted samples whose seq leapt ahead (see SEQ_RATE_MAX_HZ), and every sample that
+        # looked like a second source (those, jumps and out-of-order ones).
+        self.seq_jumps = 0
+        self.suspect_samples = 0
+        self._last_log_ns = -(1 << 62)
+        self._frame_t_ns = 0  # newest source time seen; its bodies so far in _frame_have
+        self._frame_have = 0
+        self._all_bodies = (1 << len(bodies)) - 1
         nb = len(bodies)
         self._pos = np.zeros((nb, 3))
         self._quat = np.zeros((nb, 4))
@@ -63,6 +87,9 @@ class MocapSubscriber:
         pos, quat, t_arr, seq_arr = self._pos, self._quat, self._t_ns, self._seq
         rx_arr, lat_arr, received = self._rx_mono_ns, self._latency_ns, self._received
 
+        rejected = self.decoder.rejected
+        bit = 1 << i
+
         def on_sample(sample: zenoh.Sample) -> None:
             rx_mono = time.monotonic_ns()
             rx_wall = time.time_ns()
@@ -71,9 +98,19 @@ class MocapSubscriber:
             except Exception:
                 payload = b""  # counted as malformed by the decoder
             with decode_lock:
+                suspect_before = rejected["out_of_order"] + rejected["jump"]
                 s = decode(payload, rx_wall, i)
-            if s is None:
-                return
+                if s is None:
+                    if rejected["out_of_order"] + rejected["jump"] != suspect_before:
+                        self._suspect(i, rx_mono, "")
+                    return
+                self._track_frame(bit, s.t_ns)
+                last_seq = int(seq_arr[i])
+                if last_seq >= 0:
+                    allowed = (s.t_ns - int(t_arr[i])) * SEQ_RATE_MAX_HZ * 1e-9 + SEQ_SLACK
+                    if s.seq - last_seq > allowed:
+                        self.seq_jumps += 1
+                        self._suspect(i, rx_mono, f"seq leapt from {last_seq} to {s.seq}")
             with lock:
                 pos[i] = s.p_m
                 quat[i] = s.q_wxyz
@@ -84,6 +121,28 @@ class MocapSubscriber:
                 received[i] += 1
 
         return on_sample
+
+    def _track_frame(self, bit: int, t_ns: int) -> None:
+        """Count frames whose bodies never all carried the same t_ns (decode lock held)."""
+        if t_ns == self._frame_t_ns:
+            self._frame_have |= bit
+        elif t_ns > self._frame_t_ns:
+            if self._frame_t_ns and self._frame_have != self._all_bodies:
+                self.decoder.rejected["partial_frame"] += 1
+            self._frame_t_ns, self._frame_have = t_ns, bit
+        # An older t_ns (a late body of a superseded frame) was counted with that frame.
+
+    def _suspect(self, i: int, rx_mono_ns: int, detail: str) -> None:
+        """A sample that looks like a second publisher on key i: count it, log rate-limited."""
+        self.suspect_samples += 1
+        if rx_mono_ns - self._last_log_ns < LOG_INTERVAL_S * 1e9:
+            return
+        self._last_log_ns = rx_mono_ns
+        r = self.decoder.rejected
+        log.warning("mocap: a second source on %s? %s%d jump, %d out-of-order samples rejected, "
+                    "%d sequence leaps so far; only an ACL keeps other publishers off the mocap "
+                    "keys (docs/zenoh.md)", self.keys[i], f"{detail}; " if detail else "",
+                    r["jump"], r["out_of_order"], self.seq_jumps)
 
     def read_into(
         self,
