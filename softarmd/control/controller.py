@@ -101,9 +101,11 @@ class StaticPidGains:
     task-space PID on the measured tip error, acting through J^T. Tuned by the search in
     docs/control.md on the slow circle without payload, then frozen for every cell."""
 
-    Kp: float = 2.0  # [N/m]
-    Ki: float = 10.0  # [N/(m s)]
-    Kd: float = 0.02  # [N s/m]
+    # From the search in docs/control.md ("The practitioners' baseline"): Kp one grid step
+    # below the best, which is one step from instability (a 1.4x gain margin).
+    Kp: float = 14.0  # [N/m]
+    Ki: float = 2.0  # [N/(m s)]
+    Kd: float = 0.4  # [N s/m]
     i_max: float = 0.05  # [m s] clip of the error integral (anti-windup beside the freeze)
     ik_null: float = 0.02  # null-space step toward least bending per IK iteration
 
