@@ -194,9 +194,13 @@ def main(argv: list[str] | None = None) -> int:
             rc = 1
         c2.call("stop")
         # -- the maximal run, planned to the end -----------------------------------------
+        wait_state(daemon, State.ARMED, 5.0)
+        overruns0, cycle0 = daemon.loop.overruns, daemon.loop.cycle
         r = c1.call("run", timeout_s=30.0, **fields)
         print(f"maximal run planned to the end: ok={r.ok} plan {r.data.get('plan_s')} s, "
-              f"duration {r.data.get('duration_s')} s {r.reason}")
+              f"duration {r.data.get('duration_s')} s {r.reason}; loop overruns while it "
+              f"planned {daemon.loop.overruns - overruns0} in {daemon.loop.cycle - cycle0} "
+              f"cycles, state {daemon.state.name}")
         c2.call("stop")
     finally:
         s1.close()

@@ -32,7 +32,7 @@ class GatedPlanner:
     def submit(self, req: PlanRequest):
         fut: Future = Future()
         self.requests.append((req, fut))
-        return fut, self.generation
+        return fut
 
     def finish(self, k: int = -1) -> None:
         req, fut = self.requests[k]
@@ -40,9 +40,6 @@ class GatedPlanner:
 
     def cancel(self) -> None:
         self.generation += 1
-
-    def current(self, gen: int) -> bool:
-        return gen == self.generation
 
     def close(self) -> None:
         pass
@@ -170,12 +167,12 @@ def test_the_thread_planner_cancels_within_a_batch(kinematics) -> None:
     planner = ThreadPlanner(kinematics)
     try:
         req = PlanRequest("star", "low")
-        fut, _ = planner.submit(req)
+        fut = planner.submit(req)
         planner.cancel()
         with pytest.raises(Exception) as info:
             fut.result(timeout=REAL_TIME_BOUND_S)
         assert type(info.value).__name__ == "PlanCancelled"
-        ok, _ = planner.submit(PlanRequest("circle", "high"))
+        ok = planner.submit(PlanRequest("circle", "high"))
         assert ok.result(timeout=60).name == "circle-high"
     finally:
         planner.close()

@@ -63,7 +63,6 @@ class _Pending:
     name: str
     reply: Future
     since: float
-    generation: int = -1
     cancelled: str = ""  # why, once cancelled
 
 
@@ -243,7 +242,7 @@ class CommandHandler:
                                        f"{time.monotonic() - busy.since:.1f} s): wait for its "
                                        "reply, or cancel it with stop, estop or disarm")
             pending = _Pending(req.name, Future(), time.monotonic())
-            plan_fut, pending.generation = self.planner.submit(req)
+            plan_fut = self.planner.submit(req)
             self._pending = pending
         plan_fut.add_done_callback(lambda f: self._planned(pending, cmd, req, f))
         return pending.reply
@@ -326,6 +325,8 @@ def _arm(lp: ControlLoop, now: int) -> wc.Reply:
     hb = lp.valves.heartbeat_age_s(now)
     if hb > lp.heartbeat_s:
         return wc.Reply(False, f"valve node is not alive (last heartbeat {hb:.3f} s ago)")
+    if (problem := lp.valve_feedback_problem(now)) is not None:
+        return wc.Reply(False, problem)
     lp.transition(State.ARMED, "arm command")
     return wc.Reply(True, "", {"state": lp.state.name})
 

@@ -151,24 +151,21 @@ class ProcessPlanner:
         pool.submit(_ready)  # start the worker and load the kinematics now, not on first run
         return pool
 
-    def submit(self, req: PlanRequest) -> tuple[Future, int]:
-        """Start planning `req` under a fresh generation; returns (future, generation)."""
+    def submit(self, req: PlanRequest) -> Future:
+        """Start planning `req` under the current generation (a later cancel() drops it)."""
         with self._lock:
-            gen = int(self._generation.value)
+            req = replace(req, generation=int(self._generation.value))
             try:
-                return self._pool.submit(_plan_in_worker, _with_generation(req, gen)), gen
+                return self._pool.submit(_plan_in_worker, req)
             except RuntimeError:  # a broken pool (the worker died): start a new one
                 self._pool.shutdown(wait=False, cancel_futures=True)
                 self._pool = self._new_pool()
-                return self._pool.submit(_plan_in_worker, _with_generation(req, gen)), gen
+                return self._pool.submit(_plan_in_worker, req)
 
     def cancel(self) -> None:
         """Abandon whatever is being planned (its result is discarded by generation)."""
         with self._lock:
             self._generation.value += 1
-
-    def current(self, generation: int) -> bool:
-        return int(self._generation.value) == generation
 
     def close(self) -> None:
         self.cancel()
@@ -188,23 +185,15 @@ class ThreadPlanner:
         self._lock = threading.Lock()
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="softarmd-plan")
 
-    def submit(self, req: PlanRequest) -> tuple[Future, int]:
+    def submit(self, req: PlanRequest) -> Future:
         with self._lock:
-            gen = self._generation.value
-            return self._pool.submit(plan, _with_generation(req, gen), self._model,
-                                     self._generation), gen
+            req = replace(req, generation=self._generation.value)
+            return self._pool.submit(plan, req, self._model, self._generation)
 
     def cancel(self) -> None:
         with self._lock:
             self._generation.value += 1
 
-    def current(self, generation: int) -> bool:
-        return self._generation.value == generation
-
     def close(self) -> None:
         self.cancel()
         self._pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _with_generation(req: PlanRequest, gen: int) -> PlanRequest:
-    return replace(req, generation=gen)
