@@ -20,7 +20,6 @@ velocity is extrapolated the same way (the last link's plus half the last joint'
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 
 import mujoco
 import numpy as np
@@ -60,14 +59,6 @@ def _quat_mat(w: float, x: float, y: float, z: float) -> tuple[tuple[float, ...]
             (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
 
 
-def _bend_of_tangent(z: Sequence[float]) -> tuple[float, float]:
-    """(u, v) = theta (cos phi, sin phi) of a unit tangent z in the segment's start frame."""
-    s = math.hypot(z[0], z[1])
-    th = math.atan2(s, z[2])
-    f = th / s if s > 1e-12 else 1.0
-    return f * z[0], f * z[1]
-
-
 def _pcc_rotation(u: float, v: float) -> np.ndarray:
     """Relative rotation of a PCC segment with bending vector (u, v) (`softarmd.model.pcc`)."""
     return _expm(np.array([-v, u, 0.0]))
@@ -89,7 +80,7 @@ class RodPlant:
         self._h = self.dt
         self._payload_id = self.model.body("payload").id
         N = s.links
-        self._last = [1 + i * N + N - 1 for i in range(self.n)]  # body of each segment's last link
+        self._last = np.array([1 + i * N + N - 1 for i in range(self.n)])  # last link bodies
         self.p = np.zeros(params.n_chambers)
         if self.model.nu != self.n * N or self.model.nv != 3 * self.n * N:
             raise RuntimeError("rod model: unexpected joint or actuator layout")
@@ -101,8 +92,13 @@ class RodPlant:
         d = self.data
         self._views = (d.qpos, d.qvel, d.xquat, d.xpos, d.cvel)  # fixed buffers of MjData
         self._l_list = [float(x) for x in self.layout.link_length_m]
-        self._last_joint = [4 * (i * N + N - 1) for i in range(self.n)]  # qpos address
-        self._last_dof = [3 * (i * N + N - 1) for i in range(self.n)]
+        # qpos (quaternion) and qvel (rate) of each segment's last joint, for fancy indexing
+        self._last_qpos = np.array([[4 * (i * N + N - 1) + c for c in range(4)]
+                                    for i in range(self.n)])
+        self._last_qvel = np.array([[3 * (i * N + N - 1) + c for c in range(3)]
+                                    for i in range(self.n)])
+        self._flat = self._frames.reshape(-1).tolist()  # base stays the identity
+        self._q_list, self._dq_list = [0.0] * self.nq, [0.0] * self.nq
         self._fresh = False
         self.t = 0.0
         self.set_payload(params.payload_mass)
@@ -173,48 +169,66 @@ class RodPlant:
         mujoco.mj_comPos(m, d)
         mujoco.mj_comVel(m, d)
         qpos, qvel, xquat, xpos, cvel = self._views
+        last = self._last
+        quats, poss, omegas = xquat[last].tolist(), xpos[last].tolist(), cvel[last, :3].tolist()
+        halves = qpos[self._last_qpos].tolist()
+        rates = qvel[self._last_qvel].tolist()
         R0 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
         w0 = (0.0, 0.0, 0.0)
-        F = self._frames
+        flat = self._flat
+        q, dq = self._q_list, self._dq_list
         for i in range(self.n):
-            b, j, v = self._last[i], self._last_joint[i], self._last_dof[i]
             # half the last joint's rotation: the unit quaternion's square root (q + 1) / |q + 1|
-            hw, hx, hy, hz = qpos[j:j + 4].tolist()
+            hw, hx, hy, hz = halves[i]
             if hw < 0:
                 hw, hx, hy, hz = -hw, -hx, -hy, -hz
             hw += 1.0
             f = 1.0 / math.sqrt(hw * hw + hx * hx + hy * hy + hz * hz)
             hw, hx, hy, hz = hw * f, hx * f, hy * f, hz * f
-            aw, ax, ay, az = xquat[b].tolist()
-            ew = aw * hw - ax * hx - ay * hy - az * hz
-            ex = aw * hx + ax * hw + ay * hz - az * hy
-            ey = aw * hy - ax * hz + ay * hw + az * hx
-            ez = aw * hz + ax * hy - ay * hx + az * hw
-            R1 = _quat_mat(ew, ex, ey, ez)
+            aw, ax, ay, az = quats[i]
+            R1 = _quat_mat(aw * hw - ax * hx - ay * hy - az * hz,
+                           aw * hx + ax * hw + ay * hz - az * hy,
+                           aw * hy - ax * hz + ay * hw + az * hx,
+                           aw * hz + ax * hy - ay * hx + az * hw)
             Rb = _quat_mat(aw, ax, ay, az)
-            px, py, pz = xpos[b].tolist()
+            px, py, pz = poss[i]
             li = self._l_list[i]
-            F[i + 1, :3, :3] = R1
-            F[i + 1, :3, 3] = (px + li * Rb[0][2], py + li * Rb[1][2], pz + li * Rb[2][2])
+            k = 16 * (i + 1)
+            flat[k:k + 12] = (R1[0][0], R1[0][1], R1[0][2], px + li * Rb[0][2],
+                              R1[1][0], R1[1][1], R1[1][2], py + li * Rb[1][2],
+                              R1[2][0], R1[2][1], R1[2][2], pz + li * Rb[2][2])
             # and its rate: the last link's, plus half the last joint's relative rate
-            gx, gy, gz = qvel[v:v + 3].tolist()
-            ox, oy, oz = cvel[b, :3].tolist()
+            gx, gy, gz = rates[i]
+            ox, oy, oz = omegas[i]
             w1 = (ox + 0.5 * (Rb[0][0] * gx + Rb[0][1] * gy + Rb[0][2] * gz),
                   oy + 0.5 * (Rb[1][0] * gx + Rb[1][1] * gy + Rb[1][2] * gz),
                   oz + 0.5 * (Rb[2][0] * gx + Rb[2][1] * gy + Rb[2][2] * gz))
-            # the tangent z1 at the segment's end in its start frame, and its rate
-            z1 = (R1[0][2], R1[1][2], R1[2][2])
-            a = (w1[0] - w0[0], w1[1] - w0[1], w1[2] - w0[2])
-            c = (a[1] * z1[2] - a[2] * z1[1], a[2] * z1[0] - a[0] * z1[2],
-                 a[0] * z1[1] - a[1] * z1[0])
-            z = [R0[0][k] * z1[0] + R0[1][k] * z1[1] + R0[2][k] * z1[2] for k in range(3)]
-            zd = [R0[0][k] * c[0] + R0[1][k] * c[1] + R0[2][k] * c[2] for k in range(3)]
-            self._q[2 * i:2 * i + 2] = _bend_of_tangent(z)
-            eps = 1e-6
-            up, vp = _bend_of_tangent([z[k] + eps * zd[k] for k in range(3)])
-            um, vm = _bend_of_tangent([z[k] - eps * zd[k] for k in range(3)])
-            self._dq[2 * i:2 * i + 2] = (up - um) / (2 * eps), (vp - vm) / (2 * eps)
+            # the end tangent z1 in the segment's start frame (z), and its rate (zd)
+            z1x, z1y, z1z = R1[0][2], R1[1][2], R1[2][2]
+            ax_, ay_, az_ = w1[0] - w0[0], w1[1] - w0[1], w1[2] - w0[2]
+            cx, cy, cz = ay_ * z1z - az_ * z1y, az_ * z1x - ax_ * z1z, ax_ * z1y - ay_ * z1x
+            zx = R0[0][0] * z1x + R0[1][0] * z1y + R0[2][0] * z1z
+            zy = R0[0][1] * z1x + R0[1][1] * z1y + R0[2][1] * z1z
+            zz = R0[0][2] * z1x + R0[1][2] * z1y + R0[2][2] * z1z
+            dzx = R0[0][0] * cx + R0[1][0] * cy + R0[2][0] * cz
+            dzy = R0[0][1] * cx + R0[1][1] * cy + R0[2][1] * cz
+            dzz = R0[0][2] * cx + R0[1][2] * cy + R0[2][2] * cz
+            # (u, v) = (theta / s) (zx, zy), s = |(zx, zy)|, theta = atan2(s, zz)
+            s = math.hypot(zx, zy)
+            if s > 1e-9:
+                th = math.atan2(s, zz)
+                ds = (zx * dzx + zy * dzy) / s
+                dth = (zz * ds - s * dzz) / (s * s + zz * zz)
+                g = th / s
+                dg = (dth * s - th * ds) / (s * s)
+            else:  # straight: theta / s -> 1 / zz
+                g, dg = 1.0 / zz, 0.0
+            q[2 * i], q[2 * i + 1] = g * zx, g * zy
+            dq[2 * i], dq[2 * i + 1] = dg * zx + g * dzx, dg * zy + g * dzy
             R0, w0 = R1, w1
+        self._frames.reshape(-1)[:] = flat
+        self._q[:] = q
+        self._dq[:] = dq
         self._fresh = True
 
     @property
