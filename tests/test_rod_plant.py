@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from sim_bus.plant import ArmPlant, make_plant, true_params
 from sim_bus.plant.rod import RodPlant
+from sim_bus.plant.rod_model import PAYLOAD_FLOOR_KG
 from softarmd.model import chamber_angles
 
 STEP_S = 0.002  # the control step: the unit the plants are driven in
@@ -243,3 +244,23 @@ def test_factory_builds_both_plants_behind_one_interface() -> None:
     rod = make_plant("rod", params)
     with pytest.raises(ValueError, match="payload"):
         rod.set_payload(-0.1)
+
+
+def test_a_payload_set_at_run_time_is_the_payload_built_into_the_model() -> None:
+    import mujoco
+
+    runtime = RodPlant(true_params(0.0))
+    runtime.set_payload(0.025)
+    built = RodPlant(true_params(0.0))
+    floor = f'mass="{PAYLOAD_FLOOR_KG!r}"'
+    assert built.layout.xml.count(floor) == 1  # the payload body's
+    xml = built.layout.xml.replace(floor, 'mass="0.025"')
+    model = mujoco.MjModel.from_xml_string(xml)
+    np.testing.assert_allclose(runtime.model.body_subtreemass, model.body_subtreemass)
+    data = mujoco.MjData(model)
+    p = np.array([0.4, 0.3, 0.0, 1.1, 0.8, 0.0])
+    for _ in range(250):
+        runtime.step(p, STEP_S)
+        data.qfrc_applied[:] = runtime.layout.moment_map @ p
+        mujoco.mj_step(model, data, 2)
+    np.testing.assert_allclose(runtime.data.qpos, data.qpos, atol=1e-12)

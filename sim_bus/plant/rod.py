@@ -82,8 +82,9 @@ class RodPlant:
         N = s.links
         self._last = np.array([1 + i * N + N - 1 for i in range(self.n)])  # last link bodies
         self.p = np.zeros(params.n_chambers)
-        if self.model.nu != self.n * N or self.model.nv != 3 * self.n * N:
-            raise RuntimeError("rod model: unexpected joint or actuator layout")
+        chain = (self.model.body_parentid[1:] == np.arange(self.model.nbody - 1)).all()
+        if self.model.nu != self.n * N or self.model.nv != 3 * self.n * N or not chain:
+            raise RuntimeError("rod model: unexpected body, joint or actuator layout")
         self._k_extra = self.layout.bend_stiffness - self.layout.twist_stiffness
         self._q, self._dq = np.zeros(self.nq), np.zeros(self.nq)
         self._frames = np.zeros((self.n + 1, 4, 4))
@@ -114,7 +115,12 @@ class RodPlant:
     def set_payload(self, kg: float) -> None:
         if not (math.isfinite(kg) and 0 <= kg <= 1.0):
             raise ValueError(f"payload: must be in [0, 1] kg, got {kg!r}")
-        self.model.body_mass[self._payload_id] = max(kg, PAYLOAD_FLOOR_KG)
+        m = self.model
+        new = max(kg, PAYLOAD_FLOOR_KG)
+        # Every body is an ancestor of the payload in this chain: keep MuJoCo's subtree masses
+        # (normally set at compile time) consistent with the new mass.
+        m.body_subtreemass[:] += new - m.body_mass[self._payload_id]
+        m.body_mass[self._payload_id] = new
 
     # ---- state ----------------------------------------------------------------------------
 
