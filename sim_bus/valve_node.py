@@ -143,6 +143,7 @@ class ValveNode:
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
         # Fault injection.
         self.silent = False  # send nothing (receiving and the watchdog go on)
+        self.silent_feedback = False  # NodeStatus goes on, pressure feedback frames stop
         self.inject_error_frames = False  # each send_feedback also sends junk
 
     # ---- receive side ---------------------------------------------------------------
@@ -270,7 +271,8 @@ class ValveNode:
         if self.silent:
             return 0
         sent = 0
-        if self._due("_next_feedback_ns", self._feedback_period_ns, now_ns):
+        if self._due("_next_feedback_ns", self._feedback_period_ns, now_ns) and \
+                not self.silent_feedback:
             vented = int(self.state != NodeState.ACTIVE)
             for b, can_id in enumerate(self.ids.feedback):
                 start = b * CHANNELS_PER_BANK

@@ -109,6 +109,18 @@ def trigger_heartbeat_lost(rig: Rig, monkeypatch) -> Triggered:
     return Triggered(index, {"VALVE_HEARTBEAT"}, lambda: setattr(rig.node, "silent", False))
 
 
+def trigger_feedback_lost(rig: Rig, monkeypatch) -> Triggered:
+    """NodeStatus keeps arriving, the pressure feedback frames stop: its own fault, not the
+    node-vented one (whose flag comes from those very frames) nor a heartbeat loss."""
+    rig.node.silent_feedback = True
+    limit_s = rig.cfg.limits.valve_heartbeat_timeout_s
+    index = cycle_until(rig, lambda: rig.driver.feedback_age_s(rig.log[-1].now_ns) > limit_s,
+                        "the feedback timed out")
+    assert rig.driver.heartbeat_age_s(rig.log[-1].now_ns) < limit_s
+    return Triggered(index, {"VALVE_FEEDBACK"},
+                     lambda: setattr(rig.node, "silent_feedback", False))
+
+
 def _tracking(rig: Rig, measured: np.ndarray) -> Triggered:
     lim = rig.cfg.limits
     tol_cycles = round(lim.pressure_tracking_time_s / rig.cfg.loop.period_s)
@@ -225,6 +237,7 @@ TRIGGERS = {
     "mocap-stale": trigger_mocap_stale,
     "mocap-frozen": trigger_mocap_frozen,
     "heartbeat-lost": trigger_heartbeat_lost,
+    "feedback-lost": trigger_feedback_lost,
     "tracking-stuck-valve": trigger_tracking_high,
     "tracking-sensor-invalid": trigger_tracking_sensor_invalid,
     "non-finite-output": trigger_non_finite_flagged,
@@ -466,3 +479,28 @@ def test_scripted_controller_rig_is_armable() -> None:
         assert rig.loop.state == State.ARMED
     finally:
         rig.close()
+
+
+@pytest.mark.parametrize("stage", ["before-arm", "while-armed"])
+def test_missing_feedback_with_live_heartbeat_refuses_arm_and_faults_armed(rig: Rig,
+                                                                          stage: str) -> None:
+    """A node that sends NodeStatus but no feedback frames used to be armed and then fault
+    as "vented on its own ... BOOT" on run; it is its own fault with its own message."""
+    limit_cycles = round(rig.cfg.limits.valve_heartbeat_timeout_s / rig.cfg.loop.period_s)
+    if stage == "before-arm":
+        rig.to_idle()
+        rig.node.silent_feedback = True
+        rig.cycle(limit_cycles + 5)
+        reply = rig.call(wc.Arm())
+        assert not reply.ok and reply.reason.startswith("valve feedback missing"), reply.reason
+        assert "NodeStatus heartbeat arrives" in reply.reason
+        assert rig.loop.state == State.IDLE and rig.loop.faults == Fault.NONE
+    else:
+        rig.to_armed()
+        rig.node.silent_feedback = True
+        rig.cycle(limit_cycles + 5)
+        assert rig.loop.state == State.FAULT
+        assert fault_names(int(rig.loop.faults)) == ["VALVE_FEEDBACK"]
+        messages = [e[2] for e in rig.loop.events if e[1] == "fault"]
+        assert any(m.startswith("valve feedback missing") for m in messages), messages
+    assert all(rec.vented for rec in rig.log[-limit_cycles:])

@@ -51,6 +51,7 @@ class SimValves:
         self._valid_frames = 0
         self._last_rx_ns: int | None = None
         self._heartbeat_ns = -1
+        self._feedback_ns = -1
         self._next_fb_ns: int | None = None
         self._next_hb_ns: int | None = None
         self.now_ns = 0  # the instant of the current cycle, set by the harness
@@ -86,6 +87,7 @@ class SimValves:
                 self.measured_bar[i] = round(p[i] / self._scale) * self._scale
             self.node_reports_vented = not self._active
             self.counters["feedback_frames"] += 1
+            self._feedback_ns = now_ns
         if self._next_hb_ns is None or now_ns >= self._next_hb_ns:
             self._next_hb_ns = now_ns + self._hb_period_ns
             self._heartbeat_ns = now_ns
@@ -95,6 +97,11 @@ class SimValves:
         if self._heartbeat_ns < 0:
             return math.inf
         return (now_ns - self._heartbeat_ns) * 1e-9
+
+    def feedback_age_s(self, now_ns: int) -> float:
+        if self._feedback_ns < 0:
+            return math.inf
+        return (now_ns - self._feedback_ns) * 1e-9
 
     # -- the plant side -------------------------------------------------------------------------
     def advance(self) -> np.ndarray:

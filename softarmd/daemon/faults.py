@@ -9,13 +9,16 @@ class Fault(IntFlag):
     NONE = 0
     MOCAP_STALE = 1 << 0  # no complete mocap frame within limits.mocap_stale_s
     MOCAP_FROZEN = 1 << 1  # frames keep arriving with bit-identical poses
-    VALVE_HEARTBEAT = 1 << 2  # no node heartbeat within limits.valve_heartbeat_timeout_s
+    VALVE_HEARTBEAT = 1 << 2  # no NodeStatus frame within limits.valve_heartbeat_timeout_s
     PRESSURE_TRACKING = 1 << 3  # measured far from commanded for too long
     NON_FINITE = 1 << 4  # the controller produced NaN/inf
     OVERRUNS = 1 << 5  # too many consecutive missed deadlines
     EXCEPTION = 1 << 6  # an unexpected exception in the loop
     NODE_VENTED = 1 << 7  # the valve node reports it vented by itself (its watchdog)
     ESTOP = 1 << 8
+    # NodeStatus heartbeats arrive but pressure feedback frames do not (within
+    # limits.valve_heartbeat_timeout_s): the node is alive, its measurements are not.
+    VALVE_FEEDBACK = 1 << 9
 
 
 def fault_names(mask: int) -> list[str]:

@@ -234,10 +234,23 @@ class ControlLoop:
         if hb > self.heartbeat_s:
             self.fault(Fault.VALVE_HEARTBEAT, f"valve node heartbeat lost for {hb:.3f} s "
                                               f"(limit {self.heartbeat_s} s)")
+        elif (problem := self.valve_feedback_problem(now_ns)) is not None:
+            # Before the vented-flag check: without feedback that flag is stale, not news.
+            self.fault(Fault.VALVE_FEEDBACK, problem)
         if (self.state == State.RUNNING and self.valves.node_reports_vented
                 and self.cycle - self.state_since_cycle > NODE_GRACE_CYCLES):
             self.fault(Fault.NODE_VENTED, "the valve node vented on its own (node watchdog or "
                                           f"rejected frames: {self.valves.node_vent_reason})")
+
+    def valve_feedback_problem(self, now_ns: int) -> str | None:
+        """Why the node's pressure feedback is missing while its heartbeat is not, or None.
+        Checked in every ARMED/RUNNING cycle and by `arm`."""
+        fb = self.valves.feedback_age_s(now_ns)
+        if fb <= self.heartbeat_s:
+            return None
+        since = "from every bank yet" if math.isinf(fb) else f"for {fb:.3f} s"
+        return (f"valve feedback missing: no pressure feedback frame {since} (limit "
+                f"{self.heartbeat_s} s) while the node's NodeStatus heartbeat arrives")
 
     def _check_tracking(self) -> None:
         meas = self.valves.measured_bar
