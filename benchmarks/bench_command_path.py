@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import statistics
 import subprocess
@@ -114,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--flood-s", type=float, default=5.0)
     ap.add_argument("--flood-hz", type=float, default=1000.0)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--flood-prefix", default="",
+                    help="flood another prefix (no queryable: the cost of the traffic alone)")
+    ap.add_argument("--skip-stops", action="store_true", help="only the flood and the plan")
     args = ap.parse_args(argv)
     port = _port()
     cfg = DaemonConfig.default()
@@ -131,11 +135,12 @@ def main(argv: list[str] | None = None) -> int:
     s1, s2 = open_session(connect=ep, mode="client"), open_session(connect=ep, mode="client")
     c1, c2 = CommandClient(s1, keys), CommandClient(s2, keys)
     rc = 0
+    print(f"load average at start {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     try:
         fields = maximal_waypoints(cfg)
         print(f"maximal run: {len(fields['points_m'])} waypoints, last at "
               f"{fields['times_s'][-1]:.0f} s")
-        for verb in ("estop", "stop", "disarm"):
+        for verb in () if args.skip_stops else ("estop", "stop", "disarm"):
             lat, vent = [], []
             for _ in range(args.repeats):
                 if daemon.state in (State.ESTOP, State.FAULT):
@@ -181,8 +186,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{daemon.loop.overruns - overruns0}")
         overruns0 = daemon.loop.overruns
         # The flood comes from another process, as an outside client's would.
-        proc = subprocess.run([sys.executable, "-c", FLOOD, ep[0], cfg.zenoh.prefix,
-                               str(args.flood_hz), str(args.flood_s)],
+        proc = subprocess.run([sys.executable, "-c", FLOOD, ep[0], args.flood_prefix
+                               or cfg.zenoh.prefix, str(args.flood_hz), str(args.flood_s)],
                               capture_output=True, text=True, timeout=args.flood_s + 60)
         counts = json.loads(proc.stdout.strip().splitlines()[-1])
         print(f"status flood {counts['sent'] / args.flood_s:.0f}/s for {args.flood_s:g} s "
