@@ -188,7 +188,7 @@ def test_gains_accessors():
             '{"v": 1, "trajectory": "waypoints", "points_m": [[0,0,0]], "times_s": [Infinity]}',
             "times_s[0]",
         ),
-        ("select_controller", '{"v": 1, "controller": "PID"}', "controller"),
+        ("select_controller", '{"v": 1, "controller": "MPC"}', "controller"),
         ("select_controller", '{"v": 1, "controller": "ac"}', "controller"),
         ("select_controller", '{"v": 1}', "controller"),
         ("set_gains", '{"v": 1}', "gains"),
