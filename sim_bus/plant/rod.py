@@ -46,12 +46,6 @@ def _expm(r: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(a) / a * K + (1 - math.cos(a)) / (a * a) * K @ K
 
 
-def _xyz_angles(R: np.ndarray) -> tuple[float, float, float]:
-    """(a, b, c) with R = Rx(a) Ry(b) Rz(c): the hinge angles of one rod joint."""
-    b = math.asin(max(-1.0, min(1.0, R[0, 2])))
-    return math.atan2(-R[1, 2], R[2, 2]), b, math.atan2(-R[0, 1], R[0, 0])
-
-
 def _quat_mat(w: float, x: float, y: float, z: float) -> tuple[tuple[float, ...], ...]:
     """Rotation matrix (rows) of a unit quaternion."""
     return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),

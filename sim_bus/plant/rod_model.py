@@ -38,8 +38,8 @@ which the short, heavily overdamped links need at millisecond steps.
 Torsion stiffness GJ = G pi r^4 / 2 with the silicone shear modulus `shear_modulus_pa`
 (0.15 MPa: platinum-cure silicones of the Ecoflex 00-50 / Dragon Skin 10 class have a Young's
 modulus of ~0.3-0.5 MPa and are nearly incompressible, G = E / 3). The chambers are ignored in
-J: the paper gives no section drawing, and the nominal bending stiffness implies E ~0.4-0.5 MPa
-for a solid section of the same radius, consistent with that G.
+J: the paper gives no section drawing, and the true bending stiffness (EI = k_s L) implies
+E = 0.37 and 0.53 MPa for solid sections of the same radii, consistent with that G.
 
 Chamber moments: chamber j of segment i (angle psi_j from `chamber_angles`) at pressure p_j
 gives the moment m = G_i p_j (sin psi_j, -cos psi_j, 0) about the section's own axes (the axis
