@@ -4,6 +4,7 @@ and nothing starts once the requester's timeout has passed."""
 
 from __future__ import annotations
 
+import threading
 import time
 from concurrent.futures import Future
 from dataclasses import replace
@@ -35,8 +36,11 @@ class GatedPlanner:
         return fut
 
     def finish(self, k: int = -1) -> None:
+        """Resolve plan k from a thread of its own, as a real planner does (its callback
+        waits for the loop, which the test thread drives)."""
         req, fut = self.requests[k]
-        fut.set_result(plan(req, self.model))
+        result = plan(req, self.model)
+        threading.Thread(target=fut.set_result, args=(result,), daemon=True).start()
 
     def cancel(self) -> None:
         self.generation += 1

@@ -269,7 +269,8 @@ class CommandHandler:
                                f"({pending.cancelled or 'cancelled'}); nothing was started")
 
     def _planned(self, pending: _Pending, cmd, req: PlanRequest, fut: Future) -> None:
-        """The plan is done (a planner thread): hand it to the loop, or say why not."""
+        """The plan is done (runs in a planner thread): hand it to the loop, or say why not;
+        the run's reply is sent from this thread."""
         if pending.cancelled:
             self._finish(pending, self._cancelled(pending))
             return
@@ -301,8 +302,9 @@ class CommandHandler:
                                        "start_m": list(req.rest_m) if req.rest_m else None,
                                        "plan_s": round(plan.plan_s, 3)})
 
-        loop_fut = self.loop.submit(apply)
-        loop_fut.add_done_callback(lambda f: self._finish(pending, f.result()))
+        # Waited for here (a planner thread), not as a callback of the loop's future: the
+        # reply's encoding and Zenoh I/O must never run in the loop thread.
+        self._finish(pending, self._in_loop(apply))
 
     def close(self) -> None:
         self.cancel_plan("daemon stopping")
