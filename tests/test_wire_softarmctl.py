@@ -158,7 +158,7 @@ def test_waypoints_from_points_json_and_csv(daemon, tmp_path):
 @pytest.mark.parametrize(
     "argv",
     [
-        ["controller", "PID"],
+        ["controller", "MPC"],
         ["set-gains", "alpha"],
         ["set-gains", "alpha=fast"],
         ["run", "square"],
