@@ -89,7 +89,7 @@ class Daemon:
                                     recorder=self.recorder, notifier=self.notifier)
             gamma = ac.Gamma if isinstance(ac.Gamma, int | float) else 1.0
             # Runs are planned in a worker process, started now so it is ready for the first.
-            self.planner = ProcessPlanner(params)
+            self.planner = ProcessPlanner(params, avoid_cpu=cfg.loop.cpu)
             self.handler = CommandHandler(self.loop, gamma_scale=float(gamma),
                                           planner=self.planner)
             self.server = CommandServer(self.session, self.keys, self.handler)

@@ -4,7 +4,7 @@ Planning a `run` (tabulation, reference limits, inverse kinematics of every row)
 few seconds. It happens in a worker process (`ProcessPlanner`, created at daemon start with the
 `spawn` context, the compiled kinematics loaded there once), so it neither holds the Zenoh
 callback threads that answer other commands nor competes with the loop thread for the
-interpreter lock; the worker also runs at a lower CPU priority than the daemon. The finished
+interpreter lock; the worker runs as SCHED_BATCH at nice 10, off the loop's CPU. The finished
 base-frame table comes back through the future and the loop swaps it in between cycles.
 
 Cancelling (estop, stop, disarm) bumps a shared generation counter; the worker polls it between
@@ -115,11 +115,23 @@ _worker_model: ArmModel | None = None
 _worker_generation = None
 
 
-def _init_worker(params: ArmParams, generation) -> None:
+def _init_worker(params: ArmParams, generation, avoid_cpu: int) -> None:
     global _worker_model, _worker_generation
+    # The worker inherits the daemon's scheduling (SCHED_FIFO and CPU affinity where the
+    # service sets them): a busy real-time planner on the loop's CPU would starve the loop.
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
     try:
         os.nice(WORKER_NICE)
     except OSError:
+        pass
+    try:
+        cpus = os.sched_getaffinity(0)
+        if avoid_cpu in cpus and len(cpus) > 1:
+            os.sched_setaffinity(0, cpus - {avoid_cpu})
+    except (OSError, AttributeError):
         pass
     _worker_model = ArmModel(params)  # loaded from the compiled cache, once
     _worker_generation = generation
@@ -137,17 +149,19 @@ def _ready() -> bool:
 class ProcessPlanner:
     """One worker process; one plan at a time (the command handler enforces it)."""
 
-    def __init__(self, params: ArmParams) -> None:
+    def __init__(self, params: ArmParams, avoid_cpu: int = -1) -> None:
+        """`avoid_cpu`: the loop's CPU (loop.cpu), kept free of planning where others exist."""
         ctx = multiprocessing.get_context("spawn")
         self._generation = ctx.Value("q", 0, lock=False)
         self._params = params
+        self._avoid_cpu = avoid_cpu
         self._ctx = ctx
         self._lock = threading.Lock()
         self._pool = self._new_pool()
 
     def _new_pool(self) -> ProcessPoolExecutor:
         pool = ProcessPoolExecutor(1, mp_context=self._ctx, initializer=_init_worker,
-                                   initargs=(self._params, self._generation))
+                                   initargs=(self._params, self._generation, self._avoid_cpu))
         pool.submit(_ready)  # start the worker and load the kinematics now, not on first run
         return pool
 
