@@ -225,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     python -m sim_bus.experiments.closed_loop --plant rod [--tip model] [--json PATH]"""
     import argparse
     import json
+    import sys
     from concurrent.futures import ProcessPoolExecutor
 
     ap = argparse.ArgumentParser(prog="python -m sim_bus.experiments.closed_loop")
@@ -250,11 +251,15 @@ def main(argv: list[str] | None = None) -> int:
         for r in tune_baseline(grid, a.plant, a.workers, pid):
             print(json.dumps(r))
         return 0
+    # Controller by controller (AC first), each row on stderr as it completes.
     cells = [(a.plant, ctl, traj, int(load), speed, a.tip, pid)
-             for traj in a.trajectories.split(",") for load in a.loads.split(",")
-             for speed in a.speeds.split(",") for ctl in a.controllers.split(",")]
+             for ctl in a.controllers.split(",") for traj in a.trajectories.split(",")
+             for load in a.loads.split(",") for speed in a.speeds.split(",")]
+    rows = []
     with ProcessPoolExecutor(max_workers=a.workers) as pool:
-        rows = list(pool.map(_cell, cells))
+        for row in pool.map(_cell, cells):
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)
     by = {(r["trajectory"], r["load_g"], r["speed"], r["controller"]): r for r in rows}
     ctls = a.controllers.split(",")
     print(f"plant {a.plant}, tip {a.tip}: mean / max error [cm], saturated [%], p_max [bar]")
