@@ -92,6 +92,12 @@ def main(argv: list[str] | None = None) -> int:
     _row("PoseDecoder.decode + validate (1 body, accepted)", decode_med, decode_p99)
     assert dec.accepted == n + min(n, 1000), dec.rejected
 
+    # As the daemon decodes: with the jump bound of limits.mocap_speed_max_m_s.
+    dec = PoseDecoder(bodies, stale_s=3600.0, speed_max_m_s=3.0)
+    med, p99 = _measure(lambda i: dec.decode(payloads[i], rx, 1), n, dec.reset)
+    _row("PoseDecoder.decode + validate + jump bound", med, p99)
+    assert dec.accepted == n + min(n, 1000), dec.rejected
+
     bad = PoseDecoder(bodies)
     garbage = b'{"v":1,"body":"seg1","seq":"x"}'
     med, p99 = _measure(lambda i: bad.decode(garbage, rx, 1), n)
