@@ -75,6 +75,13 @@ def test_bad_log_level_is_a_usage_error_without_traceback(capsys, level: str) ->
     assert "Traceback" not in err
 
 
+@pytest.mark.parametrize("flag", ["--listen", "--connect"])
+def test_endpoint_override_with_a_non_ascii_port_is_a_config_error(capsys, flag: str) -> None:
+    assert daemon_main.main([flag, "tcp/127.0.0.1:7447\u00b2"]) == 2
+    err = capsys.readouterr().err
+    assert "invalid configuration" in err and "ASCII" in err and "Traceback" not in err
+
+
 def test_log_level_is_case_insensitive() -> None:
     assert daemon_main.build_parser().parse_args(["--log-level", "debug"]).log_level == "DEBUG"
 
