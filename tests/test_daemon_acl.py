@@ -68,6 +68,9 @@ def test_the_shipped_acl_with_daemon_plant_and_softarmctl(tmp_path, capsys) -> N
         assert ctl("viewer", "arm") == EXIT_NO_REPLY  # denied before the daemon
         assert daemon.state == State.IDLE
         assert ctl("viewer", "status") == EXIT_OK
+        rejected = daemon.handler.status()["mocap_rejected"]  # what status replies carry
+        assert {"jump", "partial_frame", "out_of_order"} <= set(rejected)
+        assert rejected["jump"] == 0  # the plant's arm moves within the speed bound
         t_end = time.monotonic() + ARM_WAIT_S
         while daemon.state != State.ARMED and time.monotonic() < t_end:
             ctl("operator", "arm")  # refused until mocap and the node are live
