@@ -155,8 +155,8 @@ def _patch_step(rig: Rig, monkeypatch, p_value: float, finite: bool) -> Callable
     ctrl = rig.loop.controller
     real = ctrl.step
 
-    def step(q, dq, ref):
-        res = real(q, dq, ref)
+    def step(q, dq, ref, tip):
+        res = real(q, dq, ref, tip)
         return StepResult(np.full(N_CHAMBERS, p_value), res.s, res.tau, res.x, finite=finite)
 
     monkeypatch.setattr(ctrl, "step", step)
@@ -184,7 +184,7 @@ def trigger_exception_in_controller(rig: Rig, monkeypatch) -> Triggered:
     ctrl = rig.loop.controller
     real = ctrl.step
 
-    def step(q, dq, ref):
+    def step(q, dq, ref, tip):
         raise FloatingPointError("solver blew up")
 
     monkeypatch.setattr(ctrl, "step", step)
@@ -414,7 +414,7 @@ class ScriptedController:
     def select(self, law: str) -> None:
         self.law = law
 
-    def step(self, q, dq, ref) -> StepResult:
+    def step(self, q, dq, ref, tip=None) -> StepResult:
         return StepResult(self.p_next.copy(), self.s, np.zeros(4), np.zeros(3),
                           finite=self.finite_next)
 
