@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 from support import free_port, wait_until
 
 from sim_bus.mocap_publisher import MocapPublisher
@@ -153,6 +154,10 @@ def test_no_user_can_answer_commands_in_the_daemons_place(rig, user):
     rogue_calls: list = []
     rogue = CommandServer(rig.connect(user), KEYS,
                           lambda cmd: rogue_calls.append(cmd) or Reply(True, "", {"from": user}))
+    # And one on exactly cmd/status (an ACL key that is a superset of cmd/status, cmd/**, is
+    # not matched by a rule on cmd/status).
+    exact = rig.connect(user).declare_queryable(KEYS.cmd("status"),
+                                                lambda q: rogue_calls.append(q.key_expr))
     time.sleep(SETTLE_S)
     try:
         operator = CommandClient(rig.connect("operator"), KEYS)
@@ -160,9 +165,16 @@ def test_no_user_can_answer_commands_in_the_daemons_place(rig, user):
         for client in (operator, viewer):
             assert client.call("status").data == DAEMON_STATUS
         assert operator.call("arm").data == DAEMON_STATUS
-        time.sleep(SETTLE_S)  # a rogue queryable that got the query would have been called
+        # Asked of every queryable, not only the best match, the answers are still the daemon's.
+        for asker in ("operator", "viewer"):
+            replies = rig.connect(asker).get(KEYS.cmd("status"), payload=b'{"v": 1}',
+                                             target=zenoh.QueryTarget.ALL, timeout=1.0)
+            answers = [json.loads(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+            assert answers and all(a.get("data") == DAEMON_STATUS for a in answers), answers
+        time.sleep(SETTLE_S)  # a rogue queryable that got a query would have been called
         assert rogue_calls == []
     finally:
+        exact.undeclare()
         rogue.close()
 
 
