@@ -103,6 +103,7 @@ def controller_for(cfg: DaemonConfig) -> Controller:
     gains, id_gains = cfg.controller_gains()
     return Controller(cfg.arm.params(), dt=cfg.loop.period_s,
                       p_max_bar=cfg.limits.pressure_max_bar, gains=gains, id_gains=id_gains,
+                      pid_gains=cfg.controller.pid.gains(),
                       payload_columns=cfg.controller.ac.payload_columns)
 
 
