@@ -9,7 +9,8 @@ then
    repeated for `stop` and `disarm`. Target: <= 100 ms.
 2. a `circle` run, then `status` queries at 1000/s from one session for --flood-s seconds:
    how many were answered, how many were rate-limited, and whether the daemon faulted.
-Limits as in the in-process demo (0.5 s staleness: plant and daemon share one interpreter).
+Plant-side limits widened (1 s staleness and heartbeat, 2 s pressure tracking): the plant
+shares the daemon's interpreter; the loop's own overrun limit keeps its default.
 """
 
 from __future__ import annotations
@@ -39,7 +40,10 @@ from softarmd.wire.keys import WireKeys
 from softarmd.wire.rpc import CommandClient, NoReplyError
 from softarmd.wire.session import open_session
 
-STALE_S = 0.5
+# The plant shares the daemon's interpreter on a shared host: the widest plant-side bounds
+# (as tests/test_daemon_command_path.py), so a fault means the daemon, not the simulator.
+STALE_S = 1.0
+TRACKING_S = 2.0
 # A client sending status queries at a fixed rate without waiting for replies.
 FLOOD = """
 import json, sys, threading, time
@@ -122,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     port = _port()
     cfg = DaemonConfig.default()
     cfg = replace(cfg, limits=replace(cfg.limits, mocap_stale_s=STALE_S,
-                                      valve_heartbeat_timeout_s=STALE_S),
+                                      valve_heartbeat_timeout_s=STALE_S,
+                                      pressure_tracking_time_s=TRACKING_S),
                   can=replace(cfg.can, interface="virtual", channel=f"bench-cmd-{port}"),
                   zenoh=replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{port}",), connect=()),
                   recording=replace(cfg.recording, enabled=False))
@@ -183,7 +188,12 @@ def main(argv: list[str] | None = None) -> int:
         overruns0 = daemon.loop.overruns
         time.sleep(args.flood_s)
         print(f"overruns in {args.flood_s:g} s RUNNING without a flood: "
-              f"{daemon.loop.overruns - overruns0}")
+              f"{daemon.loop.overruns - overruns0}; state after {daemon.state.name}")
+        if daemon.state != State.RUNNING:  # the host starved the plant: start over
+            c2.call("reset")
+            arm(c2)
+            r = c2.call("run", timeout_s=30.0, trajectory="circle", speed="high")
+            print(f"circle-high run again: {r.ok} {r.reason}")
         overruns0 = daemon.loop.overruns
         # The flood comes from another process, as an outside client's would.
         proc = subprocess.run([sys.executable, "-c", FLOOD, ep[0], args.flood_prefix
