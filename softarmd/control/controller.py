@@ -28,7 +28,7 @@ PAYLOAD_MAX_KG = 0.15
 
 @dataclass(frozen=True)
 class AdaptiveGains:
-    """AC gains. Lambda and alpha are the paper's; K_D deviates (below); the rest the paper
+    """AC gains. alpha is the paper's; Lambda and K_D deviate (below); the rest the paper
     leaves open. Figures: Table II cases in simulation (docs/control.md), worst mean error
     circle / star."""
 
