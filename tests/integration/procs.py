@@ -54,6 +54,9 @@ NODE_ID = 1
 N_CHAMBERS = 6
 _LOG_TAIL_LINES = 40
 _HISTORY = 1 << 16  # bounded histories of frames and telemetry samples
+# A run's reply waits for its planning, done in a worker at nice 10 (softarmd/daemon/
+# planner.py) that a loaded host starves: over 10 s at load 11-16 here.
+PLAN_TIMEOUT_S = 60.0
 
 
 def free_port() -> int:
@@ -704,9 +707,9 @@ class Rig:
 
     # -- commands and queries ------------------------------------------------------------------
 
-    def command(self, verb: str, **fields: Any) -> Reply:
+    def command(self, verb: str, timeout_s: float | None = None, **fields: Any) -> Reply:
         try:
-            return self.client.call(verb, timeout_s=self.io_timeout_s, **fields)
+            return self.client.call(verb, timeout_s=timeout_s or self.io_timeout_s, **fields)
         except NoReplyError as e:
             raise RigError(f"{verb}: {e}\n{self.tails()}") from None
 
@@ -774,7 +777,8 @@ class Rig:
 
     def run(self, trajectory: str, **fields: Any) -> dict:
         """ARMED -> RUNNING on `trajectory`; the reply data (duration_s, path_start_s)."""
-        reply = self.command("run", trajectory=trajectory, **fields)
+        reply = self.command("run", timeout_s=max(self.io_timeout_s, PLAN_TIMEOUT_S),
+                             trajectory=trajectory, **fields)
         if not reply.ok:
             raise RigError(f"run {trajectory} refused: {reply.reason}\n{self.tails()}")
         return reply.data
