@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import socket
 import statistics
 import subprocess
@@ -196,10 +197,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"circle-high run again: {r.ok} {r.reason}")
         overruns0 = daemon.loop.overruns
         # The flood comes from another process, as an outside client's would.
+        ru0 = resource.getrusage(resource.RUSAGE_SELF)
         proc = subprocess.run([sys.executable, "-c", FLOOD, ep[0], args.flood_prefix
                                or cfg.zenoh.prefix, str(args.flood_hz), str(args.flood_s)],
                               capture_output=True, text=True, timeout=args.flood_s + 60)
         counts = json.loads(proc.stdout.strip().splitlines()[-1])
+        ru1 = resource.getrusage(resource.RUSAGE_SELF)
+        cpu_s = ru1.ru_utime - ru0.ru_utime + ru1.ru_stime - ru0.ru_stime
+        print(f"this process (daemon, plant, Zenoh threads) used {cpu_s:.2f} s CPU during the "
+              f"flood and its tail ({args.flood_s + 1:g} s)")
         print(f"status flood {counts['sent'] / args.flood_s:.0f}/s for {args.flood_s:g} s "
               f"from one session while RUNNING: {counts['answered']} answered, "
               f"{counts['limited']} rate-limited, {counts['other']} other; state after "
