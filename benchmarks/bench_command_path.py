@@ -205,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         ru1 = resource.getrusage(resource.RUSAGE_SELF)
         cpu_s = ru1.ru_utime - ru0.ru_utime + ru1.ru_stime - ru0.ru_stime
         print(f"this process (daemon, plant, Zenoh threads) used {cpu_s:.2f} s CPU during the "
-              f"flood and its tail ({args.flood_s + 1:g} s)")
+              f"flood and its tail ({args.flood_s + 2:g} s)")
         print(f"status flood {counts['sent'] / args.flood_s:.0f}/s for {args.flood_s:g} s "
               f"from one session while RUNNING: {counts['answered']} answered, "
               f"{counts['limited']} rate-limited, {counts['other']} other; state after "
