@@ -34,10 +34,11 @@ from .tracking_cases import (
 
 pytestmark = pytest.mark.netns
 
-# Tighter than the vcan rig's +1 cm: measured here (docs/integration.md) circle mean / RMS
-# 0.15-0.16 / 0.17-0.18 cm (offline 0.06 / 0.06), star 0.12-0.13 / 0.15-0.16 (0.11 / 0.12), so
-# factor 3 or +0.3 cm leaves about 2x; the payload case keeps the shared defaults.
-THRESHOLDS = Thresholds(factor=3.0, slack_cm=0.3)
+# Tighter than the vcan rig's +1 cm. Measured here (docs/integration.md): with AC Lambda 6.3
+# circle mean / RMS 0.15-0.16 / 0.17-0.18 cm (offline 0.06 / 0.06), star 0.12-0.13 / 0.15-0.16
+# (0.11 / 0.12); with Lambda 10 on the measured tip circle 0.58 / 0.62 (offline 0.19 / 0.21).
+# The payload case keeps the shared defaults.
+THRESHOLDS = Thresholds(factor=3.0, slack_cm=0.5)
 FLOOD_WINDOW_S = 5.0
 # A quarter of the SocketCAN rig's flood: every udp_multicast frame is unpacked in Python by
 # each bus, the plant's emulated node included (measured: at 1000 + 4000/s the plant, not the
