@@ -127,3 +127,29 @@ def test_rates_of_a_moving_arm_match_the_truth(latency_s: float, rel_error: floa
     assert (rms_truth > 0.5).all()  # it really moves, in every coordinate
     assert (rms_err < rel_error * rms_truth).all(), (rms_err, rms_truth)
     assert np.abs(errs[:, :4]).max() < 0.02  # angles within about a degree
+
+
+def test_measured_tip_in_base_frame_predicted_to_the_control_instant() -> None:
+    # A tip moving at constant velocity in the base frame, seen by mocap in the world frame of
+    # a base that hangs and sits off the origin: the estimate is the base-frame position,
+    # extrapolated from the last capture to the control instant, and its velocity.
+    R_wb, p_wb = rotvec_to_matrix(np.array([math.pi, 0.0, 0.3])), np.array([0.5, -0.2, 1.4])
+    est = ConfigurationEstimator(2)
+    est.set_base_pose(R_wb, p_wb)
+    tip = np.zeros(6)
+    assert est.tip_into(0, tip) is False  # nothing measured yet
+    x0, v = np.array([0.05, -0.03, 0.25]), np.array([0.02, 0.01, -0.005])
+    quats = np.tile([1.0, 0.0, 0.0, 0.0], (3, 1))
+    period_ns = round(1e9 / 120)
+    for k in range(240):
+        t_ns = k * period_ns
+        x_b = x0 + v * t_ns * 1e-9
+        positions = np.zeros((3, 3))
+        positions[-1] = R_wb @ x_b + p_wb
+        est.add_sample(quats, t_ns, positions)
+    t_ctrl = 239 * period_ns + 8_000_000  # 8 ms after the last capture
+    assert est.tip_into(t_ctrl, tip)
+    np.testing.assert_allclose(tip[:3], x0 + v * t_ctrl * 1e-9, atol=1e-9)
+    np.testing.assert_allclose(tip[3:], v, atol=1e-6)
+    est.reset()
+    assert est.tip_into(t_ctrl, tip) is False
