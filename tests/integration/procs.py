@@ -124,7 +124,10 @@ class RigTiming:
                    pressure_tracking_time_s=10.0, node_watchdog_s=1.0,
                    plant_step_s=0.004 if moving else 0.01,
                    plant_max_catchup_s=0.1 if moving else 0.2, mocap_rate_hz=30.0,
-                   flood_error_hz=50.0, flood_unknown_hz=200.0)
+                   # 50 frames/s: the daemon's socket queue (~200 frames at the default
+                   # rmem) then outlasts a stall of seconds, so every frame can be counted
+                   # (at 250/s a starved guest lost 180 of 400 error frames in the kernel).
+                   flood_error_hz=10.0, flood_unknown_hz=40.0)
 
     @classmethod
     def netns(cls) -> RigTiming:
