@@ -1,4 +1,5 @@
-"""The adaptive controller in closed loop with the simulated arm (realistic valves and mocap):
+"""The adaptive controller in closed loop with the simulated arm (realistic valves and mocap),
+run by the daemon's own loop on a simulated clock (sim_bus.experiments.sim_loop):
 it beats the inverse-dynamics benchmark, stays under the pressure ceiling, and its stiffness
 estimates move toward the plant's; plus the law-level identities those results rest on."""
 
@@ -9,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from sim_bus.experiments.closed_loop import RunLog, Scenario, run
+from sim_bus.experiments.sim_loop import RunLog, Scenario, run
 from sim_bus.plant import truth
 from softarmd.control import AdaptiveGains, Controller
 from softarmd.model import PRESSURE_LIMIT_BAR, ArmModel, ArmParams
@@ -39,7 +40,7 @@ def runs() -> dict[str, tuple[RunLog, Controller]]:
     traj = _short_circle()
     for name in ("AC", "ID"):
         ctrl = Controller(ArmParams.paper())
-        sc = Scenario(traj, controller=name, payload_kg=0.012, log_every=1)
+        sc = Scenario(traj, controller=name, payload_kg=0.012)
         out[name] = (run(sc, controller=ctrl), ctrl)
     return out
 
