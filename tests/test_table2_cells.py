@@ -104,8 +104,6 @@ def test_ac_beats_the_other_controllers_on_the_rod(cells, traj: str, speed: str,
         assert other["max_pressure_bar"] <= table2.PRESSURE_MAX_BAR
 
 
-@pytest.mark.xfail(strict=False, reason="measured 7.0 s to get back within 1.5x of a 0.041 cm "
-                   "steady error (worst 0.5 s window 0.59 cm) with today's AC on the rod plant")
 def test_a_payload_added_mid_path_is_recovered_from_on_the_rod(cells) -> None:
     res = cells[("rod", "payload", "low", 0, "AC")]
     text = (f"steady {res['steady_cm']:.3f} cm, worst window after the change "
