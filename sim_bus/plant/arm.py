@@ -125,26 +125,11 @@ class ArmPlant:
 
     def set_pcc(self, q_pcc: np.ndarray, dq_pcc: np.ndarray | None = None) -> None:
         """Set the state from the paper's (phi, theta) coordinates."""
-        q_pcc = np.asarray(q_pcc, float)
-        dq_pcc = np.zeros(self.nq) if dq_pcc is None else np.asarray(dq_pcc, float)
-        for i in range(self.n):
-            phi, th = q_pcc[2 * i], q_pcc[2 * i + 1]
-            dphi, dth = dq_pcc[2 * i], dq_pcc[2 * i + 1]
-            c, s = math.cos(phi), math.sin(phi)
-            self.q[2 * i:2 * i + 2] = th * c, th * s
-            self.dq[2 * i:2 * i + 2] = dth * c - th * s * dphi, dth * s + th * c * dphi
+        self.q[:], self.dq[:] = uv_from_pcc(q_pcc, dq_pcc)
 
     def pcc(self) -> tuple[np.ndarray, np.ndarray]:
         """The state in (phi, theta) coordinates (phi = 0 at the straight pose)."""
-        q, dq = np.zeros(self.nq), np.zeros(self.nq)
-        for i in range(self.n):
-            u, v = self.q[2 * i:2 * i + 2]
-            du, dv = self.dq[2 * i:2 * i + 2]
-            th = math.hypot(u, v)
-            q[2 * i], q[2 * i + 1] = (math.atan2(v, u) if th > 0 else 0.0), th
-            if th > 1e-9:
-                dq[2 * i], dq[2 * i + 1] = (u * dv - v * du) / th**2, (u * du + v * dv) / th
-        return q, dq
+        return pcc_from_uv(self.q, self.dq)
 
     def step(self, pressures_bar: np.ndarray, duration_s: float) -> None:
         """Hold the chamber pressures for `duration_s` (a whole number of dt)."""
@@ -165,3 +150,31 @@ class ArmPlant:
     def tip_base(self) -> np.ndarray:
         self._frames_call()
         return self._frames[:3, 4 * self.n + 3].copy()
+
+
+def uv_from_pcc(q_pcc: np.ndarray, dq_pcc: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Bending vectors (u_i, v_i) = theta_i (cos phi_i, sin phi_i) and their rates from the
+    paper's (phi, theta) coordinates and rates (zero rates when `dq_pcc` is None)."""
+    q_pcc = np.asarray(q_pcc, float)
+    dq_pcc = np.zeros(q_pcc.size) if dq_pcc is None else np.asarray(dq_pcc, float)
+    phi, th, dphi, dth = q_pcc[0::2], q_pcc[1::2], dq_pcc[0::2], dq_pcc[1::2]
+    c, s = np.cos(phi), np.sin(phi)
+    q, dq = np.empty(q_pcc.size), np.empty(q_pcc.size)
+    q[0::2], q[1::2] = th * c, th * s
+    dq[0::2], dq[1::2] = dth * c - th * s * dphi, dth * s + th * c * dphi
+    return q, dq
+
+
+def pcc_from_uv(q_uv: np.ndarray, dq_uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(phi, theta) and their rates from bending vectors; phi = 0 at the straight pose, phi'
+    = 0 within 1e-9 rad of it (undefined there)."""
+    q, dq = np.zeros(len(q_uv)), np.zeros(len(q_uv))
+    for i in range(len(q_uv) // 2):
+        u, v = q_uv[2 * i], q_uv[2 * i + 1]
+        du, dv = dq_uv[2 * i], dq_uv[2 * i + 1]
+        th = math.hypot(u, v)
+        q[2 * i], q[2 * i + 1] = (math.atan2(v, u) if th > 0 else 0.0), th
+        if th > 1e-9:
+            dq[2 * i], dq[2 * i + 1] = (u * dv - v * du) / th**2, (u * du + v * dv) / th
+    return q, dq

@@ -24,6 +24,7 @@ import math
 import mujoco
 import numpy as np
 
+from sim_bus.plant.arm import pcc_from_uv, uv_from_pcc
 from sim_bus.plant.rod_model import PAYLOAD_FLOOR_KG, RodLayout, RodSettings, build
 from softarmd.model.params import ArmParams
 
@@ -136,14 +137,7 @@ class RodPlant:
 
     def set_pcc(self, q_pcc: np.ndarray, dq_pcc: np.ndarray | None = None) -> None:
         """Lay each segment on the arc of the paper's (phi, theta) configuration, untwisted."""
-        q_pcc = np.asarray(q_pcc, float)
-        dq_pcc = np.zeros(self.nq) if dq_pcc is None else np.asarray(dq_pcc, float)
-        phi, th = q_pcc[0::2], q_pcc[1::2]
-        uv = np.empty(self.nq)
-        uv[0::2], uv[1::2] = th * np.cos(phi), th * np.sin(phi)
-        duv = np.empty(self.nq)
-        duv[0::2] = dq_pcc[1::2] * np.cos(phi) - th * np.sin(phi) * dq_pcc[0::2]
-        duv[1::2] = dq_pcc[1::2] * np.sin(phi) + th * np.cos(phi) * dq_pcc[0::2]
+        uv, duv = uv_from_pcc(q_pcc, dq_pcc)
         d = self.data
         mujoco.mj_resetData(self.model, d)
         eps = 1e-6
@@ -245,15 +239,7 @@ class RodPlant:
     def pcc(self) -> tuple[np.ndarray, np.ndarray]:
         """The fitted state in (phi, theta) coordinates (phi = 0 at the straight pose)."""
         self._refresh()
-        q, dq = np.zeros(self.nq), np.zeros(self.nq)
-        for i in range(self.n):
-            u, v = self._q[2 * i:2 * i + 2]
-            du, dv = self._dq[2 * i:2 * i + 2]
-            th = math.hypot(u, v)
-            q[2 * i], q[2 * i + 1] = (math.atan2(v, u) if th > 0 else 0.0), th
-            if th > 1e-9:
-                dq[2 * i], dq[2 * i + 1] = (u * dv - v * du) / th**2, (u * du + v * dv) / th
-        return q, dq
+        return pcc_from_uv(self._q, self._dq)
 
     # ---- stepping -------------------------------------------------------------------------
 
