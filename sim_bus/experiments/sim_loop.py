@@ -98,13 +98,14 @@ class ArrayRecorder:
         return out
 
 
-def controller_for(cfg: DaemonConfig) -> Controller:
-    """The compiled controller the daemon builds from `cfg` (softarmd.daemon.daemon)."""
+def controller_for(cfg: DaemonConfig, tip_source: str = "measured") -> Controller:
+    """The compiled controller the daemon builds from `cfg` (softarmd.daemon.daemon);
+    `tip_source="model"` is the former law (closed on the estimate's PCC tip), an ablation."""
     gains, id_gains = cfg.controller_gains()
     return Controller(cfg.arm.params(), dt=cfg.loop.period_s,
                       p_max_bar=cfg.limits.pressure_max_bar, gains=gains, id_gains=id_gains,
                       pid_gains=cfg.controller.pid.gains(),
-                      payload_columns=cfg.controller.ac.payload_columns)
+                      payload_columns=cfg.controller.ac.payload_columns, tip_source=tip_source)
 
 
 def _run_request(base: Trajectory, world: Trajectory, name: str):
@@ -288,6 +289,7 @@ class Scenario:
     valve_dead_s: float = 0.01
     payload_columns: bool = False
     payload_change: tuple[float, float] | None = None  # (s after the run command, new kg)
+    tip_source: str = "measured"  # "model": the former law's ablation (Controller tip_source)
 
 
 def scenario_config(sc: Scenario, cfg: DaemonConfig | None = None) -> DaemonConfig:
@@ -308,7 +310,12 @@ def run(sc: Scenario, nominal: ArmParams | None = None, plant_params: ArmParams 
     plant = make_plant(sc.plant, plant_params or true_params(sc.payload_kg, nominal))
     plant.set_payload(sc.payload_kg)
     if controller is not None:
+        if controller.tip_source != sc.tip_source:
+            raise ValueError(f"Scenario.tip_source {sc.tip_source!r}, the controller's "
+                             f"{controller.tip_source!r}")
         controller.reset_adaptation()
+    else:
+        controller = controller_for(cfg, sc.tip_source)
     approach = 1.0  # s of cycles before the run command (arming included)
     sim = SimLoop(cfg, plant, controller=controller, mocap=sc.mocap,
                   valve_tau_s=sc.valve_tau_s, valve_dead_s=sc.valve_dead_s,
