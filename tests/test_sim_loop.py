@@ -8,15 +8,19 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from drivers.setpoint_encoder import SetpointEncoder
+from sim_bus.experiments.gain_search import grid_points, parse_grid, pid_config
+from sim_bus.experiments.payload_step import recovery
 from sim_bus.experiments.sim_devices import NODE_WATCHDOG_S, SimValves
 from sim_bus.experiments.sim_loop import (
+    RunLog,
     Scenario,
     SimLoop,
+    controller_for,
     make_plant,
     run,
     scenario_config,
@@ -176,3 +180,53 @@ def test_setpoints_keep_the_wire_rules(p: np.ndarray) -> None:
     assert np.isfinite(v.setpoint_bar).all()
     assert (v.setpoint_bar >= 0).all() and (v.setpoint_bar <= LIMIT_BAR + 1e-12).all()
     assert not math.isnan(float(v.advance().max()))
+
+
+# -- the studies built on run(): payload-step recovery, the baseline's gain grid ---------------
+def _step_log(steady_cm: float, high_s: float, dt: float = 0.002) -> RunLog:
+    """A run whose error is steady_cm, 3x that for high_s after t = 2 s, then steady again."""
+    t = np.arange(0.0, 8.0, dt)
+    err = np.where((t >= 2.0) & (t < 2.0 + high_s), 3.0, 1.0) * steady_cm / 100.0
+    x = np.zeros((t.size, 3))
+    x[:, 0] = err
+    z = np.zeros((t.size, 3))
+    return RunLog(t, x, z, z, z, np.zeros((t.size, 1)), path_start_s=0.5)
+
+
+@settings(max_examples=25, deadline=None)
+@given(steady=st.floats(0.01, 2.0), high_s=st.floats(0.0, 4.0))
+def test_a_recovery_ends_with_the_last_window_above_the_factor(steady: float,
+                                                               high_s: float) -> None:
+    res = recovery(_step_log(steady, high_s), 2.0, window_s=0.5, factor=1.5)
+    assert res["steady_cm"] == pytest.approx(steady)
+    assert res["windows"] == 12
+    # Window k (0.5 s from the change) is above 1.5x steady when more than 0.125 s of it is
+    # at 3x, so the last such window is the one where high_s - 0.5 k last exceeds 0.125.
+    assume(abs((high_s - 0.125) % 0.5) > 0.01)
+    last = math.floor((high_s - 0.125) / 0.5) if high_s > 0.125 else -1
+    assert res["recovered_s"] == pytest.approx(0.5 * (last + 1))
+
+
+@given(grid=st.dictionaries(st.sampled_from(["Kp", "Ki", "Kd", "i_max"]),
+                            st.lists(st.floats(0.0, 100.0), min_size=1, max_size=3),
+                            min_size=1))
+def test_the_gain_grid_is_every_combination_into_the_daemon_config(grid: dict) -> None:
+    text = ";".join(f"{k}={':'.join(repr(v) for v in vals)}" for k, vals in grid.items())
+    parsed = parse_grid(text)
+    assert parsed == {k: tuple(v) for k, v in grid.items()}
+    points = grid_points(parsed, {"i_max": 0.5} if "i_max" not in grid else None)
+    assert len(points) == math.prod(len(v) for v in grid.values())
+    assert len({tuple(sorted(p.items())) for p in points}) <= len(points)
+    for p in points[:3]:
+        gains = pid_config(p).controller.pid.gains()
+        for k, v in p.items():
+            assert getattr(gains, k) == v
+
+
+def test_the_tip_ablation_reaches_the_controller() -> None:
+    cfg = scenario_config(Scenario(_head(circle("low"), 1.0)))
+    assert controller_for(cfg, "model").tip_source == "model"
+    assert controller_for(cfg).tip_source == "measured"
+    with pytest.raises(ValueError, match="tip_source"):
+        run(Scenario(_head(circle("low"), 1.0), tip_source="model"),
+            controller=controller_for(cfg))

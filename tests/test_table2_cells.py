@@ -9,11 +9,11 @@ from __future__ import annotations
 import os
 from concurrent.futures import ProcessPoolExecutor
 
-import numpy as np
 import pytest
 
 from sim_bus.experiments import table2
-from sim_bus.experiments.sim_loop import RunLog, Scenario, run
+from sim_bus.experiments.payload_step import recovery, truncated
+from sim_bus.experiments.sim_loop import Scenario, run
 from softarmd.trajectory import Trajectory, paper_trajectory
 
 pytestmark = pytest.mark.slow
@@ -32,22 +32,7 @@ WINDOW_S = 0.5  # error averaged over this window when judging the recovery
 
 
 def _short(name: str, speed: str, path_s: float = PATH_S) -> Trajectory:
-    full = paper_trajectory(name, speed)
-    n = int((full.path_start_s + path_s) / full.dt) + 1
-    return Trajectory(full.name, full.dt, full.x[:n], full.v[:n], full.a[:n], full.path_start_s)
-
-
-def _recovery(log: RunLog, t_change: float) -> dict:
-    err = np.linalg.norm(log.x - log.x_d, axis=1) * 100.0
-    steady = float(err[(log.t >= log.path_start_s) & (log.t < t_change)].mean())
-    # Window means after the change; recovered = every later window within 1.5x steady.
-    w = round(WINDOW_S / float(log.t[1] - log.t[0]))
-    after = err[log.t >= t_change]
-    means = np.array([after[i:i + w].mean() for i in range(0, after.size - w + 1, w)])
-    bad = np.flatnonzero(means > RECOVERY_FACTOR * steady)
-    return {"steady_cm": steady, "worst_window_cm": float(means.max()),
-            "windows": int(means.size),
-            "recovered_s": 0.0 if bad.size == 0 else float((bad[-1] + 1) * WINDOW_S)}
+    return truncated(paper_trajectory(name, speed), path_s)
 
 
 def _job(key: tuple) -> tuple[tuple, dict]:
@@ -56,7 +41,7 @@ def _job(key: tuple) -> tuple[tuple, dict]:
         path = _short("circle", "low", PAYLOAD_CHANGE_S + RECOVERY_S + 2.0)
         t_change = path.path_start_s + PAYLOAD_CHANGE_S
         log = run(Scenario(path, controller=ctl, plant=plant, payload_change=(t_change, 0.025)))
-        extra = _recovery(log, t_change)
+        extra = recovery(log, t_change, window_s=WINDOW_S, factor=RECOVERY_FACTOR)
     else:
         log = run(Scenario(_short(traj, speed), controller=ctl, payload_kg=load_g / 1000,
                            plant=plant))
