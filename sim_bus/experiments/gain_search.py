@@ -1,7 +1,8 @@
 """The practitioners' baseline's gain search (law `static_pid`, docs/control.md): every
 combination of a grid of `[controller.pid]` gains on one tuning cell (by default the rod plant's
 slow circle without payload), each a run of the daemon's loop (`sim_loop.py`) with the daemon's
-configuration carrying those gains; rows sorted by mean error.
+configuration carrying those gains; rows sorted by mean error. A run the daemon's checks
+stopped says so in `end_state` and `faults` (its error then covers the cycles up to the fault).
 
     python -m sim_bus.experiments.gain_search --plant rod --grid 'Kp=10:14:20;Ki=2:5;Kd=0.4'
 """
@@ -34,7 +35,7 @@ def tuning_run(args: tuple[str, dict[str, float], tuple[str, str, int]]) -> dict
     plant, gains, (traj, speed, load_g) = args
     log = run(Scenario(paper_trajectory(traj, speed), controller="PID",
                        payload_kg=load_g / 1000, plant=plant), cfg=pid_config(gains))
-    return {**gains, "plant": plant, "end_state": log.end_state,
+    return {**gains, "plant": plant, "end_state": log.end_state, "faults": log.faults,
             **{k: round(v, 4) for k, v in log.tracking().items()}}
 
 
