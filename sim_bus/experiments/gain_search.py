@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 
@@ -35,8 +36,11 @@ def tuning_run(args: tuple[str, dict[str, float], tuple[str, str, int]]) -> dict
     plant, gains, (traj, speed, load_g) = args
     log = run(Scenario(paper_trajectory(traj, speed), controller="PID",
                        payload_kg=load_g / 1000, plant=plant), cfg=pid_config(gains))
-    return {**gains, "plant": plant, "end_state": log.end_state, "faults": log.faults,
-            **{k: round(v, 4) for k, v in log.tracking().items()}}
+    row = {**gains, "plant": plant, "end_state": log.end_state, "faults": log.faults}
+    if not (log.t >= log.path_start_s).any():  # stopped during the approach: no path error
+        stopped = float(log.t[-1]) if log.t.size else 0.0
+        return {**row, "mean_error_cm": math.inf, "stopped_at_s": round(stopped, 3)}
+    return {**row, **{k: round(v, 4) for k, v in log.tracking().items()}}
 
 
 def grid_points(grid: dict[str, tuple[float, ...]],
