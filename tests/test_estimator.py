@@ -15,7 +15,7 @@ from softarmd.estimate import ConfigurationEstimator
 from softarmd.estimate.configuration import bending_from_rotation, pcc_from_bending
 from softarmd.estimate.rotations import quat_from_matrix, rotvec_to_matrix
 
-R_WB = np.diag([1.0, -1.0, -1.0])  # the hanging base, as in closed_loop.py
+R_WB = np.diag([1.0, -1.0, -1.0])  # the hanging base, as in sim_loop.py
 
 
 def world_quats(frames_base: np.ndarray, R_wb: np.ndarray = R_WB) -> np.ndarray:

@@ -29,7 +29,7 @@ from softarmd.trajectory import (
 from softarmd.trajectory.paths import CIRCLE_HEIGHT_M, CIRCLE_RADIUS_M, bowl_z
 from softarmd.trajectory.timing import min_jerk, trapezoid
 
-# The arm hangs: base z along the arm points down in the world (closed_loop.BASE_ROTATION).
+# The arm hangs: base z along the arm points down in the world (sim_loop.BASE_ROTATION).
 BASE_ROTATION = np.diag([1.0, -1.0, -1.0])
 
 

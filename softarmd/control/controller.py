@@ -32,10 +32,10 @@ class AdaptiveGains:
     leaves open. Figures: Table II cases in simulation (docs/control.md), worst mean error
     circle / star."""
 
-    # The paper's 6.3 on the model tip; closed on the measured tip the loop takes more. 10
-    # meets every rod-plant target, 8 is more accurate without payload and misses three
-    # (docs/control.md, "Accuracy on both plants").
-    Lambda: float = 10.0
+    # The paper's 6.3. Offline (sim_loop, 8 ms mocap latency) 10 meets more rod-plant targets,
+    # but the daemon and plant as separate processes (netns rig, tens of ms from mocap to CAN)
+    # chatter at 1.2 bar with 10 and trip PRESSURE_TRACKING; 6.3 passes (docs/control.md).
+    Lambda: float = 6.3
     alpha: float = 0.75
     # K_D [N m s/rad] on s in the (u, v) coordinates the law runs in. The paper's 0.03 works
     # with the plant's exact state (0.07 / 0.10 cm), not with the estimated one: the velocity

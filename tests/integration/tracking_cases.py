@@ -2,9 +2,9 @@
 network namespace (test_vcan_tracking.py, test_netns_tracking.py), each with its thresholds.
 
 - circle and star at the paper's high speed, tracked by the daemon: the tip error in its MCAP
-  log is of the same order as the in-process simulation of the same case
-  (sim_bus.experiments.closed_loop: same trajectory, controller, true plant, valves, mocap and
-  loop rate);
+  log is of the same order as the offline run of the same case (sim_bus.experiments.sim_loop,
+  the daemon's loop on a simulated clock: same trajectory, controller, true plant, valves, mocap
+  and loop rate);
 - a payload added during a hold visibly disturbs it and is adapted to.
 """
 
@@ -56,8 +56,8 @@ def require_realtime(rig: Rig) -> None:
 
 
 def offline_tracking(name: str, rate_hz: float, payload_change=None) -> dict[str, float]:
-    """The in-process simulation of the same case (sim_bus.experiments.closed_loop)."""
-    from sim_bus.experiments.closed_loop import Scenario, run
+    """The same case offline: the daemon's loop on a simulated clock (sim_loop)."""
+    from sim_bus.experiments.sim_loop import Scenario, run
     from softarmd.trajectory import paper_trajectory
 
     log = run(Scenario(paper_trajectory(name, SPEED), rate_hz=rate_hz,
