@@ -264,3 +264,17 @@ def test_select_controller_when_not_running_switches_the_law(rig: Rig) -> None:
     assert rig.call(wc.SelectController("AC")).ok
     assert rig.loop.controller.law == "ac_task"
     np.testing.assert_array_equal(rig.log[-1].wire_bar, 0.0)
+
+
+def test_status_right_after_a_command_shows_its_effect(rig: Rig) -> None:
+    """Status is served from a short-lived snapshot; one asked right after a command's reply
+    must not be the snapshot from before it (a client that reads RUNNING after its stop was
+    answered sends stop again and never disarms)."""
+    rig.to_idle()
+    assert rig.call(wc.Arm()).ok
+    assert rig.call(wc.RunCircle("low")).ok
+    assert rig.call(wc.Status()).data["state"] == "RUNNING"
+    assert rig.call(wc.Stop()).ok
+    assert rig.call(wc.Status()).data["state"] == "ARMED"
+    assert rig.call(wc.Disarm()).ok
+    assert rig.call(wc.Status()).data["state"] == "IDLE"

@@ -92,7 +92,7 @@ class CommandHandler:
         self.gamma_scale = gamma_scale
         self._plan_lock = threading.Lock()
         self._pending: _Pending | None = None
-        self._status_cache: tuple[float, dict] | None = None
+        self._status_cache: tuple[float, tuple, dict] | None = None
 
     def __call__(self, cmd: wc.Command) -> wc.Reply | Future:
         if isinstance(cmd, wc.Status):
@@ -160,10 +160,13 @@ class CommandHandler:
         """The status object, rebuilt at most every STATUS_SNAPSHOT_S from the loop's
         telemetry snapshot; nothing here waits for the loop or takes its locks."""
         now = time.monotonic()
-        cached = self._status_cache
-        if cached is not None and now - cached[0] < STATUS_SNAPSHOT_S:
-            return cached[1]
         lp = self.loop
+        # What a command changes is part of the key: a status asked right after a command's
+        # reply must show its effect, never the snapshot from before it.
+        key = (lp.state, int(lp.faults), id(self._pending), id(lp.trajectory), lp.controller_name)
+        cached = self._status_cache
+        if cached is not None and now - cached[0] < STATUS_SNAPSHOT_S and cached[1] == key:
+            return cached[2]
         snap = lp.tele  # replaced whole by the loop, never mutated: reading it needs no lock
         g, gi = lp.controller.gains, lp.controller.id_gains
         decoder = getattr(lp.mocap.source, "decoder", None)  # fakes in tests may have none
@@ -184,7 +187,7 @@ class CommandHandler:
             "cycle": lp.cycle, "overruns": lp.overruns,
             "tip_error_m": snap.get("tip_error_m"),
         }
-        self._status_cache = (now, status)
+        self._status_cache = (now, key, status)
         return status
 
     def _set_gains(self, cmd: wc.SetGains) -> wc.Reply:
