@@ -39,6 +39,7 @@ from softarmd.trajectory import (
     star,
     waypoints,
 )
+from softarmd.trajectory.paths import rest_tip
 
 WORKER_NICE = 10  # below the daemon's threads: the loop keeps both cores when it needs them
 
@@ -78,7 +79,7 @@ def check_request(req: PlanRequest) -> None:
     """The cheap, exact checks of a request: raise ValueError before any planning starts."""
     if req.kind == "waypoints":
         pts, ts = np.asarray(req.points_m, float), np.asarray(req.times_s, float)
-        rest = np.array([0.0, 0.0, -0.27]) if req.rest_m is None else np.asarray(req.rest_m)
+        rest = rest_tip(None if req.rest_m is None else np.asarray(req.rest_m))
         check_waypoint_request(pts, ts, approach_duration_s(rest, pts[0]), req.limits)
 
 
@@ -146,7 +147,25 @@ def _ready() -> bool:
     return _worker_model is not None
 
 
-class ProcessPlanner:
+class _Planner:
+    """Cancellation by generation, shared by both planners (`_generation`, `_lock`, `_pool`
+    are set by the subclass)."""
+
+    _generation: object
+    _lock: threading.Lock
+    _pool: ProcessPoolExecutor | ThreadPoolExecutor
+
+    def cancel(self) -> None:
+        """Abandon whatever is being planned (its result is discarded by generation)."""
+        with self._lock:
+            self._generation.value += 1
+
+    def close(self) -> None:
+        self.cancel()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+class ProcessPlanner(_Planner):
     """One worker process; one plan at a time (the command handler enforces it)."""
 
     def __init__(self, params: ArmParams, avoid_cpu: int = -1) -> None:
@@ -176,17 +195,8 @@ class ProcessPlanner:
                 self._pool = self._new_pool()
                 return self._pool.submit(_plan_in_worker, req)
 
-    def cancel(self) -> None:
-        """Abandon whatever is being planned (its result is discarded by generation)."""
-        with self._lock:
-            self._generation.value += 1
 
-    def close(self) -> None:
-        self.cancel()
-        self._pool.shutdown(wait=True, cancel_futures=True)
-
-
-class ThreadPlanner:
+class ThreadPlanner(_Planner):
     """The same planning in a thread of this process (tests, tools on a fake clock)."""
 
     class _Counter:
@@ -203,11 +213,3 @@ class ThreadPlanner:
         with self._lock:
             req = replace(req, generation=self._generation.value)
             return self._pool.submit(plan, req, self._model, self._generation)
-
-    def cancel(self) -> None:
-        with self._lock:
-            self._generation.value += 1
-
-    def close(self) -> None:
-        self.cancel()
-        self._pool.shutdown(wait=True, cancel_futures=True)

@@ -155,7 +155,7 @@ def circle(speed: str = "low", *, radius: float = CIRCLE_RADIUS_M,
            rest: np.ndarray | None = None, dt: float = TABLE_DT_S) -> Trajectory:
     """The paper's horizontal circle, starting at (radius, 0, height), counter-clockwise."""
     v_max, a_max = _speeds("circle", speed, v_max, a_max)
-    rest = _rest(rest)
+    rest = rest_tip(rest)
 
     def curve(sig: np.ndarray) -> np.ndarray:
         ang = 2 * np.pi * laps * sig
@@ -179,7 +179,7 @@ def star(speed: str = "low", *, radius: float = STAR_RADIUS_M, v_max: float | No
          dt: float = TABLE_DT_S) -> Trajectory:
     """The paper's 3D star: pentagram edges on the bowl, each edge rest to rest."""
     v_max, a_max = _speeds("star", speed, v_max, a_max)
-    rest = _rest(rest)
+    rest = rest_tip(rest)
     verts = star_vertices(radius)
     appr = _approach(rest, verts[0], dt)
     pieces = [appr]
@@ -206,7 +206,7 @@ def waypoints(points: np.ndarray, times: np.ndarray, *, rest: np.ndarray | None 
         raise ValueError("waypoints: points and times must be finite")
     if ts[0] < 0 or np.any(np.diff(ts) <= 0):
         raise ValueError("waypoints: times must be >= 0 and strictly increasing")
-    rest = _rest(rest)
+    rest = rest_tip(rest)
     appr = _approach(rest, pts[0], dt)
     pieces = [appr]
     prev_t = ts[0]
@@ -231,7 +231,8 @@ def _speeds(kind: str, speed: str, v_max: float | None, a_max: float | None
     return v, a
 
 
-def _rest(rest: np.ndarray | None) -> np.ndarray:
+def rest_tip(rest: np.ndarray | None) -> np.ndarray:
+    """Where a path starts from: `rest`, or the paper's arm hanging straight."""
     return np.array([0.0, 0.0, -0.27]) if rest is None else np.asarray(rest, float)
 
 
