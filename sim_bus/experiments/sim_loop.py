@@ -183,16 +183,9 @@ class SimLoop:
         k = lp.cycle
         if k < self.tip_true.shape[0]:
             self.tip_true[k] = self._R_wb @ self.plant.tip_base() + self._p_wb
-        # The daemon's cycle and what run() does after it (the clock does not move in
-        # between: work time 0, never an overrun).
-        lp.cycle_once(now)
-        try:
-            lp._after_cycle(now, 0, 0)
-        except Exception as e:  # as in run(): telemetry/recording must never stop the loop
-            from softarmd.daemon.faults import Fault
-
-            lp.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} after the cycle: {e}")
-        lp.cycle += 1
+        # The daemon's cycle as run() performs it (the clock does not move in between: work
+        # time 0, never an overrun).
+        lp.tick(now, 0)
         lp.consecutive_overruns = 0
         # One period of valves and arm.
         self.plant.step(self.valves.advance(), self.dt)
@@ -242,7 +235,7 @@ class SimLoop:
     def finish(self) -> None:
         """What the loop does when the daemon stops: vent, leave the log vented."""
         self.loop.vent()
-        self.loop._record_stop()
+        self.loop.record_stop()
 
 
 # -- runs on a trajectory ------------------------------------------------------------------------

@@ -330,15 +330,7 @@ class ControlLoop:
             while not stop.is_set() and (max_cycles is None or self.cycle < max_cycles):
                 sleeper.sleep_until(deadline)
                 now = self.clock()
-                wake = now - deadline
-                self.cycle_once(now)
-                end = self.clock()
-                try:
-                    self._after_cycle(now, wake, end - now)
-                except Exception as e:  # telemetry/recording must never stop the loop
-                    self.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} after the "
-                                                f"cycle: {e}")
-                self.cycle += 1
+                end = self.tick(now, now - deadline)
                 deadline += period
                 if end > deadline:  # this cycle ran into the next period
                     missed = (end - deadline) // period + 1
@@ -355,9 +347,21 @@ class ControlLoop:
             self.cpu_share = (time.thread_time_ns() - cpu0) / max(1, time.monotonic_ns() - wall0)
             self.vent()
             if stop.is_set():
-                self._record_stop()
+                self.record_stop()
 
-    def _record_stop(self) -> None:
+    def tick(self, now: int, wake: int) -> int:
+        """One cycle as `run()` performs it: `cycle_once`, then recording, telemetry and the
+        watchdog; returns the clock after the cycle's work. A simulated clock calls the same."""
+        self.cycle_once(now)
+        end = self.clock()
+        try:
+            self._after_cycle(now, wake, end - now)
+        except Exception as e:  # telemetry/recording must never stop the loop
+            self.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} after the cycle: {e}")
+        self.cycle += 1
+        return end
+
+    def record_stop(self) -> None:
         """Leave the log ending on what the valves were told last: vented, not RUNNING."""
         try:
             if self.state == State.RUNNING:
