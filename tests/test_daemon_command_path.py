@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from support import free_port, wait_until
 
+from benchmarks.bench_command_path import FLOOD
 from sim_bus.config import NodeSettings, SimConfig
 from sim_bus.virtual_plant import VirtualPlant
 from softarmd.daemon.config import DaemonConfig
@@ -27,30 +28,7 @@ from softarmd.wire.session import open_session
 pytestmark = pytest.mark.slow
 STALE_S = 1.0  # plant and daemon share one interpreter on a shared host: the widest bound
 TRACKING_S = 2.0
-FLOOD_S = 2.0
-FLOOD = """
-import json, sys, threading, time
-from softarmd.wire.session import open_session
-ep, key, hz, dur = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4])
-s = open_session(connect=[ep], mode="client")
-lock, c = threading.Lock(), {"sent": 0, "answered": 0, "limited": 0}
-def on_reply(r):
-    if r.ok is None:
-        return
-    body = json.loads(r.ok.payload.to_bytes())
-    with lock:
-        c["answered" if body["ok"] else "limited"] += 1
-att, t0 = str(s.zid()), time.monotonic()
-nxt = t0
-while time.monotonic() < t0 + dur and c["sent"] < hz * dur:
-    s.get(key, on_reply, payload=b'{"v": 1}', attachment=att, timeout=2.0)
-    c["sent"] += 1
-    nxt += 1.0 / hz
-    time.sleep(max(0.0, nxt - time.monotonic()))
-time.sleep(1.0)
-s.close()
-print(json.dumps(c))
-"""
+FLOOD_S = 2.0  # of the flood client bench_command_path.FLOOD (one script for both)
 
 
 @pytest.fixture(scope="module")
@@ -141,7 +119,7 @@ def test_a_status_flood_costs_answers_and_leaves_the_daemon_commandable(live) ->
     _armed(daemon, operator)
     r = operator.call("run", timeout_s=30.0, trajectory="circle", speed="high")
     assert r.ok, r.reason
-    proc = subprocess.run([sys.executable, "-c", FLOOD, ep, keys.cmd("status"), "1000",
+    proc = subprocess.run([sys.executable, "-c", FLOOD, ep, keys.prefix, "1000",
                            str(FLOOD_S)], capture_output=True, text=True, timeout=60)
     counts = json.loads(proc.stdout.strip().splitlines()[-1])
     assert counts["limited"] > counts["answered"] > 0, counts
