@@ -250,6 +250,9 @@ class VirtualPlant:
             self._node = ValveNode(self._node_bus, n_chambers=self.n_chambers,  # type: ignore[arg-type]
                                    node_id=cfg.can.node_id, limit_bar=cfg.node.limit_bar,
                                    watchdog_s=cfg.node.watchdog_s)
+            # The node's state as of the last step, so a reader that sees a state change also
+            # sees its entry in node_transitions() (the node object changes mid-step).
+            self._snap_state, self._snap_reason = self._node.state, self._node.vent_reason
             self._session = open_sim_session(cfg.zenoh) if zenoh_session is None \
                 else zenoh_session
             self._publisher = MocapPublisher(self._session, self.keys)
@@ -512,6 +515,7 @@ class VirtualPlant:
             np.copyto(self._snap_frames, frames)
             np.copyto(self._snap_p, p)
             np.copyto(self._snap_sp, node.setpoints_bar)
+            self._snap_state, self._snap_reason = node.state, node.vent_reason
             self._snap_t_s = t_s + self.step_s
 
     def _publish(self, frame: MocapFrame) -> None:
@@ -559,15 +563,15 @@ class VirtualPlant:
         with self._snap_lock:
             self._snap_p[:] = 0.0
             self._snap_sp[:] = 0.0
+            self._snap_state, self._snap_reason = self._node.state, self._node.vent_reason
 
     # ---- state accessors (any thread) --------------------------------------------------------
 
     def snapshot(self) -> PlantSnapshot:
-        node = self._node
         with self._snap_lock:
             return PlantSnapshot(self._snap_t_s, self._snap_q.copy(), self._snap_dq.copy(),
                                  self._snap_p.copy(), self._snap_sp.copy(),
-                                 self._plant.payload_kg, node.state, node.vent_reason,
+                                 self._plant.payload_kg, self._snap_state, self._snap_reason,
                                  self._last_rx_t_s)
 
     def true_q(self) -> np.ndarray:
@@ -599,8 +603,8 @@ class VirtualPlant:
     def node_state(self) -> NodeView:
         node = self._node
         with self._snap_lock:
-            sp = self._snap_sp.copy()
-        return NodeView(node.state, node.vent_reason, node.faults, sp, node.silent,
+            sp, state, reason = self._snap_sp.copy(), self._snap_state, self._snap_reason
+        return NodeView(state, reason, node.faults, sp, node.silent,
                         dict(node.counters))
 
     def node_transitions(self) -> list[tuple[float, NodeState, VentReason]]:
