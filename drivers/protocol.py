@@ -15,12 +15,12 @@ import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
-
-import cantools
-from cantools.database.can import Database, Message
+from typing import TYPE_CHECKING, Any
 
 from drivers.crc8 import frame_crc
+
+if TYPE_CHECKING:  # cantools is imported when the DBC is first loaded, not with the constants
+    from cantools.database.can import Database, Message
 
 DBC_PATH = Path(__file__).with_name("valve_manifold.dbc")
 DBC_NODE_ID = 1  # the node whose IDs the DBC lists
@@ -37,7 +37,12 @@ RAW_SENSOR_INVALID = 255  # feedback raw value meaning "no valid measurement"
 RAW_FEEDBACK_MAX = 254  # largest valid measured raw value (1.27 bar)
 RECOVERY_FRAMES = 3  # consecutive valid frames per stream to leave the vented state
 DEFAULT_WATCHDOG_S = 0.05
-MAX_WIRE_LIMIT_BAR = 1.2  # chamber saturation pressure: no DBC edit may raise the limit
+# The chambers' hard pressure ceiling [bar gauge], defined once, here, because this layer is the
+# one that enforces it on the bus: the DBC's setpoint maximum may not exceed it (check_layout),
+# the setpoint encoder clamps every frame to that maximum and the node vents on a value above
+# its limit (check_limit_bar caps every configured limit).
+# softarmd.model.params re-exports it for the model, the controller and the config.
+PRESSURE_LIMIT_BAR = 1.2
 
 # Byte 6 of setpoint and feedback frames: counter in bits 0..3, flags above.
 COUNTER_MASK = 0x0F
@@ -232,9 +237,9 @@ def check_layout(db: Database) -> Layout:
     if len(limits) != 1:
         raise ProtocolError(f"setpoint signals must share one maximum, got {limits}")
     wire_limit_bar = float(next(iter(limits)))
-    if not 0 < wire_limit_bar <= MAX_WIRE_LIMIT_BAR:
+    if not 0 < wire_limit_bar <= PRESSURE_LIMIT_BAR:
         raise ProtocolError(f"setpoint maximum {wire_limit_bar} bar must be in "
-                            f"(0, {MAX_WIRE_LIMIT_BAR}] bar")
+                            f"(0, {PRESSURE_LIMIT_BAR}] bar")
     wire_limit_raw = math.floor(wire_limit_bar / scale + 1e-9)
     if not 0 < wire_limit_raw < RAW_FEEDBACK_MAX:
         raise ProtocolError(f"setpoint maximum {wire_limit_bar} bar does not fit a uint8")
@@ -261,6 +266,9 @@ def check_layout(db: Database) -> Layout:
 @functools.cache
 def load_database() -> Database:
     """The DBC, parsed once per process (cantools parsing takes milliseconds)."""
+    import cantools
+    from cantools.database.can import Database
+
     db = cantools.database.load_file(str(DBC_PATH), strict=True)
     if not isinstance(db, Database):
         raise ProtocolError(f"{DBC_PATH} is not a CAN database")

@@ -67,7 +67,7 @@ class ValveBusConfig:
     channel: str = "softarm0"
     n_chambers: int = 6
     node_id: int = 1
-    limit_bar: float = 1.2
+    limit_bar: float = protocol.PRESSURE_LIMIT_BAR
     heartbeat_timeout_s: float = 0.2
     bitrate: int | None = None
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from drivers.protocol import DEFAULT_WATCHDOG_S, MAX_WIRE_LIMIT_BAR
+from drivers.protocol import DEFAULT_WATCHDOG_S, PRESSURE_LIMIT_BAR
 from sim_bus.faults import FaultCommand, Status, fault_from_fields, is_number
 from sim_bus.plant import PLANT_KINDS
 from sim_bus.plant.mocap import MocapConfig
@@ -61,11 +61,11 @@ class ValveSettings:
 @dataclass(frozen=True)
 class NodeSettings:
     watchdog_s: float = DEFAULT_WATCHDOG_S
-    limit_bar: float = MAX_WIRE_LIMIT_BAR  # the node's own limit (firmware configuration)
+    limit_bar: float = PRESSURE_LIMIT_BAR  # the node's own limit (firmware configuration)
 
     def __post_init__(self) -> None:
         _number(self.watchdog_s, "node.watchdog_s", 0, 10, lo_open=True)
-        _number(self.limit_bar, "node.limit_bar", 0, MAX_WIRE_LIMIT_BAR)
+        _number(self.limit_bar, "node.limit_bar", 0, PRESSURE_LIMIT_BAR)
 
 
 @dataclass(frozen=True)

@@ -82,7 +82,7 @@ class ValveNode:
         bus: can.BusABC,
         n_chambers: int = 6,
         node_id: int = 1,
-        limit_bar: float = 1.2,
+        limit_bar: float = protocol.PRESSURE_LIMIT_BAR,
         watchdog_s: float = protocol.DEFAULT_WATCHDOG_S,
         *,
         recovery_frames: int = protocol.RECOVERY_FRAMES,

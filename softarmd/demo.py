@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.protocol import PRESSURE_LIMIT_BAR
 from softarmd.daemon.config import DaemonConfig
 
 
@@ -194,6 +195,6 @@ def run_demo(args: argparse.Namespace) -> int:
     mcaps = sorted(out.glob("*.mcap"))
     print(f"  MCAP: {', '.join(str(p) for p in mcaps)}")
     print(f"  PNG:  {', '.join(str(p) for p in pngs)}")
-    if f["max_pressure_bar"] > 1.2 + 1e-9 or not math.isfinite(f["mean_error_cm"]):
+    if f["max_pressure_bar"] > PRESSURE_LIMIT_BAR + 1e-9 or not math.isfinite(f["mean_error_cm"]):
         rc = 1
     return rc

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.protocol import PRESSURE_LIMIT_BAR as PRESSURE_MAX_BAR
 from sim_bus.plant import PLANT_KINDS as PLANTS
 from softarmd.daemon.loop import LAW_OF
 
@@ -28,7 +29,6 @@ AC_TO_ID_MAX = 0.62
 AC_TO_BASELINE_MAX = 0.8
 AC_MEAN_MAX_CM = {"pcc": {"circle": 0.5, "star": 1.5}, "rod": {"circle": 0.3, "star": 0.6}}
 AC_SATURATED_MAX = {"pcc": 1.0, "rod": 0.05}
-PRESSURE_MAX_BAR = 1.2
 
 TRAJECTORIES = ("circle", "star")
 CONTROLLERS = tuple(LAW_OF)  # AC, ID and whatever else the daemon can run

@@ -17,8 +17,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+# The hard ceiling on any chamber [bar gauge]; its one definition is in the protocol layer, which
+# enforces it on the bus.
+from drivers.protocol import PRESSURE_LIMIT_BAR as PRESSURE_LIMIT_BAR
+
 GRAVITY_BASE = (0.0, 0.0, 9.81)  # m/s^2 in {S0}: the arm hangs, z points down the straight arm
-PRESSURE_LIMIT_BAR = 1.2  # hard ceiling on any chamber; enforced on the wire by drivers/
 
 
 def chamber_angles(chambers: int) -> np.ndarray:

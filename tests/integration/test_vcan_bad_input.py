@@ -84,7 +84,7 @@ def assert_never_crashed_nor_above_limit(rig: Rig) -> dict:
     assert mon.over_limit == [], mon.over_limit[:5]
     assert mon.max_setpoint_raw <= mon.wire_limit_raw
     peak = rig.plant_status()["stats"]["peak_pressure_bar"]
-    assert peak <= protocol.MAX_WIRE_LIMIT_BAR + 1e-9, peak
+    assert peak <= protocol.PRESSURE_LIMIT_BAR + 1e-9, peak
     print(f"after the bad input: daemon {st_['state']} {st_['faults']}, highest setpoint "
           f"{mon.max_setpoint_bar:.3f} bar over {mon.setpoint_frames} frames, plant peak "
           f"{peak:.3f} bar")
