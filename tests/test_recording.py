@@ -378,7 +378,7 @@ os._exit(9)
 
 def test_events_are_their_own_channel_and_survive_odd_data(tmp_path: Path) -> None:
     with Recorder(tmp_path, LAYOUT) as rec:
-        rec.event("state", "DISARMED -> ARMED", {"from": "DISARMED", "to": "ARMED"})
+        rec.event("state", "IDLE -> ARMED", {"from": "IDLE", "to": "ARMED"})
         rec.event("fault", "tip pose lost", {"mask": np.uint32(4), "x": np.array([np.nan, 1.0])})
         rec.event("command", "gain kp", {1: object(), "nested": {"deep": [np.float64(2.5)]}})
         rec.event("info", "value", 5)  # not a dict: wrapped, not an error
@@ -396,7 +396,7 @@ def test_events_are_their_own_channel_and_survive_odd_data(tmp_path: Path) -> No
             if ch.topic == LOG_TOPIC:
                 d = json.loads(msg.data)
                 levels[d["message"]] = d["level"]
-    assert levels["[fault] tip pose lost"] == 4 and levels["[state] DISARMED -> ARMED"] == 2
+    assert levels["[fault] tip pose lost"] == 4 and levels["[state] IDLE -> ARMED"] == 2
 
 
 def test_event_queue_is_bounded(tmp_path: Path) -> None:

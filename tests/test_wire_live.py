@@ -56,7 +56,7 @@ def sessions():
 class Recorder:
     def __init__(self, reply=None, exc=None):
         self.calls = []
-        self.reply = reply or Reply(True, "", {"state": "DISARMED"})
+        self.reply = reply or Reply(True, "", {"state": "IDLE"})
         self.exc = exc
 
     def __call__(self, cmd):

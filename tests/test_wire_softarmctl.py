@@ -65,7 +65,7 @@ def daemon():
         calls.append(cmd)
         if isinstance(cmd, SelectController) and cmd.controller == "ID":
             return Reply(False, "controller ID not calibrated")
-        return Reply(True, "", {"state": "DISARMED", "controller": "AC"})
+        return Reply(True, "", {"state": "IDLE", "controller": "AC"})
 
     server = CommandServer(session, KEYS, handler)
     try:
@@ -83,12 +83,12 @@ def test_accepted_command_exits_0_and_prints_the_reply(daemon, capsys):
     _, ep, calls = daemon
     assert ctl(ep, "status") == EXIT_OK
     out = capsys.readouterr().out
-    assert "accepted" in out and "DISARMED" in out
+    assert "accepted" in out and "IDLE" in out
     assert ctl(ep, "run", "circle") == EXIT_OK
     assert ctl(ep, "set-gains", "alpha=0.7", "Lambda=2") == EXIT_OK
     assert calls[1:] == [RunCircle("low"), SetGains((("Lambda", 2.0), ("alpha", 0.7)))]
     assert ctl(ep, "--json", "status") == EXIT_OK
-    assert json.loads(capsys.readouterr().out.splitlines()[-1])["data"]["state"] == "DISARMED"
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["data"]["state"] == "IDLE"
 
 
 @pytest.mark.parametrize(
@@ -258,7 +258,7 @@ def test_subprocess_exit_codes(daemon):
         [*cmd, "status"], cwd=REPO, env=env, capture_output=True, text=True, timeout=60
     )
     assert ok.returncode == EXIT_OK, ok.stderr
-    assert "DISARMED" in ok.stdout
+    assert "IDLE" in ok.stdout
     bad = subprocess.run(
         [*cmd, "set-gains", "Psi=-1"], cwd=REPO, env=env, capture_output=True, text=True, timeout=60
     )

@@ -15,11 +15,12 @@ from functools import lru_cache
 
 import numpy as np
 
+from softarmd.daemon.states import STATE_NAMES, State
+
 CONTROLLER_NAMES = ("none", "AC", "ID", "PID")
-# Default lifecycle vocabulary (the daemon's states as telemetry names them); the daemon passes
-# its own through CycleLayout (code = index). Names are matched case-insensitively.
-STATE_NAMES = ("DISARMED", "ARMED", "RUNNING", "FAULT", "ESTOP")
-RUNNING_STATE = "RUNNING"
+# State codes index the daemon's states (softarmd.daemon.states, code = State value); a log keeps
+# the names it was written with, so older logs read with theirs. Matched case-insensitively.
+RUNNING_STATE = State.RUNNING.name
 
 _MAX_DIM = 4096  # guards against a typo allocating gigabytes for the ring
 

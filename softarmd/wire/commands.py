@@ -158,7 +158,7 @@ class EStop(_Command):
 
 @dataclass(frozen=True)
 class Reset(_Command):
-    """Leave FAULT/ESTOP (back to disarmed)."""
+    """Leave FAULT/ESTOP (back to IDLE)."""
 
     verb: ClassVar[str] = "reset"
 

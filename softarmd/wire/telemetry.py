@@ -15,6 +15,7 @@ from typing import Any
 
 import zenoh
 
+from softarmd.daemon.states import STATE_NAMES
 from softarmd.wire.codec import (
     MIME,
     SCHEMA_EVENT,
@@ -27,7 +28,7 @@ from softarmd.wire.keys import WireKeys, check_chunk
 # name -> (type, unit/meaning). The one list of telemetry fields (softarmctl watch reads it).
 TELEMETRY_FIELDS: dict[str, tuple[str, str]] = {
     "t": ("float", "s, daemon CLOCK_MONOTONIC time of the control cycle"),
-    "state": ("str", "daemon state machine state, e.g. DISARMED, ARMED, RUNNING, FAULT, ESTOP"),
+    "state": ("str", f"daemon state machine state: {', '.join(STATE_NAMES)}"),
     "controller": ("str", "active controller: AC (adaptive sliding mode) or ID (inverse dyn.)"),
     "tip_error_m": ("float", "m, |x - x_d| of the last segment tip"),
     "x": ("list[3]", "m, measured tip position, world frame"),
