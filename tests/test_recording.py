@@ -174,7 +174,7 @@ def test_foxglove_views_are_valid_json_matching_the_record(tmp_path: Path) -> No
     name, enc, msg = msgs[TF_TOPIC][3]
     assert (name, enc) == ("foxglove.FrameTransforms", "json")
     tf = json.loads(msg.data)["transforms"]
-    assert [t["child_frame_id"] for t in tf] == ["base", "seg1_tip", "seg2_tip"]
+    assert [t["child_frame_id"] for t in tf] == ["base", "seg1", "seg2"]
     assert tf[2]["parent_frame_id"] == "world"
     r = recs[3]
     assert [tf[2]["translation"][k] for k in "xyz"] == pytest.approx(r["body_position"][2], 1e-8)

@@ -37,7 +37,13 @@ from drivers.protocol import MAX_CHAMBERS as VALVE_NODE_CHAMBERS
 from drivers.protocol import MAX_NODE_ID as CAN_NODE_ID_MAX
 from softarmd.control import AdaptiveGains, InverseDynamicsGains, StaticPidGains
 from softarmd.estimate import ConfigurationEstimator
-from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams, SegmentParams
+from softarmd.model.params import (
+    BASE_POSITION_M,
+    BASE_QUATERNION_WXYZ,
+    PRESSURE_LIMIT_BAR,
+    ArmParams,
+    SegmentParams,
+)
 from softarmd.wire.commands import MAX_TRAJECTORY_DURATION_S, MAX_WAYPOINTS
 
 DEFAULT_CONFIG_PATH = Path("/etc/softarm/softarm.toml")
@@ -619,8 +625,8 @@ class BaseToWorldConfig(_Table):
 
     _path: ClassVar[str] = "arm.base_to_world"
 
-    position: tuple[float, ...] = _spec((0.0, 0.0, 0.0), _Vector3())  # m, in world
-    quaternion_wxyz: tuple[float, ...] = _spec((0.0, 1.0, 0.0, 0.0), _Quaternion())
+    position: tuple[float, ...] = _spec(BASE_POSITION_M, _Vector3())  # m, in world
+    quaternion_wxyz: tuple[float, ...] = _spec(BASE_QUATERNION_WXYZ, _Quaternion())
 
 
 @dataclass(frozen=True)

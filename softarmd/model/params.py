@@ -22,6 +22,11 @@ import numpy as np
 from drivers.protocol import PRESSURE_LIMIT_BAR as PRESSURE_LIMIT_BAR
 
 GRAVITY_BASE = (0.0, 0.0, 9.81)  # m/s^2 in {S0}: the arm hangs, z points down the straight arm
+# Default pose of {S0} in the world frame ([arm.base_to_world]'s default): at the world origin,
+# mounted level. {S0}'s z points down the hanging arm and world z up: the 180-degree rotation
+# about x, [w, x, y, z] = [0, 1, 0, 0].
+BASE_POSITION_M = (0.0, 0.0, 0.0)
+BASE_QUATERNION_WXYZ = (0.0, 1.0, 0.0, 0.0)
 
 
 def chamber_angles(chambers: int) -> np.ndarray:

@@ -16,6 +16,7 @@ from functools import lru_cache
 import numpy as np
 
 from softarmd.daemon.states import STATE_NAMES, State
+from softarmd.wire.keys import body_names as wire_body_names
 
 CONTROLLER_NAMES = ("none", "AC", "ID", "PID")
 # State codes index the daemon's states (softarmd.daemon.states, code = State value); a log keeps
@@ -76,7 +77,7 @@ class CycleLayout:
     n_q: int
     n_chambers: int
     n_coeffs: int
-    body_names: tuple[str, ...] | None = None  # None: base, seg1_tip, seg2_tip, ...
+    body_names: tuple[str, ...] | None = None  # None: the wire's, base, seg1, seg2, ...
     state_names: tuple[str, ...] = STATE_NAMES
     controller_names: tuple[str, ...] = CONTROLLER_NAMES
 
@@ -86,8 +87,7 @@ class CycleLayout:
             if not (isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= _MAX_DIM):
                 raise ValueError(f"CycleLayout.{name}: must be an int in 1..{_MAX_DIM}, got {v!r}")
         if self.body_names is None:
-            names = ("base", *(f"seg{i}_tip" for i in range(1, self.n_bodies)))
-            object.__setattr__(self, "body_names", names)
+            object.__setattr__(self, "body_names", wire_body_names(self.n_bodies - 1))
         _check_names("body_names", self.body_names, _MAX_DIM)
         if len(self.body_names) != self.n_bodies:
             raise ValueError(

@@ -1,8 +1,9 @@
 """The paper's reference trajectories, tabulated on a fixed time grid in the world frame.
 
 World frame: z up, origin at the arm's base; the arm hangs along -z (the straight tip is at
-(0, 0, -0.27) for the paper's arm). A trajectory starts at rest where the tip is (`rest`: the
-daemon passes the measured tip; default the straight pose), holds 1 s, approaches the path's
+(0, 0, -0.27) for the paper's arm at the default base pose). A trajectory starts at rest where
+the tip is (`rest`: the daemon passes the measured tip; default `straight_tip()`), holds 1 s,
+approaches the path's
 first point along a minimum-jerk line, holds 1 s there, and then follows the path with the
 trapezoidal velocity timing law of the paper (per edge, from rest to rest, for polylines).
 
@@ -23,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from softarmd.estimate.rotations import matrix_from_quat
+from softarmd.model.params import BASE_POSITION_M, BASE_QUATERNION_WXYZ, ArmParams
 from softarmd.trajectory.timing import min_jerk, trapezoid
 
 TABLE_DT_S = 1e-3
@@ -231,9 +234,20 @@ def _speeds(kind: str, speed: str, v_max: float | None, a_max: float | None
     return v, a
 
 
+def straight_tip(params: ArmParams | None = None, base_rotation: np.ndarray | None = None,
+                 base_position: np.ndarray | None = None) -> np.ndarray:
+    """World-frame tip of the arm hanging straight, R_wb (0, 0, L) + p_wb, L the arm's length.
+    Defaults: the paper's arm at the default base pose (softarmd.model.params)."""
+    length = sum(s.length for s in (params or ArmParams.paper()).segments)
+    R = (matrix_from_quat(np.asarray(BASE_QUATERNION_WXYZ, float)) if base_rotation is None
+         else np.asarray(base_rotation, float))
+    p = np.asarray(BASE_POSITION_M if base_position is None else base_position, float)
+    return R @ np.array([0.0, 0.0, length]) + p
+
+
 def rest_tip(rest: np.ndarray | None) -> np.ndarray:
-    """Where a path starts from: `rest`, or the paper's arm hanging straight."""
-    return np.array([0.0, 0.0, -0.27]) if rest is None else np.asarray(rest, float)
+    """Where a path starts from: `rest`, or the arm hanging straight (`straight_tip()`)."""
+    return straight_tip() if rest is None else np.asarray(rest, float)
 
 
 def paper_trajectory(name: str, speed: str, rest: np.ndarray | None = None) -> Trajectory:

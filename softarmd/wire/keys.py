@@ -48,6 +48,11 @@ def segment_body(i: int) -> str:
     return f"seg{i}"
 
 
+def body_names(n_segments: int) -> tuple[str, ...]:
+    """Every tracked body in array-row order: base, seg1, ..., segN (keys, logs, frames)."""
+    return (BASE_BODY, *(segment_body(i) for i in range(1, n_segments + 1)))
+
+
 def check_chunk(name: str, what: str) -> str:
     """Return ``name`` if it is a valid single key chunk, else raise ValueError saying why."""
     if not isinstance(name, str) or not _CHUNK_RE.match(name):
@@ -91,7 +96,7 @@ class WireKeys:
     @property
     def bodies(self) -> tuple[str, ...]:
         """Body names in array-row order: base, seg1, ..., segN."""
-        return (BASE_BODY, *(segment_body(i) for i in range(1, self.n_segments + 1)))
+        return body_names(self.n_segments)
 
     def body_index(self, body: str) -> int:
         try:
