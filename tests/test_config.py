@@ -39,6 +39,7 @@ from softarmd.daemon.config import (
 )
 from softarmd.estimate import ConfigurationEstimator
 from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams
+from softarmd.wire.commands import GAIN_SPECS
 
 DOCS_PATH = Path(__file__).resolve().parents[1] / "docs" / "config.md"
 SEGMENT = {"mass_kg": 0.1, "length_m": 0.12, "stiffness_Nm": 0.1, "damping_Nms": 0.01,
@@ -525,6 +526,32 @@ def test_ac_bounds_are_the_controllers(key: str, value: float) -> None:
         assert parse_config(nested(path, value)).controller.ac.gains().validate() is None
     else:  # refused by the field's own bound, not only by the catch-all rule
         assert errors_of(nested(path, value))[0].startswith(f"{path}: must be")
+
+
+_GAIN_PROBES = (-1.0, 0.0, 1e-9, 0.5, 0.75, 1.0, 10.0, 10.5, 1000.0, 1000.5, 1e4, 1e4 + 1)
+
+
+@pytest.mark.parametrize(("section", "key", "field"), [
+    *(("ac", k, f) for k, f in AC_GAIN_FIELDS.items()), ("id", "Kp", "Kp"), ("id", "Kd", "Kd")])
+@pytest.mark.parametrize("value", _GAIN_PROBES)
+def test_file_wire_and_controller_admit_the_same_gains(section: str, key: str, field: str,
+                                                       value: float) -> None:
+    """One table of bounds (control.gain_bounds): what the file admits, the controller's
+    validate() and, for a gain settable on the wire, set_gains admit, and nothing else."""
+    gains = AdaptiveGains() if section == "ac" else InverseDynamicsGains()
+    try:
+        dataclasses.replace(gains, **{field: value}).validate()
+        controller_ok = True
+    except ValueError:
+        controller_ok = False
+    try:
+        parse_config(nested(f"controller.{section}.{key}", value))
+        file_ok = True
+    except ConfigError:
+        file_ok = False
+    assert file_ok == controller_ok
+    if key in GAIN_SPECS:
+        assert GAIN_SPECS[key].admits(value) == controller_ok
 
 
 def test_gains_the_controller_refuses_are_a_config_error(

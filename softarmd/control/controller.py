@@ -11,10 +11,11 @@ measured tip), one compiled call (law, allocation, adaptation), copy the state b
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from softarmd.control.gain_bounds import AC_BOUNDS, ID_BOUNDS, PID_BOUNDS, check_gains
 from softarmd.control.laws import COORDS, GAIN_FIELDS, LAWS, TIP_SIZE, build_law, state_size
 from softarmd.model.codegen import CompiledLibrary, FastCall
 from softarmd.model.dynamics import ArmExpressions
@@ -70,20 +71,7 @@ class AdaptiveGains:
     coeff_max: float = 5.0
 
     def validate(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if not (isinstance(v, int | float) and math.isfinite(v)):
-                raise ValueError(f"gains.{f.name}: must be a finite number, got {v!r}")
-        if not 0.5 < self.alpha < 1.0:
-            raise ValueError(f"gains.alpha: must be in (0.5, 1), got {self.alpha}")
-        for name in ("Lambda", "boundary", "sig_eps"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"gains.{name}: must be > 0, got {getattr(self, name)}")
-        for f in fields(self):
-            if f.name not in ("alpha",) and getattr(self, f.name) < 0:
-                raise ValueError(f"gains.{f.name}: must be >= 0, got {getattr(self, f.name)}")
-        if not 0 < self.coeff_min <= 1 <= self.coeff_max:
-            raise ValueError("gains.coeff_min/coeff_max: need 0 < coeff_min <= 1 <= coeff_max")
+        check_gains(self, AC_BOUNDS, "gains")
 
 
 @dataclass(frozen=True)
@@ -92,10 +80,7 @@ class InverseDynamicsGains:
     Kd: float = 4.5
 
     def validate(self) -> None:
-        for name in ("Kp", "Kd"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"gains.{name}: must be a finite number >= 0, got {v!r}")
+        check_gains(self, ID_BOUNDS, "gains")
 
 
 @dataclass(frozen=True)
@@ -113,12 +98,7 @@ class StaticPidGains:
     ik_null: float = 0.02  # null-space step toward least bending per IK iteration
 
     def validate(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"pid_gains.{f.name}: must be a finite number >= 0, got {v!r}")
-        if self.ik_null >= 1:
-            raise ValueError(f"pid_gains.ik_null: must be < 1, got {self.ik_null}")
+        check_gains(self, PID_BOUNDS, "pid_gains")
 
 
 @dataclass(frozen=True)

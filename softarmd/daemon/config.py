@@ -36,6 +36,14 @@ from typing import Any, ClassVar
 from drivers.protocol import MAX_CHAMBERS as VALVE_NODE_CHAMBERS
 from drivers.protocol import MAX_NODE_ID as CAN_NODE_ID_MAX
 from softarmd.control import AdaptiveGains, InverseDynamicsGains, StaticPidGains
+from softarmd.control.gain_bounds import (
+    AC_BOUNDS,
+    AC_NAMES,
+    GAMMA_SCALE_BOUND,
+    ID_BOUNDS,
+    PID_BOUNDS,
+    Bound,
+)
 from softarmd.estimate import ConfigurationEstimator
 from softarmd.model.params import (
     BASE_POSITION_M,
@@ -74,8 +82,7 @@ _QUAT_NORM_TOLERANCE = 1e-3
 
 # [controller.ac] keys -> fields of softarmd.control.AdaptiveGains (the paper's names in the
 # file, the controller's in code). Gamma and payload_columns are not AdaptiveGains fields.
-AC_GAIN_FIELDS = {"Lambda": "Lambda", "alpha": "alpha", "K_D": "K_D", "Psi": "Psi",
-                  "boundary_layer": "boundary", "b_hat_max": "b_max", "sig_eps": "sig_eps"}
+AC_GAIN_FIELDS = AC_NAMES
 GAMMA_LIST_REFUSAL = ("per-coefficient lists are not applied by the controller; give a scale "
                       "(a number)")
 # The relative adaptation rates a scalar Gamma multiplies: every gamma_* of AdaptiveGains.
@@ -362,7 +369,7 @@ class _Gains(_Spec):
     def parse(self, raw: Any) -> float | tuple[float, ...]:
         if not isinstance(raw, list | tuple):
             x = _number(raw)
-            _check_bounds(x, raw, 0.0, None, None, None, "")
+            _check_bounds(x, raw, why="", **GAMMA_SCALE_BOUND.limits())
             return x
         if not 0 < len(raw) <= self.max_len:
             raise _Invalid(f"per-coefficient list needs 1-{self.max_len} entries, got {len(raw)}")
@@ -471,6 +478,15 @@ def _required(spec: _Spec) -> Any:
 
 def _ac_default(key: str) -> float:
     return float(getattr(_AC_DEFAULTS, AC_GAIN_FIELDS[key]))
+
+
+def _gain(default: float, bound: Bound) -> Any:
+    """A gain field: the controller's default and its bound from control.gain_bounds."""
+    return _spec(float(default), _Float(**bound.limits()))
+
+
+def _ac_gain(key: str) -> Any:
+    return _gain(_ac_default(key), AC_BOUNDS[AC_GAIN_FIELDS[key]])
 
 
 def _estimator_default(name: str) -> float:
@@ -718,20 +734,20 @@ class ZenohConfig(_Table):
 @dataclass(frozen=True)
 class AdaptiveControllerConfig(_Table):
     """[controller.ac]: the paper's names for the fields of softarmd.control.AdaptiveGains,
-    whose defaults these are. Bounds are those of AdaptiveGains.validate()."""
+    whose defaults these are. Bounds are control.gain_bounds', as for validate() and the wire."""
 
     _path: ClassVar[str] = "controller.ac"
 
-    Lambda: float = _spec(_ac_default("Lambda"), _Float(gt=0))
-    alpha: float = _spec(_ac_default("alpha"), _Float(gt=0.5, lt=1))  # sig^alpha exponent
-    K_D: float = _spec(_ac_default("K_D"), _Float(ge=0))
+    Lambda: float = _ac_gain("Lambda")
+    alpha: float = _ac_gain("alpha")  # sig^alpha exponent
+    K_D: float = _ac_gain("K_D")
     # A scale on every relative rate gamma_* of AdaptiveGains. A list parses (so its entries
     # get precise messages) but is refused as a whole (GAMMA_LIST_REFUSAL).
     Gamma: float | tuple[float, ...] = _spec(1.0, _Gains())
-    Psi: float = _spec(_ac_default("Psi"), _Float(ge=0))  # adaptation gain of b_hat
-    boundary_layer: float = _spec(_ac_default("boundary_layer"), _Float(gt=0))  # Phi [rad/s]
-    b_hat_max: float = _spec(_ac_default("b_hat_max"), _Float(ge=0))  # ceiling of b_hat [N m]
-    sig_eps: float = _spec(_ac_default("sig_eps"), _Float(gt=0))  # smoothing of sig^alpha
+    Psi: float = _ac_gain("Psi")  # adaptation gain of b_hat
+    boundary_layer: float = _ac_gain("boundary_layer")  # Phi [rad/s]
+    b_hat_max: float = _ac_gain("b_hat_max")  # ceiling of b_hat [N m]
+    sig_eps: float = _ac_gain("sig_eps")  # smoothing of sig^alpha
     # Extra regressor columns that adapt to an unknown tip payload.
     payload_columns: bool = _spec(False, _Bool())
 
@@ -750,8 +766,8 @@ class InverseDynamicsConfig(_Table):
 
     _path: ClassVar[str] = "controller.id"
 
-    Kp: float = _spec(float(_ID_DEFAULTS.Kp), _Float(gt=0))  # [1/s^2]
-    Kd: float = _spec(float(_ID_DEFAULTS.Kd), _Float(ge=0))  # [1/s]
+    Kp: float = _gain(_ID_DEFAULTS.Kp, ID_BOUNDS["Kp"])  # [1/s^2]
+    Kd: float = _gain(_ID_DEFAULTS.Kd, ID_BOUNDS["Kd"])  # [1/s]
 
     def gains(self) -> InverseDynamicsGains:
         return replace(InverseDynamicsGains(), Kp=self.Kp, Kd=self.Kd)
@@ -764,10 +780,10 @@ class StaticPidConfig(_Table):
 
     _path: ClassVar[str] = "controller.pid"
 
-    Kp: float = _spec(float(_PID_DEFAULTS.Kp), _Float(ge=0))  # [N/m]
-    Ki: float = _spec(float(_PID_DEFAULTS.Ki), _Float(ge=0))  # [N/(m s)]
-    Kd: float = _spec(float(_PID_DEFAULTS.Kd), _Float(ge=0))  # [N s/m]
-    i_max: float = _spec(float(_PID_DEFAULTS.i_max), _Float(ge=0))  # [m s]
+    Kp: float = _gain(_PID_DEFAULTS.Kp, PID_BOUNDS["Kp"])  # [N/m]
+    Ki: float = _gain(_PID_DEFAULTS.Ki, PID_BOUNDS["Ki"])  # [N/(m s)]
+    Kd: float = _gain(_PID_DEFAULTS.Kd, PID_BOUNDS["Kd"])  # [N s/m]
+    i_max: float = _gain(_PID_DEFAULTS.i_max, PID_BOUNDS["i_max"])  # [m s]
 
     def gains(self) -> StaticPidGains:
         return replace(StaticPidGains(), Kp=self.Kp, Ki=self.Ki, Kd=self.Kd, i_max=self.i_max)
@@ -910,7 +926,7 @@ def _relations(s: Any) -> list[tuple[tuple[str, ...], str, str]]:
 
     ac, idc = s.controller.ac, s.controller.id
     # The controller's own checks are the last word: a config that passes must build gains it
-    # accepts (the bounds above mirror AdaptiveGains.validate(); this catches any drift).
+    # accepts (the fields' bounds are validate()'s table; this catches any rule beyond it).
     for section, gains in (("controller.ac", ac.gains), ("controller.id", idc.gains)):
         try:
             gains().validate()

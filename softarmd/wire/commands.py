@@ -4,7 +4,8 @@ Every command is a Zenoh query on ``{prefix}/cmd/{verb}`` whose payload is a JSO
 ``"v": 1`` plus the verb's fields (an empty payload means "no fields"). Validation is total:
 wrong types, NaN/inf, values outside the documented ranges, unknown or missing fields, unknown
 verbs and oversized waypoint lists are all refused, and a refused command reaches no handler,
-so it changes nothing. Ranges of gains are sanity bounds for the wire, not tuning advice.
+so it changes nothing. Ranges of gains are softarmd.control.gain_bounds', the ones the config
+file and the controller apply too: sanity bounds, not tuning advice.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
+from softarmd.control.gain_bounds import AC_BOUNDS, GAMMA_SCALE_BOUND, ID_BOUNDS, Bound
 from softarmd.wire.codec import PayloadError, loads_object
 from softarmd.wire.keys import VERBS
 
@@ -36,42 +38,32 @@ TRAJECTORIES = ("circle", "star", "waypoints")
 
 @dataclass(frozen=True)
 class GainSpec:
-    """A named scalar gain: its admissible interval, the controller it belongs to, and meaning."""
+    """A gain settable on the wire: its bound (control.gain_bounds), controller and meaning."""
 
-    lo: float
-    hi: float
-    lo_open: bool
-    hi_open: bool
+    bound: Bound
     controller: Controller
     doc: str
 
     def admits(self, x: float) -> bool:
-        above = x > self.lo if self.lo_open else x >= self.lo
-        below = x < self.hi if self.hi_open else x <= self.hi
-        return above and below
+        return self.bound.admits(x)
 
     def interval(self, name: str) -> str:
-        lo = "<" if self.lo_open else "<="
-        hi = "<" if self.hi_open else "<="
-        return f"{self.lo:g} {lo} {name} {hi} {self.hi:g}"
+        return self.bound.interval(name)
 
 
-# The single table of settable gains. AC = adaptive sliding-mode, ID = inverse dynamics.
+# The settable gains, by wire name. AC = adaptive sliding-mode, ID = inverse dynamics.
 GAIN_SPECS: dict[str, GainSpec] = {
-    "Lambda": GainSpec(
-        0.0, 1e3, True, False, "AC", "gain of the sliding surface s = e' + Lambda sig^alpha(e)"
-    ),
-    "alpha": GainSpec(0.5, 1.0, True, True, "AC", "exponent of sig^alpha(e) = |e|^alpha sign(e)"),
-    "K_D": GainSpec(0.0, 1e3, False, False, "AC", "gain on the sliding variable s in the law"),
-    "Gamma_scale": GainSpec(
-        0.0, 1e3, True, False, "AC", "scale applied to every adaptation gain Gamma of a_hat"
-    ),
-    "Psi": GainSpec(0.0, 1e3, False, False, "AC", "adaptation gain of the robust term b_hat"),
-    "boundary_layer": GainSpec(
-        0.0, 10.0, True, False, "AC", "thickness Phi of sat(s / Phi) replacing sign(s), rad/s"
-    ),
-    "Kp": GainSpec(0.0, 1e4, True, False, "ID", "proportional gain, 1/s^2"),
-    "Kd": GainSpec(0.0, 1e3, False, False, "ID", "derivative gain, 1/s"),
+    "Lambda": GainSpec(AC_BOUNDS["Lambda"], "AC",
+                       "gain of the sliding surface s = e' + Lambda sig^alpha(e)"),
+    "alpha": GainSpec(AC_BOUNDS["alpha"], "AC", "exponent of sig^alpha(e) = |e|^alpha sign(e)"),
+    "K_D": GainSpec(AC_BOUNDS["K_D"], "AC", "gain on the sliding variable s in the law"),
+    "Gamma_scale": GainSpec(GAMMA_SCALE_BOUND, "AC",
+                            "scale applied to every adaptation gain Gamma of a_hat"),
+    "Psi": GainSpec(AC_BOUNDS["Psi"], "AC", "adaptation gain of the robust term b_hat"),
+    "boundary_layer": GainSpec(AC_BOUNDS["boundary"], "AC",
+                               "thickness Phi of sat(s / Phi) replacing sign(s), rad/s"),
+    "Kp": GainSpec(ID_BOUNDS["Kp"], "ID", "proportional gain, 1/s^2"),
+    "Kd": GainSpec(ID_BOUNDS["Kd"], "ID", "derivative gain, 1/s"),
 }
 
 
