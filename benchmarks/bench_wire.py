@@ -1,4 +1,5 @@
-"""Zenoh wire timing: pose decode + validate, subscriber paths, loopback latency, command RTT.
+"""Zenoh wire timing: pose decode + validate, telemetry encoding, subscriber paths, loopback
+latency, command RTT.
 
 Run from the repository root:  python benchmarks/bench_wire.py [--n 20000]
 Target: decode + validate of one pose sample <= 20 us median from Python.
@@ -8,6 +9,8 @@ Loopback figures use two sessions on tcp/127.0.0.1:<free port> (router + client)
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import platform
 import socket
 import statistics
@@ -56,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from sim_bus.mocap_publisher import MocapPublisher
-    from softarmd.wire.codec import PoseDecoder, encode_pose
+    from softarmd.wire.codec import PoseDecoder, dumps, encode_pose, to_jsonable
     from softarmd.wire.commands import Reply, parse_command
     from softarmd.wire.keys import WireKeys
     from softarmd.wire.mocap import MocapSubscriber
@@ -106,6 +109,31 @@ def main(argv: list[str] | None = None) -> int:
     cmd_payload = b'{"v":1,"gains":{"Lambda":2.0,"alpha":0.7,"K_D":0.5}}'
     med, p99 = _measure(lambda i: parse_command("set_gains", cmd_payload), n)
     _row("parse_command set_gains (3 gains)", med, p99)
+
+    # Outgoing telemetry: codec.dumps (orjson) vs the sanitiser it replaced (to_jsonable, then
+    # the stdlib encoder), on the loop's snapshot (lists) and on the same dict with numpy arrays.
+    def former_dumps(obj: dict) -> bytes:
+        body = to_jsonable(obj)
+        body["v"] = 1
+        return json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
+
+    rng = np.random.default_rng(0)
+    tele_np = {
+        "t": 1234.567, "state": "RUNNING", "controller": "AC", "tip_error_m": 0.0012,
+        "x": rng.normal(size=3), "x_d": rng.normal(size=3), "q": rng.normal(size=4),
+        "p_cmd_bar": rng.uniform(0, 1.2, 6), "p_meas_bar": np.append(rng.uniform(0, 1.2, 5),
+                                                                     math.nan),
+        "wake_latency_us": 41.5, "work_time_us": 180.25, "window_cycles": 50, "overruns": 3,
+        "faults": [], "cycle": 123456, "trajectory": "circle-low", "trajectory_t": 12.5,
+        "t_pub_ns": t0,
+    }
+    tele_lists = {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in tele_np.items()}
+    for label, tele in (("lists", tele_lists), ("numpy arrays", tele_np)):
+        assert json.loads(dumps(tele)) == json.loads(former_dumps(tele))  # same JSON
+        old_med, old_p99 = _measure(lambda i, t=tele: former_dumps(t), n)
+        _row(f"telemetry, former sanitiser + json ({label})", old_med, old_p99)
+        med, p99 = _measure(lambda i, t=tele: dumps(t), n)
+        _row(f"telemetry, codec.dumps / orjson ({label}): {old_med / med:.0f}x", med, p99)
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     daemon = open_session(DAEMON_CONFIG, listen=[endpoint])

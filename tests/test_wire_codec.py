@@ -2,6 +2,7 @@
 
 import json
 import math
+import types
 
 import numpy as np
 import pytest
@@ -268,6 +269,25 @@ def test_dumps_and_loads_object_round_trip_with_version():
     ]:
         with pytest.raises(PayloadError, match=match):
             loads_object(bad, 1024)
+
+
+def test_dumps_writes_what_the_sanitiser_would():
+    """The fast encoder and to_jsonable give the same JSON, including the cases orjson alone
+    cannot take (strided arrays, other mappings, ints beyond 64 bits); strict still flags NaN."""
+    grid = np.arange(12.0).reshape(3, 4)
+    grid[1, 1] = np.nan
+    obj = {"a": grid, "col": grid[:, 1], "f32": np.float32(0.5), "n": np.int64(-3),
+           "flag": np.bool_(True), "inf": -math.inf, "big": 2**70, "t": (1, None, "s"),
+           "m": types.MappingProxyType({"k": np.uint8(7)}), "none": None}
+    want = {**to_jsonable(obj), "v": 1}
+    assert json.loads(dumps(obj)) == want
+    assert want["col"] == [1.0, None, 9.0] and want["inf"] is None
+    with pytest.raises(ValueError, match=r"\$\.a\[1\]\[1\]"):
+        dumps({"a": grid}, strict=True)
+    with pytest.raises(TypeError, match=r"\$\.deep\.x"):
+        dumps({"deep": {"x": object()}})
+    with pytest.raises(TypeError, match="not a string"):
+        dumps({"ok": 1, 2: 3})
 
 
 # --- physically impossible jumps (limits.mocap_speed_max_m_s) -------------------------------

@@ -33,6 +33,8 @@ from functools import cache
 from pathlib import Path
 from typing import Any, ClassVar
 
+import tomli_w
+
 from drivers.protocol import MAX_CHAMBERS as VALVE_NODE_CHAMBERS
 from drivers.protocol import MAX_NODE_ID as CAN_NODE_ID_MAX
 from softarmd.control import AdaptiveGains, InverseDynamicsGains, StaticPidGains
@@ -872,7 +874,7 @@ class DaemonConfig(_Table):
         return parse_config(_merge(self.to_dict(), overrides))
 
     def to_toml(self) -> str:
-        return _toml_table(self.to_dict(), "").lstrip("\n") + "\n"
+        return tomli_w.dumps(self.to_dict())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1033,57 +1035,6 @@ def _merge(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, A
         else:
             out[key] = value
     return out
-
-
-# ---------------------------------------------------------------------------------------------
-# A small TOML writer for what to_dict() produces (stdlib tomllib only reads).
-
-
-def _toml_string(s: str) -> str:
-    out = []
-    for ch in s:
-        if ch in '"\\':
-            out.append("\\" + ch)
-        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
-            out.append(f"\\u{ord(ch):04x}")
-        else:
-            out.append(ch)
-    return '"' + "".join(out) + '"'
-
-
-def _toml_key(key: str) -> str:
-    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else _toml_string(key)
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int | float):
-        return repr(value)
-    if isinstance(value, str):
-        return _toml_string(value)
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {type(value).__name__} as TOML")
-
-
-def _toml_table(table: Mapping[str, Any], name: str) -> str:
-    lines, subtables = [], []
-    for key, value in table.items():
-        is_tables = isinstance(value, list) and value and all(isinstance(v, Mapping) for v in value)
-        if isinstance(value, Mapping) or is_tables:
-            subtables.append((key, value))
-        else:
-            lines.append(f"{_toml_key(key)} = {_toml_value(value)}")
-    text = "\n".join(lines)
-    for key, value in subtables:
-        sub = f"{name}.{_toml_key(key)}" if name else _toml_key(key)
-        if isinstance(value, Mapping):
-            text += f"\n\n[{sub}]\n" + _toml_table(value, sub)
-        else:
-            for item in value:
-                text += f"\n\n[[{sub}]]\n" + _toml_table(item, sub)
-    return text.rstrip("\n")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

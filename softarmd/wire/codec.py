@@ -23,6 +23,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
+import orjson
 
 WIRE_VERSION = 1
 
@@ -331,14 +332,35 @@ def _jsonable(value: Any, path: str, depth: int, strict: bool) -> Any:
     raise TypeError(f"{path}: value of type {type(value).__name__} has no JSON form")
 
 
+def _orjson_default(value: Any) -> Any:
+    """What orjson leaves to us: arrays it cannot take whole (strided views), other mappings."""
+    if isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
+        return value.tolist()
+    if isinstance(value, Mapping):
+        return dict(value)
+    raise TypeError(type(value).__name__)
+
+
 def dumps(obj: Mapping[str, Any], *, strict: bool = False) -> bytes:
     """Encode a payload object (adding ``"v"``) as compact strict JSON bytes; ``strict`` as
-    in :func:`to_jsonable`."""
+    in :func:`to_jsonable`.
+
+    orjson does the common case (numpy arrays and scalars in, NaN/inf out as null) in one pass,
+    far faster than walking the object here (benchmarks/bench_wire.py measures both). A value
+    it refuses goes through :func:`to_jsonable`, which names its path in the TypeError (or
+    converts what orjson alone cannot, e.g. an int beyond 64 bits).
+    """
     if not isinstance(obj, Mapping):
         raise TypeError(f"payload must be a mapping, got {type(obj).__name__}")
-    body = to_jsonable(obj, strict=strict)
+    # strict must flag a NaN, which orjson would quietly write as null.
+    body = to_jsonable(obj, strict=True) if strict else dict(obj)
     body["v"] = WIRE_VERSION
-    return json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
+    try:
+        return orjson.dumps(body, default=_orjson_default, option=orjson.OPT_SERIALIZE_NUMPY)
+    except TypeError:  # orjson.JSONEncodeError
+        body = to_jsonable(obj, strict=strict)
+        body["v"] = WIRE_VERSION
+        return json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
 
 
 class PayloadError(ValueError):
