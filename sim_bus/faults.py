@@ -20,17 +20,17 @@ Faults and their fields (docs/sim_bus.md has the full table):
 from __future__ import annotations
 
 import math
-import threading
 from collections.abc import Callable
 from dataclasses import MISSING, dataclass, fields
 from typing import Any, ClassVar
 
 import zenoh
 
-from softarmd.wire.codec import MIME, SCHEMA_REPLY, PayloadError, dumps, loads_object
+from softarmd.wire.codec import PayloadError, dumps, loads_object
 from softarmd.wire.commands import MAX_REASON_CHARS, Refusal, Reply
 from softarmd.wire.keys import WireKeys, check_chunk, check_prefix
-from softarmd.wire.rpc import CommandClient, encode_reply
+from softarmd.wire.query_server import QueryServer
+from softarmd.wire.rpc import CommandClient
 
 MAX_FAULT_BYTES = 4096
 # A 1 Mbit/s bus carries at most ~8000 frames/s; above that a flood is only a CPU burner.
@@ -209,77 +209,22 @@ def sim_key_all(prefix: str) -> str:
     return f"{check_prefix(prefix)}/sim/*"
 
 
-_REPLY_ENCODING = zenoh.Encoding(MIME).with_schema(SCHEMA_REPLY)
-
 FaultHandler = Callable[[FaultCommand], Reply]
 
 
-class FaultServer:
-    """Declares ``{prefix}/sim/*`` and answers every query with one reply.
+def _fault_error(cmd: FaultCommand, e: Exception) -> str:
+    return f"{cmd.name}: {type(e).__name__}: {e}"
 
-    Invalid fault commands are refused here (the handler never sees them); ``handler`` runs
-    in the Zenoh callback thread, serialised, and its exceptions become refusals.
-    """
+
+class FaultServer(QueryServer[FaultCommand]):
+    """Declares ``{prefix}/sim/*`` and answers every query with one reply (the generic
+    QueryServer): invalid fault commands are refused there (the handler never sees them);
+    ``handler`` runs in the Zenoh callback thread, serialised, and its exceptions become
+    refusals naming the fault."""
 
     def __init__(self, session: zenoh.Session, prefix: str, handler: FaultHandler) -> None:
-        self._base = f"{check_prefix(prefix)}/sim/"
-        self._handler = handler
-        self._lock = threading.Lock()
-        self.counts = {"accepted": 0, "refused": 0, "invalid": 0, "errors": 0}
-        self._queryable = session.declare_queryable(sim_key_all(prefix), self._on_query)
-
-    def _on_query(self, query: zenoh.Query) -> None:
-        try:
-            key = str(query.key_expr)
-            name = key[len(self._base):] if key.startswith(self._base) else ""
-            if not name or any(c in name for c in "*$/"):
-                with self._lock:
-                    self.counts["invalid"] += 1
-                query.reply_err(f"fault keys must be concrete, got {key!r}".encode())
-                return
-            payload = query.payload
-            cmd = parse_fault(name, None if payload is None else payload.to_bytes())
-            reply = self._dispatch(cmd)
-            query.reply(key, encode_reply(reply), encoding=_REPLY_ENCODING)
-        except Exception as e:  # a reply failure must not kill the Zenoh callback thread
-            with self._lock:
-                self.counts["errors"] += 1
-            try:
-                query.reply_err(f"server error: {type(e).__name__}: {e}"[:MAX_REASON_CHARS])
-            except Exception:
-                pass
-        finally:
-            try:
-                query.drop()  # finalise now, so the querier is not left waiting
-            except Exception:
-                pass
-
-    def _dispatch(self, cmd: FaultCommand | Refusal) -> Reply:
-        with self._lock:
-            if isinstance(cmd, Refusal):
-                self.counts["invalid"] += 1
-                return Reply(False, cmd.reason)
-            try:
-                reply = self._handler(cmd)
-                if not isinstance(reply, Reply):
-                    raise TypeError(f"handler returned {type(reply).__name__}, expected Reply")
-            except Exception as e:
-                self.counts["errors"] += 1
-                return Reply(False, f"{cmd.name}: {type(e).__name__}: {e}"[:MAX_REASON_CHARS])
-            self.counts["accepted" if reply.ok else "refused"] += 1
-            return reply
-
-    def close(self) -> None:
-        try:
-            self._queryable.undeclare()
-        except Exception:
-            pass  # session already closed
-
-    def __enter__(self) -> FaultServer:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+        super().__init__(session, f"{check_prefix(prefix)}/sim/", parse_fault, handler,
+                         what="fault", error_reason=_fault_error)
 
 
 def call_fault(session: zenoh.Session, prefix: str, fault: str, /, *, timeout_s: float = 2.0,
