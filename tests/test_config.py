@@ -229,7 +229,6 @@ BOUND_CASES = [
     ("zenoh.listen", ["tcp/127.0.0.1:7447"] * 65, "at most 64"),
     ("controller.default", "ac", "did you mean 'AC'?"),
     ("controller.default", "MPC", "must be one of 'AC', 'ID', 'PID'"),
-    ("controller.space", "joint", "must be one of 'task', 'curvature'"),
     ("controller.ac.Lambda", 0, "must be > 0"),
     ("controller.ac.alpha", 1.0, "must be < 1"),
     ("controller.ac.alpha", 0.5, "must be > 0.5"),
@@ -330,6 +329,8 @@ def test_cross_field_rules(data: dict[str, Any], expected: str) -> None:
     ({"controller": {"ac": {"lambda": 1.0}}},
      "controller.ac.lambda: unknown key; did you mean 'Lambda'?"),
     ({"controller": {"acc": {}}}, "controller.acc: unknown key; did you mean 'ac'?"),
+    # Removed: it was validated and then ignored (the AC law always tracks the tip).
+    ({"controller": {"space": "task"}}, "controller.space: unknown key"),
     ({"arm": {"base_to_world": {"quaternion": [1, 0, 0, 0]}}},
      "arm.base_to_world.quaternion: unknown key; did you mean 'quaternion_wxyz'?"),
     ({"telemetry": {"zzz": 1}}, "telemetry.zzz: unknown key (expected one of: rate_hz)"),

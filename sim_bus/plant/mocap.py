@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from softarmd.estimate.rotations import matrix_from_quat, quat_from_matrix, rotvec_to_matrix
+from softarmd.estimate.rotations import quat_from_matrix, rotvec_to_matrix
 
 
 @dataclass(frozen=True)
@@ -78,10 +78,3 @@ class MocapModel:
         while self._pending and self._pending[0].t_deliver_ns <= t_ns:
             out.append(self._pending.popleft())
         return out
-
-
-def body_matrix(position: np.ndarray, quat_wxyz: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = matrix_from_quat(quat_wxyz)
-    T[:3, 3] = position
-    return T

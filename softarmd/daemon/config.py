@@ -64,7 +64,6 @@ SHIPPED_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "softa
 ARM_PRESETS = {"paper": ArmParams.paper}
 CUSTOM_MODEL = "custom"
 CONTROLLERS = ("AC", "ID", "PID")
-CONTROL_SPACES = ("task", "curvature")
 ZENOH_MODES = ("peer", "client", "router")
 ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial",
                    "vsock")
@@ -796,7 +795,6 @@ class ControllerConfig(_Table):
     _path: ClassVar[str] = "controller"
 
     default: str = _spec("AC", _Choice(CONTROLLERS))
-    space: str = _spec("task", _Choice(CONTROL_SPACES))
     ac: AdaptiveControllerConfig = field(default_factory=AdaptiveControllerConfig,
                                          metadata=_SECTION)
     id: InverseDynamicsConfig = field(default_factory=InverseDynamicsConfig, metadata=_SECTION)

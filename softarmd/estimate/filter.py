@@ -31,7 +31,6 @@ class ConstantVelocityFilter:
         self.v = np.zeros(m)
         self.P = np.zeros((m, 3))  # P00, P01, P11
         self.t_ns: int | None = None
-        self._tmp = np.zeros((8, m))
 
     def reset(self, x0: np.ndarray, t_ns: int) -> None:
         self.x[:] = x0

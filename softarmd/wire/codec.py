@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
@@ -73,11 +72,6 @@ class PoseSample(NamedTuple):
     t_ns: int
     p_m: tuple[float, float, float]
     q_wxyz: tuple[float, float, float, float]
-
-
-def wall_clock_ns() -> int:
-    """The receive clock used for staleness: CLOCK_REALTIME in ns (same as the source's)."""
-    return time.time_ns()
 
 
 def encode_pose(
