@@ -20,8 +20,9 @@ from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, replace
 
 from softarmd.control import AdaptiveGains, InverseDynamicsGains
-from softarmd.daemon.faults import Fault, fault_names
-from softarmd.daemon.loop import LAW_OF, ControlLoop
+from softarmd.daemon import ops
+from softarmd.daemon.faults import fault_names
+from softarmd.daemon.ops import ABANDONED, Envelope
 from softarmd.daemon.planner import Plan, PlanRequest, ThreadPlanner, check_request
 from softarmd.daemon.states import State
 from softarmd.model import ArmModel
@@ -29,6 +30,8 @@ from softarmd.trajectory import PlanCancelled, ReferenceLimits
 from softarmd.wire import commands as wc
 
 REPLY_TIMEOUT_S = 1.0
+# Waited beyond the envelope's expiry: a request started just before it is answered in a cycle.
+REPLY_GRACE_S = 0.5
 # Status replies are rebuilt at most this often; a flood is served from the same snapshot.
 STATUS_SNAPSHOT_S = 0.02
 # Gains on the wire -> fields of the controller's gain dataclasses.
@@ -66,17 +69,8 @@ class _Pending:
     cancelled: str = ""  # why, once cancelled
 
 
-class _Handoff:
-    """A loop request that either runs or is abandoned by the waiting thread, never both."""
-
-    def __init__(self) -> None:
-        self.lock = threading.Lock()
-        self.started = False
-        self.abandoned = False
-
-
 class CommandHandler:
-    def __init__(self, loop: ControlLoop, kinematics: ArmModel | None = None,
+    def __init__(self, loop, kinematics: ArmModel | None = None,
                  gamma_scale: float = 1.0, *, planner=None,
                  limits: ReferenceLimits | None = None) -> None:
         self.loop = loop
@@ -100,8 +94,8 @@ class CommandHandler:
         if isinstance(cmd, SAFETY_COMMANDS):
             cancelled = self.cancel_plan(f"{cmd.verb} command")
             if isinstance(cmd, wc.EStop):
-                return self._in_loop(_estop, cmd)
-            reply = self._in_loop(_disarm if isinstance(cmd, wc.Disarm) else _stop, cmd)
+                return self._in_loop(("estop",), cmd)
+            reply = self._in_loop(("disarm",) if isinstance(cmd, wc.Disarm) else ("stop",), cmd)
             if cancelled and not reply.ok and isinstance(cmd, wc.Stop):
                 # Nothing was moving yet: cancelling the run being planned is the stop.
                 return wc.Reply(True, f"cancelled the run being planned ({cancelled})",
@@ -112,49 +106,36 @@ class CommandHandler:
         if _expired(cmd):
             return _late(cmd)
         if isinstance(cmd, wc.Arm):
-            return self._in_loop(_arm, cmd)
+            return self._in_loop(("arm",), cmd)
         if isinstance(cmd, wc.Reset):
-            return self._in_loop(_reset, cmd)
+            return self._in_loop(("reset",), cmd)
         if isinstance(cmd, wc.ResetAdaptation):
-            return self._in_loop(_reset_adaptation, cmd)
+            return self._in_loop(("reset_adaptation",), cmd)
         if isinstance(cmd, wc.SelectController):
-            name = cmd.controller
-            return self._in_loop(lambda lp, now: _select(lp, name), cmd)
+            return self._in_loop(("select", cmd.controller), cmd)
         if isinstance(cmd, wc.SetGains):
             return self._set_gains(cmd)
         if isinstance(cmd, wc.RunCircle | wc.RunStar | wc.RunWaypoints):
             return self._run(cmd)
         return wc.Reply(False, f"unsupported command {type(cmd).__name__}")
 
-    def _in_loop(self, fn, cmd: wc.Command | None = None) -> wc.Reply:
-        """Apply `fn` in the loop between two cycles and wait (bounded) for its reply. A
-        request the loop has not started when the wait ends is dropped, so a refusal for
-        "no answer" never hides a change made later."""
-        h = _Handoff()
-        deadline = None if cmd is None or isinstance(cmd, SAFETY_COMMANDS) else cmd.deadline_ns
-
-        def guarded(lp: ControlLoop, now: int) -> wc.Reply:
-            with h.lock:
-                if h.abandoned:
-                    return wc.Reply(False, "abandoned: nobody waits for this reply")
-                h.started = True
-            if deadline is not None and time.monotonic_ns() > deadline:
-                return _late(cmd)
-            return fn(lp, now)
-
-        fut = self.loop.submit(guarded)
+    def _in_loop(self, op: tuple, cmd: wc.Command | None = None) -> wc.Reply:
+        """Apply the loop operation `op` (softarmd.daemon.ops) between two cycles and wait,
+        bounded, for its reply. A request the loop has not started by its expiry is dropped
+        there, so a refusal for "no answer" never hides a change made later."""
+        safety = cmd is None or isinstance(cmd, SAFETY_COMMANDS)
+        deadline = 0 if safety or cmd.deadline_ns is None else cmd.deadline_ns
+        env = Envelope(op, time.monotonic_ns() + int(REPLY_TIMEOUT_S * 1e9), deadline,
+                       _late(cmd).reason if deadline else "")
+        fut = self.loop.submit_envelope(env)
         try:
-            return fut.result(timeout=REPLY_TIMEOUT_S)
+            reply = fut.result(timeout=REPLY_TIMEOUT_S + REPLY_GRACE_S)
         except FutureTimeout:
-            with h.lock:
-                h.abandoned = not h.started
-            if not h.abandoned:  # being applied right now: its reply is a moment away
-                try:
-                    return fut.result(timeout=REPLY_TIMEOUT_S)
-                except FutureTimeout:
-                    pass
+            reply = None
+        if reply is None or reply.reason == ABANDONED:
             return wc.Reply(False, "the control loop did not answer within "
                                    f"{REPLY_TIMEOUT_S} s (is it running?); nothing was done")
+        return reply
 
     def status(self) -> dict:
         """The status object, rebuilt at most every STATUS_SNAPSHOT_S from the loop's
@@ -206,11 +187,7 @@ class CommandHandler:
         except ValueError as e:
             return wc.Reply(False, str(e))
 
-        def apply(lp: ControlLoop, now: int) -> wc.Reply:
-            lp.controller.set_gains(new_ac, new_id)
-            return wc.Reply(True, "", {"gains": gains})
-
-        reply = self._in_loop(apply, cmd)
+        reply = self._in_loop(("set_gains", new_ac, new_id, gains), cmd)
         if reply.ok and scale is not None:
             self.gamma_scale = scale
         return reply
@@ -289,90 +266,27 @@ class CommandHandler:
             self._finish(pending, wc.Reply(False, f"planning failed: {type(e).__name__}: {e}"))
             return
 
-        def apply(lp: ControlLoop, now: int) -> wc.Reply:
-            if pending.cancelled:
-                return self._cancelled(pending)
-            if _expired(cmd):
-                return _late(cmd)
-            if lp.state != State.ARMED:
-                return wc.Reply(False, f"run needs state ARMED, the daemon is {lp.state.name}")
-            lp.trajectory, lp.trajectory_world, lp.trajectory_name = plan.base, None, plan.name
-            lp.t0_ns = now
-            lp.tracking_bad = 0
-            lp.transition(State.RUNNING, f"running {plan.name}")
-            return wc.Reply(True, "", {"trajectory": plan.name, "duration_s": plan.duration_s,
-                                       "path_start_s": plan.path_start_s,
-                                       "start_m": list(req.rest_m) if req.rest_m else None,
-                                       "plan_s": round(plan.plan_s, 3)})
-
+        if pending.cancelled:  # checked last here; a later safety command follows it in
+            self._finish(pending, self._cancelled(pending))  # the loop's queue and wins
+            return
+        data = {"trajectory": plan.name, "duration_s": plan.duration_s,
+                "path_start_s": plan.path_start_s,
+                "start_m": list(req.rest_m) if req.rest_m else None,
+                "plan_s": round(plan.plan_s, 3)}
         # Waited for here (a planner thread), not as a callback of the loop's future: the
-        # reply's encoding and Zenoh I/O must never run in the loop thread.
-        self._finish(pending, self._in_loop(apply))
+        # reply's encoding and Zenoh I/O must never run in the loop.
+        self._finish(pending, self._in_loop(("run", plan.base, plan.name, data), cmd))
 
     def close(self) -> None:
         self.cancel_plan("daemon stopping")
         self.planner.close()
 
 
-def _estop(lp: ControlLoop, now: int) -> wc.Reply:
-    lp.faults |= Fault.ESTOP
-    lp.transition(State.ESTOP, "emergency stop")
-    return wc.Reply(True, "", {"state": lp.state.name})
+
+# The loop-side operations under the names tools on a simulated clock import
+# (sim_bus.experiments.sim_loop, tests); they live in softarmd.daemon.ops.
+_arm = ops.arm
 
 
-def _arm(lp: ControlLoop, now: int) -> wc.Reply:
-    if lp.state != State.IDLE:
-        return wc.Reply(False, f"arm needs state IDLE, the daemon is {lp.state.name}")
-    age = lp.mocap.age_s(now)
-    if age > lp.stale_s:
-        return wc.Reply(False, f"mocap is not live (last complete frame {age:.3f} s ago, "
-                               f"limit {lp.stale_s} s)")
-    hb = lp.valves.heartbeat_age_s(now)
-    if hb > lp.heartbeat_s:
-        return wc.Reply(False, f"valve node is not alive (last heartbeat {hb:.3f} s ago)")
-    if (problem := lp.valve_feedback_problem(now)) is not None:
-        return wc.Reply(False, problem)
-    lp.transition(State.ARMED, "arm command")
-    return wc.Reply(True, "", {"state": lp.state.name})
-
-
-def _disarm(lp: ControlLoop, now: int) -> wc.Reply:
-    if lp.state == State.RUNNING:
-        lp.transition(State.ARMED, "disarm while running")
-    if lp.state != State.ARMED:
-        return wc.Reply(False, f"disarm needs state ARMED or RUNNING, got {lp.state.name}")
-    lp.transition(State.IDLE, "disarm command")
-    return wc.Reply(True, "", {"state": lp.state.name})
-
-
-def _stop(lp: ControlLoop, now: int) -> wc.Reply:
-    if lp.state != State.RUNNING:
-        return wc.Reply(False, f"stop needs state RUNNING, the daemon is {lp.state.name}")
-    lp.transition(State.ARMED, "stop command")
-    return wc.Reply(True, "", {"state": lp.state.name})
-
-
-def _reset(lp: ControlLoop, now: int) -> wc.Reply:
-    if lp.state not in (State.FAULT, State.ESTOP):
-        return wc.Reply(False, f"reset needs state FAULT or ESTOP, the daemon is "
-                               f"{lp.state.name}")
-    cleared = fault_names(int(lp.faults))
-    lp.faults = Fault.NONE
-    lp.consecutive_overruns = 0
-    lp.tracking_bad = 0
-    lp.estimator.reset()  # a fault may have left the filter with a bad state
-    lp.transition(State.IDLE, f"reset (cleared {', '.join(cleared) or 'nothing'})")
-    return wc.Reply(True, "", {"state": lp.state.name, "cleared": cleared})
-
-
-def _reset_adaptation(lp: ControlLoop, now: int) -> wc.Reply:
-    lp.controller.reset_adaptation()
-    return wc.Reply(True, "", {"a_hat": lp.controller.a_hat.tolist()})
-
-
-def _select(lp: ControlLoop, name: str) -> wc.Reply:
-    if lp.state == State.RUNNING:
-        return wc.Reply(False, "cannot switch controllers while RUNNING (stop first)")
-    lp.controller.select(LAW_OF[name])
-    lp.controller_name = name
-    return wc.Reply(True, "", {"controller": name})
+def _select(lp, name: str) -> wc.Reply:
+    return ops.select(lp, 0, name)

@@ -1,34 +1,28 @@
-"""`Daemon`: builds every part from the configuration, runs the loop thread, shuts down cleanly.
+"""`Daemon`: the companion process; builds every part, starts the real-time core, shuts down.
 
-Start-up order: compiled controller and kinematics (built or loaded from the cache, never in
-the loop) -> CAN driver -> Zenoh session, mocap subscriber, command server, telemetry ->
-recorder -> loop thread (real-time settings applied there) -> telemetry thread.
-Shutdown reverses it; the loop vents the valves on its way out.
+Start-up order: the real-time core (softarmd/daemon/core.py: compiled controller, estimator and
+CAN driver, built in its own process, or in a thread for the in-process `virtual` bus) and the
+shared segment -> Zenoh session, mocap subscriber, command server, telemetry -> recorder ->
+the core's loop (real-time settings applied there) -> telemetry thread. Shutdown reverses it;
+the core vents the valves on its way out and the recorder gets every cycle it left.
 """
 
 from __future__ import annotations
 
-import gc
 import logging
 import sys
 import threading
 from pathlib import Path
 
-from drivers.valve_driver import ValveBusConfig, ValveDriver
-from softarmd.control import Controller
 from softarmd.daemon.commands import CommandHandler
+from softarmd.daemon.companion import CoreLink, CoreProxy, SharedMocapSubscriber
 from softarmd.daemon.config import DaemonConfig
-from softarmd.daemon.loop import ControlLoop
 from softarmd.daemon.notify import Notifier
 from softarmd.daemon.planner import ProcessPlanner
-from softarmd.daemon.rt import apply_realtime
-from softarmd.daemon.states import STATE_NAMES, State
+from softarmd.daemon.states import State
 from softarmd.daemon.telemetry_thread import TelemetryThread
-from softarmd.estimate import ConfigurationEstimator
-from softarmd.model import ArmModel
-from softarmd.recording import CycleLayout, Recorder
+from softarmd.recording import Recorder
 from softarmd.wire.keys import WireKeys
-from softarmd.wire.mocap import MocapSubscriber
 from softarmd.wire.rpc import CommandServer
 from softarmd.wire.session import open_session
 from softarmd.wire.telemetry import TelemetryPublisher
@@ -42,29 +36,17 @@ class StartupError(RuntimeError):
 
 
 class Daemon:
-    def __init__(self, cfg: DaemonConfig, *, can_bus=None, zenoh_session=None,
-                 record_dir: Path | None = None) -> None:
+    def __init__(self, cfg: DaemonConfig, *, zenoh_session=None, record_dir: Path | None = None,
+                 core_in_thread: bool | None = None) -> None:
+        """`core_in_thread`: None chooses by CAN interface (a thread for `virtual` only)."""
         self.cfg = cfg
         self.notifier = Notifier()
         params = cfg.arm.params()
         n = params.n
-        gains, id_gains = cfg.controller_gains()  # a Gamma list is refused by the config
         ac = cfg.controller.ac
-        log.info("building the compiled controller (cached after the first run)")
-        self.controller = Controller(
-            params, dt=cfg.loop.period_s, p_max_bar=cfg.limits.pressure_max_bar,
-            gains=gains, id_gains=id_gains, pid_gains=cfg.controller.pid.gains(),
-            payload_columns=ac.payload_columns)
-        self.kinematics = ArmModel(params)
-        est = cfg.estimator
-        self.estimator = ConfigurationEstimator(n, meas_std=est.meas_std_rad,
-                                                accel_std=est.accel_std_rad_s2)
-        self.valves = ValveDriver(ValveBusConfig(
-            interface=cfg.can.interface, channel=cfg.can.channel,
-            n_chambers=params.n_chambers, node_id=cfg.can.node_id,
-            limit_bar=cfg.limits.pressure_max_bar,
-            heartbeat_timeout_s=cfg.limits.valve_heartbeat_timeout_s,
-            bitrate=cfg.can.bitrate), bus=can_bus)
+        log.info("starting the real-time core (the compiled controller is cached after the "
+                 "first run)")
+        self.core = CoreLink(cfg, in_thread=core_in_thread)
         self._own_session = zenoh_session is None
         self.session = zenoh_session
         try:
@@ -73,20 +55,19 @@ class Daemon:
                 z.config, listen=list(z.listen) or None, connect=list(z.connect) or None,
                 mode=z.mode)
             self.keys = WireKeys(z.prefix, n)
-            self.mocap = MocapSubscriber(self.session, self.keys, stale_s=cfg.limits.mocap_stale_s,
-                                         speed_max_m_s=cfg.limits.mocap_speed_max_m_s)
+            self.mocap = SharedMocapSubscriber(self.session, self.keys, n_bodies=n + 1,
+                                               stale_s=cfg.limits.mocap_stale_s,
+                                               speed_max_m_s=cfg.limits.mocap_speed_max_m_s)
+            self.mocap.seqlock = self.core.mocap
             self.recorder = None
             rc = cfg.recording
             self.recorder_dir = record_dir or rc.directory
             if rc.enabled:
-                layout = CycleLayout(n + 1, 2 * n, params.n_chambers, self.controller.r,
-                                     state_names=STATE_NAMES)
-                self.recorder = Recorder(self.recorder_dir, layout, queue_len=rc.queue_len,
-                                         rotate_bytes=rc.rotate_bytes, rotate_s=rc.rotate_s,
-                                         prefix=cfg.arm.name, foxglove_every=5)
-            self.loop = ControlLoop(cfg, valves=self.valves, mocap_source=self.mocap,
-                                    controller=self.controller, estimator=self.estimator,
-                                    recorder=self.recorder, notifier=self.notifier)
+                self.recorder = Recorder(self.recorder_dir, self.core.shape.cycle_layout(),
+                                         queue_len=rc.queue_len, rotate_bytes=rc.rotate_bytes,
+                                         rotate_s=rc.rotate_s, prefix=cfg.arm.name,
+                                         foxglove_every=5)
+            self.loop = CoreProxy(cfg, self.core, self.mocap)
             gamma = ac.Gamma if isinstance(ac.Gamma, int | float) else 1.0
             # Runs are planned in a worker process, started now so it is ready for the first.
             self.planner = ProcessPlanner(params, avoid_cpu=cfg.loop.cpu)
@@ -97,49 +78,46 @@ class Daemon:
             self.telemetry = TelemetryThread(self.loop, self.publisher, self.handler.status,
                                              self.notifier, cfg.telemetry.rate_hz)
         except BaseException:
-            # A half-built daemon must not keep a bus or a session open: either keeps the
+            # A half-built daemon must not keep the core or a session: either keeps the
             # process alive after main() returns.
             self._close_interfaces()
             raise
         self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._started = False
         self.rt_notes: list[str] = []
 
     def start(self) -> None:
-        """Start the recorder, loop and telemetry threads. Raises StartupError, with nothing
-        started, when the recording directory cannot be created or written."""
+        """Start the recorder, the core's loop and the telemetry thread. Raises StartupError,
+        with nothing started, when the recording directory cannot be created or written."""
         if self.recorder is not None:
             try:
                 self.recorder.start()
             except OSError as e:
-                self.recorder = self.loop.recorder = None  # never started: nothing to close
+                self.recorder = None  # never started: nothing to close
                 cause = e.__cause__ if isinstance(e.__cause__, OSError) else e
                 raise StartupError(f"recording.directory: cannot write recordings to "
                                    f"{self.recorder_dir}: {cause.strerror or cause}") from None
-        # The loop thread must get the interpreter lock back promptly when its deadline
-        # comes; with the default 5 ms switch interval a busy thread (Zenoh callbacks, the
-        # recorder, an in-process plant) could hold it for a whole 5 ms.
-        sys.setswitchinterval(SWITCH_INTERVAL_S)
-        self._thread = threading.Thread(target=self._run_loop, name="softarmd-loop",
-                                        daemon=True)
-        self._thread.start()
-        self.telemetry.start()
-
-    def _run_loop(self) -> None:
-        lc = self.cfg.loop
-        self.rt_notes = apply_realtime(sched_fifo=lc.sched_fifo, priority=lc.priority,
-                                       cpu=lc.cpu, mlockall=lc.mlockall)
+            self.core.on_event = self.recorder.event
+            self.core.record_sink = self._record
+        # In-process core (virtual bus): its thread must get the interpreter lock back
+        # promptly at its deadline, as the loop thread always did.
+        if self.core.in_thread:
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
+        self._started = True
+        self.core.start()
+        self.rt_notes = self.core.rt_notes
         for note in self.rt_notes:
             log.info("real time: %s", note)
-        if lc.freeze_gc:
-            gc.collect()
-            gc.freeze()  # start-up objects leave the collector's view
-            gc.disable()  # collections run off the loop (telemetry thread, generation 0)
-        try:
-            self.loop.run(self._stop)
-        finally:
-            if lc.freeze_gc:
-                gc.enable()
+        self.notifier.ready()
+        self.telemetry.start()
+
+    def _record(self, row) -> None:
+        """One cycle record from the core's ring into the recorder's (companion side)."""
+        slot = self.recorder.slot()
+        if slot is None:
+            return
+        slot.setfield(row, row.dtype)  # one copy; commit() then sets its dropped_total
+        self.recorder.commit()
 
     @property
     def state(self) -> State:
@@ -152,19 +130,18 @@ class Daemon:
         self._stop.set()
 
     def stop(self) -> None:
-        """Vent, stop the loop, flush the log, close every interface."""
+        """Vent, stop the core, flush the log, close every interface."""
         self.notifier.stopping()
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-        if self._thread is not None:
+        self.core.stop()  # the core vents and records its last cycle; drained here
+        if self._started:
             self.telemetry.stop()
         if self.recorder is not None:
             self.recorder.close()
         self._close_interfaces()
 
     def _close_interfaces(self) -> None:
-        """Undeclare, vent, close the bus and the session; for parts that exist."""
+        """Undeclare, stop the core, close the session; for parts that exist."""
         for name in ("server", "handler", "publisher", "mocap"):
             part = getattr(self, name, None)
             try:
@@ -172,12 +149,7 @@ class Daemon:
                     part.close()
             except Exception as e:
                 log.debug("close of %s failed: %s", name, e)
-        try:
-            self.valves.vent()
-        except Exception as e:  # a bus already down: the node vents on its own watchdog
-            log.debug("vent on close failed: %s", e)
-        finally:
-            self.valves.close()
+        self.core.close()
         if self._own_session and self.session is not None:
             self.session.close()
 

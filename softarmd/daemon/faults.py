@@ -19,6 +19,10 @@ class Fault(IntFlag):
     # NodeStatus heartbeats arrive but pressure feedback frames do not (within
     # limits.valve_heartbeat_timeout_s): the node is alive, its measurements are not.
     VALVE_FEEDBACK = 1 << 9
+    # The real-time core and its companion process watch each other (docs/realtime.md): the
+    # core faults when the companion stops beating, the companion reports a core that died.
+    COMPANION_LOST = 1 << 10
+    CORE_DEAD = 1 << 11
 
 
 def fault_names(mask: int) -> list[str]:

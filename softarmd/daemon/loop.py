@@ -27,6 +27,7 @@ from softarmd.control import Controller
 from softarmd.daemon.config import DaemonConfig
 from softarmd.daemon.faults import Fault, fault_names
 from softarmd.daemon.mocap_input import MocapInput
+from softarmd.daemon.ops import LAW_OF, Envelope, apply_envelope
 from softarmd.daemon.rt import DeadlineSleeper
 from softarmd.daemon.states import State, check_transition
 from softarmd.estimate import ConfigurationEstimator
@@ -35,7 +36,7 @@ from softarmd.trajectory import Trajectory
 from softarmd.wire.commands import Reply
 
 CONTROLLER_CODES = {"none": 0, "AC": 1, "ID": 2, "PID": 3}
-LAW_OF = {"AC": "ac_task", "ID": "id_task", "PID": "static_pid"}
+CONTROLLER_NAMES = {v: k for k, v in CONTROLLER_CODES.items()}
 NODE_GRACE_CYCLES = 25  # the node needs a few valid frames to leave its vented state
 E2E_RING = 1 << 16
 
@@ -148,6 +149,10 @@ class ControlLoop:
         fut: Future = Future()
         self.requests.put(LoopRequest(apply, fut))
         return fut
+
+    def submit_envelope(self, env: Envelope) -> Future:
+        """A loop operation message (softarmd.daemon.ops), as the real-time core applies it."""
+        return self.submit(lambda lp, now: apply_envelope(lp, now, env))
 
     def _apply_requests(self, now_ns: int) -> None:
         for _ in range(4):

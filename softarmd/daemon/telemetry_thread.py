@@ -1,4 +1,6 @@
-"""The non-real-time side of the loop: telemetry, status, events, logging, gc."""
+"""The non-real-time side of the loop: telemetry, status, events, logging, gc, and the systemd
+watchdog ping, sent only while the real-time core's cycles keep coming (a dead or stalled core
+stops the pings: systemd restarts the service)."""
 
 from __future__ import annotations
 
@@ -7,13 +9,12 @@ import logging
 import threading
 import time
 
-from softarmd.daemon.loop import ControlLoop
-
 log = logging.getLogger("softarmd")
+WATCHDOG_EVERY_S = 0.25
 
 
 class TelemetryThread:
-    def __init__(self, loop: ControlLoop, publisher, status_fn, notifier=None,
+    def __init__(self, loop, publisher, status_fn, notifier=None,
                  rate_hz: float = 50.0) -> None:
         self.loop = loop
         self.publisher = publisher  # TelemetryPublisher or None
@@ -48,6 +49,8 @@ class TelemetryThread:
     def _run(self) -> None:
         next_status = time.monotonic()
         next_gc = time.monotonic() + 1.0
+        next_wd = time.monotonic()
+        watchdog_ok = getattr(self.loop, "watchdog_ok", None)  # the core's proxy has it
         while not self._stop.wait(self.period_s):
             self.drain_events()
             lp = self.loop
@@ -77,6 +80,10 @@ class TelemetryThread:
                             f"faults {','.join(status['faults']) or 'none'}")
                 except Exception as e:
                     log.debug("status publish failed: %s", e)
+            if watchdog_ok is not None and self.notifier is not None and now >= next_wd:
+                next_wd = now + WATCHDOG_EVERY_S
+                if watchdog_ok():
+                    self.notifier.watchdog()
             if now >= next_gc:
                 # The loop runs with the collector disabled; young generations are collected
                 # here, off the real-time thread, so memory cannot creep.

@@ -1,0 +1,409 @@
+"""The real-time core: CAN, estimator, compiled controller and state machine, alone in a process.
+
+`core_main` runs in a child that softarmd spawns (or, for python-can's in-process `virtual`
+bus, in a thread of softarmd itself: that bus reaches nothing outside its process). It builds
+the controller, estimator and valve driver, tells the companion the sizes of the shared
+segment, attaches to it and runs `CoreLoop`: the daemon's `ControlLoop` whose outside world is
+shared memory (docs/realtime.md):
+
+  in    the latest mocap frame (seqlock), command envelopes (mailbox), the companion's beat
+  out   status cells every cycle, the telemetry block (seqlock), cycle records (ring),
+        events and replies (message ring)
+
+Nothing here takes a lock another process can hold, and nothing logs: events travel to the
+companion, which logs, publishes and records them.
+
+The two watch each other. The core faults (COMPANION_LOST, then vented setpoints every cycle)
+when the companion's beat is older than COMPANION_TIMEOUT_S or its parent process has gone;
+after a death it sends EXIT_AFTER_CYCLES vented cycles and exits without a vent request, so the
+node's own watchdog takes it to its safe state as for a dead daemon. The companion reports a
+dead core (CORE_DEAD) and stops the systemd watchdog pings.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import pickle
+import signal
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from drivers.valve_driver import COUNTER_NAMES, ValveBusConfig, ValveDriver
+from softarmd.control import Controller
+from softarmd.daemon.config import DaemonConfig
+from softarmd.daemon.faults import Fault
+from softarmd.daemon.loop import CONTROLLER_CODES, E2E_RING, ControlLoop
+from softarmd.daemon.ops import Envelope, apply_envelope
+from softarmd.daemon.rt import apply_realtime
+from softarmd.daemon.shm import (
+    Layout,
+    MsgRing,
+    RecordRing,
+    Segment,
+    Seqlock,
+    add_msg_ring,
+    add_record_ring,
+    add_seqlock,
+)
+from softarmd.daemon.states import STATE_NAMES
+from softarmd.estimate import ConfigurationEstimator
+from softarmd.recording.layout import CycleLayout, blank_record, record_dtype
+from softarmd.trajectory import Trajectory
+from softarmd.trajectory.paths import TABLE_DT_S
+from softarmd.wire.commands import Reply
+
+COMPANION_TIMEOUT_S = 1.0
+EXIT_AFTER_CYCLES = 2
+GC_EVERY_S = 2.0  # young-generation collection in the core, when gc is frozen (loop.freeze_gc)
+CMD_SLOTS, CMD_BYTES = 32, 16384
+OUT_SLOTS, OUT_BYTES = 1024, 8192
+RECORD_RING_MIN = 8192  # cycles (16 s at 500 Hz) the companion may fall behind by
+TABLE_MARGIN_ROWS = 16
+START_TIMEOUT_S = 300.0  # the first start compiles the model (systemd's TimeoutStartSec: 120)
+
+# Status cells (written by the core only).
+(S_PID, S_STATE, S_FAULTS, S_CYCLE, S_OVERRUNS, S_CTRL, S_TRAJ, S_BEAT, S_STARTED, S_E2E,
+ S_CPU_PPM, S_SLOT, S_DONE, S_LOST_CYCLE, S_TORN, S_RUNS) = range(16)
+N_STATUS = 16
+# Companion cells (written by the companion only).
+C_BEAT, C_STOP = 0, 1
+N_COMPANION = 4
+# Telemetry scalars (float64 in the telemetry seqlock).
+(T_T, T_ERR, T_WAKE_US, T_WORK_US, T_WINDOW, T_TRAJ_T, T_CYCLE, T_OVERRUNS, T_STATE, T_CTRL,
+ T_FAULTS) = range(11)
+N_TELE = 11
+MOCAP_FIELDS = ("pos", "quat", "t_ns", "seq", "rx")
+TELE_FIELDS = ("scal", "x", "x_d", "q", "p_cmd", "p_meas")
+
+
+@dataclass(frozen=True)
+class CoreShape:
+    """Sizes the companion needs to lay out the segment (sent by the core once built)."""
+
+    n: int  # segments
+    n_chambers: int
+    n_coeffs: int
+    rows_max: int  # trajectory table rows per slot
+    records: int
+
+    @property
+    def n_bodies(self) -> int:
+        return self.n + 1
+
+    def cycle_layout(self) -> CycleLayout:
+        return CycleLayout(self.n_bodies, 2 * self.n, self.n_chambers, self.n_coeffs,
+                           state_names=STATE_NAMES)
+
+
+def build_layout(s: CoreShape) -> Layout:
+    nb, nq, nc = s.n_bodies, 2 * s.n, s.n_chambers
+    lay = Layout()
+    lay.add("status", N_STATUS, np.int64)
+    lay.add("companion", N_COMPANION, np.int64)
+    lay.add("valve", len(COUNTER_NAMES), np.int64)
+    add_seqlock(lay, "mocap", {"pos": ((nb, 3), np.float64), "quat": ((nb, 4), np.float64),
+                               "t_ns": (nb, np.int64), "seq": (nb, np.int64),
+                               "rx": (nb, np.int64)})
+    add_seqlock(lay, "tele", {"scal": (N_TELE, np.float64), "x": (3, np.float64),
+                              "x_d": (3, np.float64), "q": (nq, np.float64),
+                              "p_cmd": (nc, np.float64), "p_meas": (nc, np.float64)})
+    add_msg_ring(lay, "cmd", CMD_SLOTS, CMD_BYTES)
+    add_msg_ring(lay, "out", OUT_SLOTS, OUT_BYTES)
+    add_record_ring(lay, "rec", s.records, record_dtype(s.cycle_layout()))
+    lay.add("e2e", E2E_RING, np.int64)
+    lay.add("traj", (2, s.rows_max, 9), np.float64)
+    return lay
+
+
+def build_parts(cfg: DaemonConfig, can_bus=None) -> tuple[Controller, ConfigurationEstimator,
+                                                             ValveDriver]:
+    """The compiled controller (from the cache), the estimator and the CAN driver."""
+    params = cfg.arm.params()
+    gains, id_gains = cfg.controller_gains()
+    ac = cfg.controller.ac
+    controller = Controller(
+        params, dt=cfg.loop.period_s, p_max_bar=cfg.limits.pressure_max_bar,
+        gains=gains, id_gains=id_gains, pid_gains=cfg.controller.pid.gains(),
+        payload_columns=ac.payload_columns)
+    est = cfg.estimator
+    estimator = ConfigurationEstimator(params.n, meas_std=est.meas_std_rad,
+                                       accel_std=est.accel_std_rad_s2)
+    valves = ValveDriver(ValveBusConfig(
+        interface=cfg.can.interface, channel=cfg.can.channel,
+        n_chambers=params.n_chambers, node_id=cfg.can.node_id,
+        limit_bar=cfg.limits.pressure_max_bar,
+        heartbeat_timeout_s=cfg.limits.valve_heartbeat_timeout_s,
+        bitrate=cfg.can.bitrate), bus=can_bus)
+    return controller, estimator, valves
+
+
+class ShmMocapSource:
+    """The mocap frame from the seqlock, for `MocapInput` (same `read_into` as the
+    subscriber). A read that overlapped a write every time keeps the last consistent frame."""
+
+    def __init__(self, views: dict, n_bodies: int) -> None:
+        self.lock = Seqlock(views, "mocap", MOCAP_FIELDS)
+        nb = n_bodies
+        self._scratch = (np.zeros((nb, 3)), np.zeros((nb, 4)), np.zeros(nb, np.int64),
+                         np.zeros(nb, np.int64), np.zeros(nb, np.int64))
+        self._good = (np.zeros((nb, 3)), np.zeros((nb, 4)), np.zeros(nb, np.int64),
+                      np.full(nb, -1, np.int64), np.zeros(nb, np.int64))
+        self._good[1][:, 0] = 1.0
+        self.torn = 0
+
+    def read_into(self, out_pos, out_quat, out_t_ns, out_seq, *, out_rx_mono_ns=None) -> None:
+        if self.lock.read_into(self._scratch) >= 0:
+            for g, s in zip(self._good, self._scratch, strict=True):
+                np.copyto(g, s)
+        else:
+            self.torn += 1
+        g = self._good
+        np.copyto(out_pos, g[0])
+        np.copyto(out_quat, g[1])
+        np.copyto(out_t_ns, g[2])
+        np.copyto(out_seq, g[3])
+        if out_rx_mono_ns is not None:
+            np.copyto(out_rx_mono_ns, g[4])
+
+
+class CoreRecorder:
+    """The loop's recorder: cycle records into the shared ring, events to the companion."""
+
+    def __init__(self, ring: RecordRing, out: MsgRing) -> None:
+        self.ring = ring
+        self.out = out
+
+    def slot(self):
+        return self.ring.slot()
+
+    def commit(self) -> None:
+        self.ring.commit()
+
+    def event(self, kind: str, message: str, data: dict) -> None:
+        msg = pickle.dumps(("event", time.monotonic_ns(), kind, message, data))
+        if not self.out.put(msg):  # too big: the message alone still says what happened
+            self.out.put(pickle.dumps(("event", time.monotonic_ns(), kind, message, {})))
+
+
+class _Stop:
+    """`run()`'s stop condition: a companion request, a signal, or the companion gone."""
+
+    def __init__(self, loop: CoreLoop, cells: np.ndarray) -> None:
+        self.loop = loop
+        self.cells = cells
+        self.signalled = False
+
+    def is_set(self) -> bool:
+        return self.signalled or self.loop.exiting or self.cells[C_STOP] != 0
+
+
+class CoreLoop(ControlLoop):
+    def __init__(self, cfg: DaemonConfig, *, views: dict, valves, controller: Controller,
+                 estimator: ConfigurationEstimator, blank, ppid: int | None,
+                 companion_timeout_s: float = COMPANION_TIMEOUT_S) -> None:
+        self.out = MsgRing(views, "out")
+        self.cmd = MsgRing(views, "cmd")
+        super().__init__(cfg, valves=valves, mocap_source=ShmMocapSource(views,
+                                                                         controller.n + 1),
+                         controller=controller, estimator=estimator,
+                         recorder=CoreRecorder(RecordRing(views, "rec", blank), self.out))
+        self.status = views["status"]
+        self.companion = views["companion"]
+        self.valve_cells = views["valve"]
+        self.tables = views["traj"]
+        self.e2e_ns = views["e2e"]
+        self.tele_shm = Seqlock(views, "tele", TELE_FIELDS)
+        self._scal = np.zeros(N_TELE)
+        self.ppid = ppid
+        self.companion_timeout_ns = int(companion_timeout_s * 1e9)
+        self.companion_lost = False
+        self.companion_dead = False
+        self.exiting = False
+        self._exit_at = -1
+        self.gc_every = 0
+        self.status[S_PID] = os.getpid()
+        self.status[S_STARTED] = self.started_ns
+        self.status[S_CTRL] = CONTROLLER_CODES[self.controller_name]
+
+    # -- mailbox ------------------------------------------------------------------------------
+    def _post(self, item: tuple) -> None:
+        self.out.put(pickle.dumps(item))
+
+    def _apply_requests(self, now_ns: int) -> None:
+        super()._apply_requests(now_ns)
+        for _ in range(4):
+            msg = self.cmd.get()
+            if msg is None:
+                return
+            rid = -1
+            try:
+                rid, env = pickle.loads(msg)
+                slot = -1
+                if env.op[0] == "run_slot":
+                    env, slot = self._table(env)
+                reply = apply_envelope(self, now_ns, env)
+                if slot >= 0 and reply.ok:
+                    self.status[S_SLOT] = slot
+                    self.status[S_RUNS] += 1
+            except Exception as e:  # a bad message must not take the loop down
+                reply = Reply(False, f"internal error: {type(e).__name__}: {e}")
+            self._post(("reply", rid, reply))
+
+    def _table(self, env: Envelope) -> tuple[Envelope, int]:
+        """("run_slot", slot, rows, dt, name, path_start_s, frame, data) -> ("run", view...)."""
+        _, slot, rows, dt, name, path_start, frame, data = env.op
+        traj = Trajectory.from_table(name, dt, self.tables[slot, :rows], path_start, frame)
+        return replace(env, op=("run", traj, name, data)), slot
+
+    # -- outputs ------------------------------------------------------------------------------
+    def _snapshot(self, now_ns: int, p: np.ndarray) -> None:
+        sc = self._scal
+        sc[T_T] = now_ns * 1e-9
+        d = self.x_w - self.xd_w
+        sc[T_ERR] = float(np.sqrt(d @ d))
+        sc[T_WAKE_US] = self.window_wake_max_ns * 1e-3
+        sc[T_WORK_US] = self.window_work_max_ns * 1e-3
+        sc[T_WINDOW] = self.window_cycles
+        sc[T_TRAJ_T] = (now_ns - self.t0_ns) * 1e-9 if self.trajectory is not None else np.nan
+        sc[T_CYCLE] = self.cycle
+        sc[T_OVERRUNS] = self.overruns
+        sc[T_STATE] = int(self.state)
+        sc[T_CTRL] = CONTROLLER_CODES[self.controller_name]
+        sc[T_FAULTS] = int(self.faults)
+        self.tele_shm.write((sc, self.x_w, self.xd_w, self.q, p, self.valves.measured_bar))
+        self.window_wake_max_ns = self.window_work_max_ns = self.window_cycles = 0
+
+    def publish_status(self, beat_ns: int) -> None:
+        st = self.status
+        st[S_STATE] = int(self.state)
+        st[S_FAULTS] = int(self.faults)
+        st[S_CYCLE] = self.cycle
+        st[S_OVERRUNS] = self.overruns
+        st[S_CTRL] = CONTROLLER_CODES[self.controller_name]
+        st[S_TRAJ] = self.trajectory is not None
+        st[S_E2E] = self.e2e_count
+        st[S_TORN] = self.mocap.source.torn
+        cells, counters = self.valve_cells, self.valves.counters
+        for i, name in enumerate(COUNTER_NAMES):
+            cells[i] = counters[name]
+        st[S_BEAT] = beat_ns
+
+    def tick(self, now: int, wake: int) -> int:
+        end = super().tick(now, wake)
+        self._watch_companion(end)
+        self.publish_status(end)
+        if self.gc_every and self.cycle % self.gc_every == 0:
+            gc.collect(0)
+        return end
+
+    def _watch_companion(self, now_ns: int) -> None:
+        if self.companion_dead:
+            if self.cycle >= self._exit_at:
+                self.exiting = True
+            return
+        dead = self.ppid is not None and os.getppid() != self.ppid
+        beat = int(self.companion[C_BEAT])
+        late = beat != 0 and now_ns - beat > self.companion_timeout_ns
+        if not (dead or late):
+            self.companion_lost = False  # beating again: a later silence is news again
+            return
+        if self.companion_lost and not dead:
+            return
+        self.companion_lost = True
+        if dead:
+            self.companion_dead = True
+            self._exit_at = self.cycle + EXIT_AFTER_CYCLES
+            why = "the companion process died"
+        else:
+            why = f"the companion process has not answered for {(now_ns - beat) * 1e-9:.3f} s"
+        self.status[S_LOST_CYCLE] = self.cycle
+        self.fault(Fault.COMPANION_LOST, f"{why} (limit {self.companion_timeout_ns * 1e-9} s)"
+                                         ": venting")
+
+    def vent(self) -> None:
+        if self.companion_dead:  # the node's watchdog, as for a dead daemon (module docstring)
+            return
+        super().vent()
+
+
+def _wait(conn, timeout_s: float):
+    if not conn.poll(timeout_s):
+        raise TimeoutError(f"no message within {timeout_s} s")
+    return conn.recv()
+
+
+def core_main(cfg: DaemonConfig, conn, in_thread: bool = False, can_bus=None) -> int:
+    """The core's life: build, hand over the sizes, attach, wait for "go", run, report."""
+    stop_box: list[_Stop] = []
+    early: list[int] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        if stop_box:
+            stop_box[0].signalled = True
+        else:
+            early.append(signum)
+
+    if not in_thread:
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+    try:
+        controller, estimator, valves = build_parts(cfg, can_bus)
+    except Exception as e:
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+        return 1
+    seg = None
+    try:
+        lim = cfg.limits
+        rows = int(lim.trajectory_duration_max_s / TABLE_DT_S) + TABLE_MARGIN_ROWS
+        shape = CoreShape(controller.n, controller.n_chambers, controller.r, rows,
+                          max(RECORD_RING_MIN, cfg.recording.queue_len))
+        conn.send(("shape", shape))
+        msg = conn.recv()
+        if msg[0] != "segment":
+            return 0
+        seg = Segment(build_layout(shape), msg[1])
+        blank = blank_record(shape.cycle_layout())[()]
+        loop = CoreLoop(cfg, views=seg.v, valves=valves, controller=controller,
+                        estimator=estimator, blank=blank,
+                        ppid=None if in_thread else os.getppid())
+        stop = _Stop(loop, seg.v["companion"])
+        stop_box.append(stop)
+        stop.signalled = bool(early)
+        conn.send(("ready", os.getpid()))
+        if conn.recv()[0] != "go":
+            return 0
+        lc = cfg.loop
+        notes = apply_realtime(sched_fifo=lc.sched_fifo, priority=lc.priority, cpu=lc.cpu,
+                               mlockall=lc.mlockall)
+        conn.send(("rt", notes))
+        if lc.freeze_gc:
+            gc.collect()
+            gc.freeze()  # start-up objects leave the collector's view
+            gc.disable()
+            if not in_thread:  # in a thread, the companion's telemetry thread collects
+                loop.gc_every = max(1, int(GC_EVERY_S * lc.rate_hz))
+        try:
+            loop.run(stop)
+        finally:
+            if lc.freeze_gc:
+                gc.enable()
+            loop.publish_status(time.monotonic_ns())
+            loop.status[S_CPU_PPM] = int(loop.cpu_share * 1e6)
+            loop.status[S_DONE] = 1
+        return 0
+    except (EOFError, OSError, BrokenPipeError):  # the companion went away during start-up
+        return 1
+    finally:
+        try:
+            valves.close()
+        finally:
+            if seg is not None:
+                seg.close()
+
+
+def process_entry(cfg: DaemonConfig, conn) -> None:
+    """Target of the spawned core process."""
+    os._exit(core_main(cfg, conn))
