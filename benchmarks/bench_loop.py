@@ -1,110 +1,176 @@
-"""Loop timing of softarmd against a bare absolute-deadline loop, end-to-end latency, CPU share.
+"""Loop timing of softarmd against a bare absolute-deadline loop, in the same run.
 
-This machine is a VM with multi-millisecond wake-up tails of its own, so the daemon's figures
-are given next to a bare loop measured in the same run: the same DeadlineSleeper, rate and
-thread setup, doing no work. Then the daemon runs with the virtual plant (in this process,
-python-can virtual bus, loopback Zenoh), armed and tracking the circle for the duration.
+    python benchmarks/bench_loop.py [--duration-s 60] [--rate-hz 500] [--load] [--fifo]
 
-    python benchmarks/bench_loop.py [--duration-s 600] [--rate-hz 500]
+The daemon is measured as a lab runs it: its real-time core in its own process, the virtual
+plant as a separate process (`python -m sim_bus.main`), CAN between them on python-can's
+`udp_multicast` inside a private network namespace this benchmark makes for itself
+(`unshare -n`, or `-rn` without root: loopback up, multicast on `lo` only; it re-executes
+itself there), Zenoh on loopback. The plant's mocap has no latency, so the time from a frame's
+source stamp to the CAN frame that answers it is the daemon's end-to-end latency. The daemon
+is armed and tracks the high-speed circle for the whole duration, re-run whenever it ends,
+while the planner worker plans a new star trajectory every --plan-every-s (what a `run`
+command costs the daemon). The daemon keeps the lab's 50 ms limits (mocap staleness, the
+node's watchdog).
 
-Targets (issue): daemon p99 wake-up latency <= 1.5 x the bare loop's p99; overruns <= 2 x the
-bare loop's missed wake-ups; the cycle's own work <= 10 % of the period; end-to-end p99
-(mocap publication -> the CAN frame that answers it) <= one period + 1 ms.
+The bare loop is the same DeadlineSleeper at the same rate doing nothing, in a process of its
+own, measured right before the daemon. `--load` keeps one core busy with an unrelated process
+(a Python busy loop) during both; `--fifo` runs both loops (and the plant, below them) as
+SCHED_FIFO where permitted.
+
+Targets (issue 9): wake-up p99 <= 1.5x the bare loop's; overruns <= 2x the bare loop's missed
++ 10; cycle work median <= 50 us, p99 <= 200 us; mocap publication -> CAN frame p99 <= one
+period + 1 ms; no fault.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
 import tempfile
-import threading
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
-def bare_loop(duration_s: float, rate_hz: float) -> dict:
-    from softarmd.daemon.rt import DeadlineSleeper
-
-    period = int(1e9 / rate_hz)
-    n = int(duration_s * rate_hz)
-    wake = np.zeros(n, dtype=np.int64)
-    missed = 0
-    out = {}
-
-    def run() -> None:
-        nonlocal missed
-        s = DeadlineSleeper()
-        deadline = time.monotonic_ns() + period
-        for i in range(n):
-            s.sleep_until(deadline)
-            now = time.monotonic_ns()
-            wake[i] = now - deadline
-            deadline += period
-            if now > deadline:
-                lost = (now - deadline) // period + 1
-                missed += lost
-                deadline += (lost - 1) * period
-        out["missed"] = missed
-
-    t = threading.Thread(target=run)
-    t.start()
-    t.join()
-    return {"wake_ns": wake, "missed": out["missed"]}
+GROUP = "239.74.163.2"
+HOLD = ("ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\"")
+PLANT_FIFO_PRIORITY = 50  # below the core's loop.priority (80)
+HOG = "while True: pass"
 
 
-def daemon_run(duration_s: float, rate_hz: float, port: int) -> dict:
-    from sim_bus.config import SimConfig
-    from sim_bus.plant import MocapConfig
-    from sim_bus.virtual_plant import VirtualPlant
+def _in_private_netns() -> bool:
+    from drivers.netns import confinement_problem
+
+    return confinement_problem() is None
+
+
+def _reexec_in_netns() -> int:
+    unshare = ["unshare", "-n"] if os.geteuid() == 0 else ["unshare", "-rn"]
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        sys.exit("bench_loop: needs unshare(1) and ip(8) to make its network namespace")
+    argv = [*unshare, "sh", "-c", HOLD, sys.executable, *sys.argv]
+    return subprocess.call(argv)
+
+
+BARE = r"""
+import json, os, sys, time
+import numpy as np
+sys.path.insert(0, sys.argv[4])
+from softarmd.daemon.rt import DeadlineSleeper, apply_realtime
+dur, rate, fifo = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3] == "1"
+notes = apply_realtime(sched_fifo=fifo, priority=80, cpu=-1, mlockall=fifo)
+period = int(1e9 / rate)
+n = int(dur * rate)
+wake = np.zeros(n, dtype=np.int64)
+missed = 0
+s = DeadlineSleeper()
+deadline = time.monotonic_ns() + period
+for i in range(n):
+    s.sleep_until(deadline)
+    now = time.monotonic_ns()
+    wake[i] = now - deadline
+    deadline += period
+    if now > deadline:
+        lost = (now - deadline) // period + 1
+        missed += lost
+        deadline += (lost - 1) * period
+np.save(sys.argv[5], wake)
+print(json.dumps({"missed": int(missed), "notes": notes}))
+"""
+
+
+def bare_loop(duration_s: float, rate_hz: float, fifo: bool, tmp: Path) -> dict:
+    out = tmp / "bare.npy"
+    proc = subprocess.run([sys.executable, "-c", BARE, str(duration_s), str(rate_hz),
+                           "1" if fifo else "0", str(ROOT), str(out)],
+                          capture_output=True, text=True, check=True)
+    info = json.loads(proc.stdout.strip().splitlines()[-1])
+    return {"wake_ns": np.load(out), "missed": info["missed"], "notes": info["notes"]}
+
+
+def _sim_toml() -> str:
+    return ("[node]\nwatchdog_s = 0.05\n\n[timing]\nstep_s = 0.001\n\n"
+            "[mocap]\nlatency_s = 0.0\nseed = 1\n")
+
+
+def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_every_s: float,
+               tmp: Path) -> dict:
     from softarmd.daemon.config import DaemonConfig
     from softarmd.daemon.daemon import Daemon
+    from softarmd.daemon.faults import fault_names
+    from softarmd.daemon.planner import PlanRequest
     from softarmd.recording import read_cycles
-    from softarmd.wire.keys import WireKeys
-    from softarmd.wire.rpc import CommandClient
-    from softarmd.wire.session import open_session
+    from softarmd.wire import commands as wc
 
-    tmp = Path(tempfile.mkdtemp(prefix="softarm-bench-"))
+    rec = tmp / "recording"
     cfg = DaemonConfig.default()
-    cfg = replace(cfg, loop=replace(cfg.loop, rate_hz=rate_hz),
-                  can=replace(cfg.can, interface="virtual", channel="softarm-bench"),
+    cfg = replace(cfg, loop=replace(cfg.loop, rate_hz=rate_hz, sched_fifo=fifo, mlockall=fifo),
+                  can=replace(cfg.can, interface="udp_multicast", channel=GROUP),
                   zenoh=replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{port}",), connect=()),
-                  recording=replace(cfg.recording, directory=tmp))
-    endpoint = f"tcp/127.0.0.1:{port}"
+                  recording=replace(cfg.recording, directory=rec))
+    cfg_path, sim_path = tmp / "softarm.toml", tmp / "sim.toml"
+    cfg_path.write_text(cfg.to_toml())
+    sim_path.write_text(_sim_toml())
+    plant_argv = [sys.executable, "-m", "sim_bus.main", "--config", str(cfg_path),
+                  "--sim-config", str(sim_path), "--can", f"udp_multicast:{GROUP}",
+                  "--connect", f"tcp/127.0.0.1:{port}", "--payload-g", "25"]
+    if fifo and shutil.which("chrt") and os.geteuid() == 0:
+        plant_argv = ["chrt", "-f", str(PLANT_FIFO_PRIORITY), *plant_argv]
     daemon = Daemon(cfg)
-    # Mocap latency 0: publication = capture, so write time - source time is end-to-end.
-    plant = VirtualPlant(SimConfig.from_daemon(cfg, payload_kg=0.025,
-                                               mocap=MocapConfig(latency_s=0.0)))
-    daemon.start()
-    plant.start()
-    sess = open_session(connect=[endpoint], mode="client")
-    client = CommandClient(sess, WireKeys(cfg.zenoh.prefix, 2))
+    plant = subprocess.Popen(plant_argv, cwd=ROOT, stdin=subprocess.DEVNULL,
+                             stdout=subprocess.DEVNULL, stderr=(tmp / "plant.err").open("w"))
+    h = daemon.handler
+
+    def call(cmd):
+        r = h(cmd)
+        return r.result(timeout=30) if hasattr(r, "result") else r
+
+    plans = 0
     try:
-        t_end = time.monotonic() + 20
-        while not client.call("arm").ok and time.monotonic() < t_end:
+        daemon.start()
+        t_end = time.monotonic() + 60
+        while not call(wc.Arm()).ok and time.monotonic() < t_end:
             time.sleep(0.2)
         t_stop = time.monotonic() + duration_s
-        faults = 0
+        next_plan = time.monotonic() + plan_every_s
         while time.monotonic() < t_stop:
-            state = client.call("status").data["state"]
+            state = daemon.state.name
             if state == "ARMED":
-                client.call("run", trajectory="circle", speed="high", timeout_s=5.0)
+                call(wc.RunCircle("high"))
             elif state in ("FAULT", "ESTOP"):  # count it, then carry on measuring
-                faults += 1
-                client.call("reset")
-                client.call("arm")
-            time.sleep(0.5)
+                call(wc.Reset())
+                call(wc.Arm())
+            if plan_every_s > 0 and time.monotonic() >= next_plan:
+                next_plan = time.monotonic() + plan_every_s
+                req = PlanRequest("star", "high", base_rotation=tuple(map(
+                    tuple, daemon.loop.R_wb.tolist())), base_position=tuple(
+                    daemon.loop.p_wb.tolist()))
+                daemon.planner.submit(req).result(timeout=30)
+                plans += 1
+            time.sleep(0.2)
     finally:
-        sess.close()
         daemon.stop()
-        plant.close()
-    cyc = read_cycles(tmp)
+        plant.terminate()
+        plant.wait(10)
+    cyc = read_cycles(rec)
+    mask = cyc["fault_mask"].astype(np.int64)
+    new = np.flatnonzero(mask[1:] & ~mask[:-1])
+    faults = [", ".join(fault_names(int(mask[i + 1] & ~mask[i]))) for i in new]
     lp = daemon.loop
     k = min(lp.e2e_count, len(lp.e2e_ns))
     return {"wake_ns": cyc["wake_latency_ns"], "work_ns": cyc["work_ns"],
             "overruns": int(lp.overruns), "e2e_ns": lp.e2e_ns[:k].copy(),
-            "cpu_share": lp.cpu_share, "cycles": len(cyc["cycle"]), "faults": faults}
+            "cpu_share": lp.cpu_share, "cycles": len(cyc["cycle"]), "faults": faults,
+            "plans": plans, "notes": daemon.rt_notes}
 
 
 def stats_us(ns: np.ndarray) -> str:
@@ -113,29 +179,54 @@ def stats_us(ns: np.ndarray) -> str:
     return f"median {p50:8.1f}  p99 {p99:8.1f}  p99.9 {p999:8.1f}  max {v.max():9.1f} us"
 
 
-def main() -> None:
+def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration-s", type=float, default=30.0)
     ap.add_argument("--rate-hz", type=float, default=500.0)
     ap.add_argument("--port", type=int, default=7491)
+    ap.add_argument("--load", action="store_true",
+                    help="keep one core busy with an unrelated process during both loops")
+    ap.add_argument("--fifo", action="store_true",
+                    help="SCHED_FIFO (and mlockall) for both loops where permitted")
+    ap.add_argument("--plan-every-s", type=float, default=3.0,
+                    help="plan a star in the daemon's planner worker this often (0: never)")
     a = ap.parse_args()
+    if not _in_private_netns():
+        return _reexec_in_netns()
     period_us = 1e6 / a.rate_hz
-    print(f"loop timing at {a.rate_hz:.0f} Hz, {a.duration_s:.0f} s each")
-    bare = bare_loop(a.duration_s, a.rate_hz)
-    print(f"  bare loop    wake-up {stats_us(bare['wake_ns'])}, missed {bare['missed']}")
-    d = daemon_run(a.duration_s, a.rate_hz, a.port)
+    tmp = Path(tempfile.mkdtemp(prefix="softarm-bench-"))
+    hog = subprocess.Popen([sys.executable, "-c", HOG]) if a.load else None
+    try:
+        load = "one core kept busy" if a.load else "no added load"
+        print(f"loop timing at {a.rate_hz:.0f} Hz, {a.duration_s:.0f} s each, {load}, "
+              f"{'SCHED_FIFO' if a.fifo else 'SCHED_OTHER'}; load average "
+              f"{os.getloadavg()[0]:.2f}")
+        bare = bare_loop(a.duration_s, a.rate_hz, a.fifo, tmp)
+        print(f"  bare loop    wake-up {stats_us(bare['wake_ns'])}, missed {bare['missed']}")
+        d = daemon_run(a.duration_s, a.rate_hz, a.port, a.fifo, a.plan_every_s, tmp)
+    finally:
+        if hog is not None:
+            hog.kill()
+            hog.wait()
+    for note in d["notes"]:
+        print(f"  core: {note}")
     print(f"  softarmd     wake-up {stats_us(d['wake_ns'])}, overruns {d['overruns']}")
-    print(f"  softarmd     work    {stats_us(d['work_ns'])} "
-          f"({100 * np.median(d['work_ns']) / 1e3 / period_us:.1f} % of the period median, "
-          f"{100 * np.percentile(d['work_ns'], 99) / 1e3 / period_us:.1f} % p99)")
+    work = d["work_ns"]
+    print(f"  softarmd     work    {stats_us(work)} "
+          f"({100 * np.median(work) / 1e3 / period_us:.1f} % of the period median, "
+          f"{100 * np.percentile(work, 99) / 1e3 / period_us:.1f} % p99)")
     if d["e2e_ns"].size:
         print(f"  end-to-end   mocap publication -> CAN frame: {stats_us(d['e2e_ns'])}")
-    print(f"  loop thread CPU share {100 * d['cpu_share']:.1f} % of one core; "
-          f"{d['cycles']} cycles recorded; {d['faults']} faults (reset and re-armed)")
+    print(f"  core CPU share {100 * d['cpu_share']:.1f} % of one core; {d['cycles']} cycles "
+          f"recorded; {d['plans']} plans meanwhile; faults: {d['faults'] or 'none'}")
     p99_ratio = np.percentile(d["wake_ns"], 99) / max(1.0, np.percentile(bare["wake_ns"], 99))
+    e2e_p99 = np.percentile(d["e2e_ns"], 99) / 1e3 if d["e2e_ns"].size else float("nan")
     print(f"  p99 ratio daemon/bare {p99_ratio:.2f} (target <= 1.5); overruns "
-          f"{d['overruns']} vs bare missed {bare['missed']} (target <= 2x)")
+          f"{d['overruns']} vs bare missed {bare['missed']} (target <= 2x + 10); work median "
+          f"{np.median(work) / 1e3:.1f} / p99 {np.percentile(work, 99) / 1e3:.1f} us (targets "
+          f"50 / 200); e2e p99 {e2e_p99:.0f} us (target {period_us + 1000:.0f})")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
