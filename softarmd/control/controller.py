@@ -25,6 +25,11 @@ TIP_SOURCES = ("measured", "model")
 # Reference payload used to scale the payload columns' adaptation gains and bounds [kg].
 PAYLOAD_REFERENCE_KG = 0.05
 PAYLOAD_MAX_KG = 0.15
+# The task-space AC's adapted preview (laws.py): rate [1/s] of h' = rate * lag - leakage (h -
+# preview) and its ceiling [s]. At 1/s the horizon follows a new lag (a payload) with a ~1 s time
+# constant, well inside the 5 s the issue allows a payload step; 0 keeps h at `preview`.
+PREVIEW_RATE = 1.0
+PREVIEW_MAX_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -63,9 +68,9 @@ class AdaptiveGains:
     # sigma [1/s]: a_hat' gets -sigma (a_hat - a_nominal), see laws.py (beyond the paper).
     leakage: float = 1 / 30
     # [s] the reference is extrapolated this far ahead (AC laws only), feeding the valves' lag
-    # forward (beyond the paper). The valves delay a ramp by 40 ms (10 ms dead time + 30 ms
-    # lag); the circle's optimum is ~40 ms (0.19 -> 0.05 cm), the star's rest-to-rest corners
-    # want ~15 ms (0.14 -> 0.12, 0.15 at 30 ms). 20 ms: circle 0.07, star 0.13 cm.
+    # forward (beyond the paper; the valves delay a ramp by 40 ms: 10 ms dead time + 30 ms
+    # lag). The task-space AC adapts its horizon to the tip's measured lag from here and leaks
+    # back to it (Controller preview_rate; docs/control.md, "Adapted preview").
     preview: float = 0.02
     coeff_min: float = 0.2  # projection bounds as multiples of the nominal coefficient
     coeff_max: float = 5.0
@@ -104,11 +109,13 @@ class StaticPidGains:
 @dataclass(frozen=True)
 class ControllerState:
     """Adaptive state: an explicit value, logged, snapshotted and restored as a whole. `w` is
-    the baseline's state (error integral, IK posture); None keeps the current one."""
+    the baseline's state (error integral, IK posture), `preview_s` the task-space AC's adapted
+    preview; None keeps the current one."""
 
     a_hat: np.ndarray
     b_hat: np.ndarray
     w: np.ndarray | None = None
+    preview_s: float | None = None
 
 
 @dataclass
@@ -137,6 +144,8 @@ class Controller:
     0.07 / 0.13). `jac_damping` [m] damps the tip-Jacobian inverse (0.03: 3x the error).
     `tip_source` is what the task-space laws close on: "measured" (the mocap tip passed to
     `step()`) or "model" (the PCC tip of the estimate, the former law; docs/control.md).
+    `preview_rate` [1/s] adapts the task-space AC's preview horizon to the tip's lag along the
+    reference velocity (0: fixed at `gains.preview`), within [0, `preview_max_s`].
     """
 
     def __init__(self, nominal: ArmParams, *, mass_at: str = "centroid",
@@ -147,13 +156,17 @@ class Controller:
                  jac_damping: float = 0.01, act_damping: float = 0.005,
                  p_offset_bar: float = 0.0, null_gain: float = 3.0,
                  coords: str = "pcc", tip_source: str = "measured",
-                 pid_gains: StaticPidGains | None = None) -> None:
+                 pid_gains: StaticPidGains | None = None, preview_rate: float = PREVIEW_RATE,
+                 preview_max_s: float = PREVIEW_MAX_S) -> None:
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt: must be > 0, got {dt!r}")
         if coords not in COORDS:
             raise ValueError(f"coords: must be one of {COORDS}, got {coords!r}")
         if tip_source not in TIP_SOURCES:
             raise ValueError(f"tip_source: must be one of {TIP_SOURCES}, got {tip_source!r}")
+        for name, v in (("preview_rate", preview_rate), ("preview_max_s", preview_max_s)):
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
         self.nominal = nominal
         self.layout = CoefficientLayout.build(nominal.n, payload_columns)
         self.n, self.nq, self.r = nominal.n, 2 * nominal.n, self.layout.size
@@ -170,6 +183,7 @@ class Controller:
         self.tip = np.zeros(TIP_SIZE)
         self.a_hat, self.b_hat = np.zeros(r), np.zeros(nq)
         self.w, self._w_next = np.zeros(state_size(self.n)), np.zeros(state_size(self.n))
+        self.h, self._h_next = np.zeros(1), np.zeros(1)  # the task-space AC's preview [s]
         self._gains = {law: np.zeros(len(GAIN_FIELDS)) for law in LAWS}
         self.adapt = np.zeros(4 * r)
         self.p_bar = np.zeros(self.n_chambers)
@@ -181,9 +195,9 @@ class Controller:
             self._calls[law] = FastCall(
                 self.library[law],
                 [self.q, self.dq, ref, self.tip, self.a_hat, self.b_hat, self.w,
-                 self._gains[law], self.adapt],
+                 self._gains[law], self.adapt, self.h],
                 [self.p_bar, self._a_next, self._b_next, self._w_next, self.s, self.tau, self.x,
-                 self.aux])
+                 self.aux, self._h_next])
         self.law = "ac_task"
         self._baseline = False
         self.dt = dt
@@ -191,7 +205,8 @@ class Controller:
         self._fixed = {"dt": dt, "p_max": self.p_max_bar, "jac_damping": jac_damping,
                        "act_damping": act_damping, "p_offset": p_offset_bar,
                        "null_gain": null_gain,
-                       "tip_measured": 1.0 if tip_source == "measured" else 0.0}
+                       "tip_measured": 1.0 if tip_source == "measured" else 0.0,
+                       "preview_rate": preview_rate, "preview_max": preview_max_s}
         self.tip_source = tip_source
         self.a_nominal = self.layout.values(nominal)
         self.set_gains(gains or AdaptiveGains(), id_gains or InverseDynamicsGains(),
@@ -209,6 +224,8 @@ class Controller:
                   pid_gains: StaticPidGains | None = None) -> None:
         if gains is not None:
             gains.validate()
+            if getattr(self, "gains", None) is None or gains.preview != self.gains.preview:
+                self.h[0] = min(gains.preview, self._fixed["preview_max"])
             self.gains = gains
         if id_gains is not None:
             id_gains.validate()
@@ -262,13 +279,16 @@ class Controller:
 
     def reset_adaptation(self) -> None:
         """a_hat back to the nominal coefficients (payload columns to 0), b_hat to 0; the
-        baseline's integral to 0 and its IK posture to the straight pose."""
+        baseline's integral to 0 and its IK posture to the straight pose; the preview to the
+        `preview` gain."""
         self.a_hat[:] = self.a_nominal
         self.b_hat[:] = 0.0
         self.w[:] = 0.0
+        self.h[0] = min(self.gains.preview, self._fixed["preview_max"])
 
     def state(self) -> ControllerState:
-        return ControllerState(self.a_hat.copy(), self.b_hat.copy(), self.w.copy())
+        return ControllerState(self.a_hat.copy(), self.b_hat.copy(), self.w.copy(),
+                               float(self.h[0]))
 
     def restore(self, state: ControllerState) -> None:
         a, b = np.asarray(state.a_hat, float), np.asarray(state.b_hat, float)
@@ -276,11 +296,18 @@ class Controller:
             raise ValueError(f"state: expected a_hat {self.a_hat.shape}, b_hat {self.b_hat.shape}")
         if not (np.isfinite(a).all() and np.isfinite(b).all()):
             raise ValueError("state: a_hat and b_hat must be finite")
-        if state.w is not None:
-            w = np.asarray(state.w, float)
-            if w.shape != self.w.shape or not np.isfinite(w).all():
-                raise ValueError(f"state: w must be {self.w.shape} and finite")
+        w = None if state.w is None else np.asarray(state.w, float)
+        if w is not None and (w.shape != self.w.shape or not np.isfinite(w).all()):
+            raise ValueError(f"state: w must be {self.w.shape} and finite")
+        h_max = self._fixed["preview_max"]
+        h = None if state.preview_s is None else float(state.preview_s)
+        if h is not None and not (math.isfinite(h) and 0 <= h <= h_max):
+            raise ValueError(f"state: preview_s must be in [0, {h_max}], got {h!r}")
+        # all checked: the state changes as a whole or not at all
+        if w is not None:
             self.w[:] = w
+        if h is not None:
+            self.h[0] = h
         self.a_hat[:] = a
         self.b_hat[:] = b
 
@@ -310,6 +337,7 @@ class Controller:
             else:
                 np.copyto(self.a_hat, self._a_next)
                 np.copyto(self.b_hat, self._b_next)
+                self.h[0] = self._h_next[0]
         res.saturated = aux[0] > 0.5
         res.error_norm = aux[1]
         return res

@@ -1,14 +1,15 @@
 """Control laws as CasADi expressions: adaptive terminal sliding mode (AC), inverse dynamics (ID).
 
 Every law has one signature, so the daemon can swap them without branching:
-    (q, dq, ref, tip, a_hat, b_hat, w, gains, adapt)
-        -> (p, a_next, b_next, w_next, s, tau, x, aux)
+    (q, dq, ref, tip, a_hat, b_hat, w, gains, adapt, h)
+        -> (p, a_next, b_next, w_next, s, tau, x, aux, h_next)
 with ref = (x_d, x_d', x_d'') in the base frame for task space, (q_d, q_d', q_d'') for curvature
 space; tip = (x, x') the measured tip position and velocity in the base frame (mocap, predicted
 to the control instant); gains packed as GAIN_FIELDS; adapt = (Gamma, a_min, a_max, a_0), each
 r long; w = the baseline's state (task-space integral of the error, then the inverse-kinematics
 posture q_d, 3 + 2n), passed through by the other laws; x = the tip the law closed its loop on;
-aux = (saturated, |e|, finite), finite = 1 when every output is finite. The adaptation is integrated
+aux = (saturated, |e|, finite), finite = 1 when every output is finite; h = the task-space AC's
+adapted reference preview [s] (1), passed through by the other laws. The adaptation is integrated
 inside the law (explicit Euler over dt), so a control cycle is one compiled call. q, dq (and a
 curvature-space reference) are in the controller's input coordinates ("pcc": (phi_i, theta_i),
 or "uv": bending vectors); s and tau come back in the same coordinates.
@@ -52,6 +53,15 @@ cases in simulation with realistic valves and mocap):
   derivative (I - J^+ J) z' (the slowly varying J' part of the projector is neglected).
 - Reference preview (beyond the paper): the AC laws extrapolate (x_d, x_d', x_d'') by `preview`
   seconds (second order), feeding the valves' 40 ms ramp delay forward (circle 0.19 -> 0.07 cm).
+- Adapted preview (beyond the paper, task-space AC): the horizon h is adapted to the tip's
+  measured lag along the path, h' = preview_rate * lag - leakage (h - preview), with
+  lag = (x_d - x) . x_d' / (|x_d'|^2 + v_0^2) [s] against the reference before the preview,
+  h in [0, preview_max], frozen while a chamber saturates. The lag it removes is a velocity-
+  proportional torque deficit the regressor does not learn: the arm's effective damping in the
+  PCC coordinates exceeds the model's (the plant's +20-30 %, and on an arm that is not an arc
+  the uneven curvature rate, which a tip payload makes more uneven, dissipates more for the same
+  end-tangent rates), while the damping columns see it only through s, whose null-space part
+  dominates them. It is feedforward (a reference shift), so it does not stiffen the loop.
 - Measured tip (beyond the paper): the task-space error and the tip velocity in AC, ID and the
   baseline are the mocap tip's (`tip_measured` = 1), not the PCC forward kinematics of the
   configuration estimate; the model still supplies M, C, the regressor and J. On an arm that
@@ -78,7 +88,7 @@ from softarmd.model.params import CoefficientLayout
 GAIN_FIELDS = ("Lambda", "alpha", "K_D", "boundary", "Psi", "sig_eps", "dt", "p_max",
                "jac_damping", "act_damping", "p_offset", "b_max", "Kp", "Kd", "adapt_on",
                "null_gain", "leakage", "preview", "tip_measured", "pid_Kp", "pid_Ki",
-               "pid_Kd", "pid_i_max", "ik_null")
+               "pid_Kd", "pid_i_max", "ik_null", "preview_rate", "preview_max")
 LAWS = ("ac_task", "ac_curvature", "id_task", "static_pid")
 TIP_SIZE = 6  # measured tip (x, x') in the base frame
 
@@ -99,14 +109,18 @@ class LawSymbols:
     w: ca.SX
     gains: ca.SX
     adapt: ca.SX
+    h: ca.SX
 
     def inputs(self) -> list[ca.SX]:
         return [self.q, self.dq, self.ref, self.tip, self.a_hat, self.b_hat, self.w, self.gains,
-                self.adapt]
+                self.adapt, self.h]
 
 
-INPUT_NAMES = ["q", "dq", "ref", "tip", "a_hat", "b_hat", "w", "gains", "adapt"]
-OUTPUT_NAMES = ["p", "a_next", "b_next", "w_next", "s", "tau", "x", "aux"]
+INPUT_NAMES = ["q", "dq", "ref", "tip", "a_hat", "b_hat", "w", "gains", "adapt", "h"]
+OUTPUT_NAMES = ["p", "a_next", "b_next", "w_next", "s", "tau", "x", "aux", "h_next"]
+# [m/s] speed floor of the lag estimate: below it the reference barely moves and the lag is
+# not observable (the paper's paths run at 2.5-11 cm/s).
+LAG_SPEED_FLOOR = 0.01
 
 
 def _gain(gains: ca.SX, name: str) -> ca.SX:
@@ -130,7 +144,8 @@ def _symbols(ex: ArmExpressions, nref: int, r: int) -> LawSymbols:
     return LawSymbols(ex.q, ex.dq, ca.SX.sym("ref", nref), ca.SX.sym("tip", TIP_SIZE),
                       ca.SX.sym("a_hat", r), ca.SX.sym("b_hat", 2 * ex.n),
                       ca.SX.sym("w", state_size(ex.n)),
-                      ca.SX.sym("gains", len(GAIN_FIELDS)), ca.SX.sym("adapt", 4 * r))
+                      ca.SX.sym("gains", len(GAIN_FIELDS)), ca.SX.sym("adapt", 4 * r),
+                      ca.SX.sym("h", 1))
 
 
 def _jdot_times(ex: ArmExpressions, J: ca.SX, vec: ca.SX) -> ca.SX:
@@ -154,7 +169,8 @@ def _regressor_at(ex: ArmExpressions, layout: CoefficientLayout, dq_r: ca.SX,
 
 
 def _adaptive_tail(ex: ArmExpressions, sym: LawSymbols, layout: CoefficientLayout,
-                   dq_r: ca.SX, ddq_r: ca.SX, x: ca.SX, err_norm: ca.SX) -> list[ca.SX]:
+                   dq_r: ca.SX, ddq_r: ca.SX, x: ca.SX, err_norm: ca.SX,
+                   lag: ca.SX | None) -> list[ca.SX]:
     g = sym.gains
     r = layout.size
     s = ex.dq - dq_r
@@ -172,8 +188,14 @@ def _adaptive_tail(ex: ArmExpressions, sym: LawSymbols, layout: CoefficientLayou
     run = _gain(g, "adapt_on") * (1 - saturated) * _gain(g, "dt")
     a_next = ca.fmin(ca.fmax(sym.a_hat + run * a_dot, a_min), a_max)
     b_next = ca.fmin(ca.fmax(sym.b_hat + run * b_dot, 0), _gain(g, "b_max"))
+    h_next = sym.h
+    if lag is not None:  # the adapted preview (task space), leaking toward `preview`
+        h_max = _gain(g, "preview_max")
+        h_dot = (_gain(g, "preview_rate") * ca.fmin(ca.fmax(lag, -h_max), h_max)
+                 - _gain(g, "leakage") * (sym.h - _gain(g, "preview")))
+        h_next = ca.fmin(ca.fmax(sym.h + run * h_dot, 0), h_max)
     return [p, a_next, b_next, sym.w, s, tau, x,
-            _aux(saturated, err_norm, [p, a_next, b_next, tau])]
+            _aux(saturated, err_norm, [p, a_next, b_next, tau, h_next]), h_next]
 
 
 def _aux(saturated: ca.SX, err_norm: ca.SX, checked: list[ca.SX]) -> ca.SX:
@@ -267,7 +289,7 @@ def _static_pid(ex: ArmExpressions, sym: LawSymbols, layout: CoefficientLayout, 
     integ_next = ca.fmin(ca.fmax(integ + (1 - saturated) * _gain(g, "dt") * e, -i_max), i_max)
     w_next = ca.vertcat(integ_next, q_k)
     return [p, sym.a_hat, sym.b_hat, w_next, ca.SX.zeros(nq), tau, x,
-            _aux(saturated, err_norm, [p, tau, w_next])]
+            _aux(saturated, err_norm, [p, tau, w_next]), sym.h]
 
 
 def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout,
@@ -293,7 +315,10 @@ def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout,
     ref = sym.ref
     if not task and input_coords == "pcc":
         ref = _ref_to_uv(ref, nq)
-    ref = _previewed(ref, _gain(g, "preview"))
+    raw = ref  # before the preview: the lag is measured against it
+    # The task-space AC previews by its adapted horizon h; the others by their gain (0 for the
+    # benchmarks).
+    ref = _previewed(ref, sym.h[0] if name == "ac_task" else _gain(g, "preview"))
     alpha, eps, lam = _gain(g, "alpha"), _gain(g, "sig_eps"), _gain(g, "Lambda")
     J = ex.tip_jacobian()
     # The tip the task loop closes on: measured (tip_measured = 1) or the estimate's PCC tip.
@@ -319,7 +344,7 @@ def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout,
         p, saturated = allocate(tau, ex.actuation(), [sg.chambers for sg in ex.params.segments],
                                 _gain(g, "act_damping"), _gain(g, "p_max"), _gain(g, "p_offset"))
         outs = [p, sym.a_hat, sym.b_hat, sym.w, ca.SX.zeros(nq), tau, x,
-                _aux(saturated, err_norm, [p, tau])]
+                _aux(saturated, err_norm, [p, tau]), sym.h]
     else:
         s_e, ds_e = sig(e, alpha, eps)
         if task:
@@ -333,7 +358,11 @@ def build_law(name: str, ex: ArmExpressions, layout: CoefficientLayout,
         else:
             dq_r = v_d + lam * s_e  # eq. 5
             ddq_r = a_d + lam * ds_e * (v_d - dq)
-        outs = _adaptive_tail(ex, sym, layout, dq_r, ddq_r, x, err_norm)
+        lag = None
+        if task:  # the tip's lag behind the reference along its velocity [s]
+            x_raw, v_raw = raw[0:3], raw[3:6]
+            lag = ca.dot(x_raw - x, v_raw) / (ca.dot(v_raw, v_raw) + LAG_SPEED_FLOOR**2)
+        outs = _adaptive_tail(ex, sym, layout, dq_r, ddq_r, x, err_norm, lag)
     inputs = sym.inputs()
     if input_coords == "pcc":
         q_in, dq_in = ca.SX.sym("q_pcc", nq), ca.SX.sym("dq_pcc", nq)
