@@ -1,17 +1,23 @@
 """Adaptive terminal sliding mode control (paper eq. 5-15), the ID benchmark, the
 static-inverse + PID baseline, allocation."""
 
-from softarmd.control.allocation import saturate_pressures
-from softarmd.control.controller import (
-    AdaptiveGains,
-    Controller,
-    ControllerState,
-    InverseDynamicsGains,
-    StaticPidGains,
-    StepResult,
-)
-from softarmd.control.laws import LAWS
+from __future__ import annotations
 
+import importlib
+from typing import TYPE_CHECKING, Any
+
+# Imported on first use: the wire's command parser reads gain_bounds (stdlib only) and must
+# not load CasADi and the compiled laws with it (softarmctl would start twice as slowly).
+_EXPORTS = {
+    "saturate_pressures": "softarmd.control.allocation",
+    "AdaptiveGains": "softarmd.control.controller",
+    "Controller": "softarmd.control.controller",
+    "ControllerState": "softarmd.control.controller",
+    "InverseDynamicsGains": "softarmd.control.controller",
+    "StaticPidGains": "softarmd.control.controller",
+    "StepResult": "softarmd.control.controller",
+    "LAWS": "softarmd.control.laws",
+}
 __all__ = [
     "LAWS",
     "AdaptiveGains",
@@ -22,3 +28,24 @@ __all__ = [
     "StepResult",
     "saturate_pressures",
 ]
+
+if TYPE_CHECKING:
+    from softarmd.control.allocation import saturate_pressures
+    from softarmd.control.controller import (
+        AdaptiveGains,
+        Controller,
+        ControllerState,
+        InverseDynamicsGains,
+        StaticPidGains,
+        StepResult,
+    )
+    from softarmd.control.laws import LAWS
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
