@@ -3,13 +3,33 @@
 docs/zenoh.md describes the keys and payloads; softarmd.wire.keys is their source of truth.
 """
 
-from softarmd.wire.codec import REJECT_REASONS, WIRE_VERSION, PoseDecoder, PoseSample
-from softarmd.wire.commands import GAIN_SPECS, Refusal, Reply, parse_command
-from softarmd.wire.keys import DEFAULT_PREFIX, QUAT_ORDER, VERBS, WireKeys
-from softarmd.wire.mocap import MocapSubscriber
-from softarmd.wire.rpc import CommandClient, CommandServer, NoReplyError
-from softarmd.wire.session import SessionError, open_session
-from softarmd.wire.telemetry import TELEMETRY_FIELDS, TelemetryPublisher
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+# Imported on first use: the recorder and the log reader take body names from wire.keys and
+# must not load Zenoh for them.
+_EXPORTS = {
+    **dict.fromkeys(("REJECT_REASONS", "WIRE_VERSION", "PoseDecoder", "PoseSample"),
+                    "softarmd.wire.codec"),
+    **dict.fromkeys(("GAIN_SPECS", "Refusal", "Reply", "parse_command"),
+                    "softarmd.wire.commands"),
+    **dict.fromkeys(("DEFAULT_PREFIX", "QUAT_ORDER", "VERBS", "WireKeys"), "softarmd.wire.keys"),
+    "MocapSubscriber": "softarmd.wire.mocap",
+    **dict.fromkeys(("CommandClient", "CommandServer", "NoReplyError"), "softarmd.wire.rpc"),
+    **dict.fromkeys(("SessionError", "open_session"), "softarmd.wire.session"),
+    **dict.fromkeys(("TELEMETRY_FIELDS", "TelemetryPublisher"), "softarmd.wire.telemetry"),
+}
+
+if TYPE_CHECKING:
+    from softarmd.wire.codec import REJECT_REASONS, WIRE_VERSION, PoseDecoder, PoseSample
+    from softarmd.wire.commands import GAIN_SPECS, Refusal, Reply, parse_command
+    from softarmd.wire.keys import DEFAULT_PREFIX, QUAT_ORDER, VERBS, WireKeys
+    from softarmd.wire.mocap import MocapSubscriber
+    from softarmd.wire.rpc import CommandClient, CommandServer, NoReplyError
+    from softarmd.wire.session import SessionError, open_session
+    from softarmd.wire.telemetry import TELEMETRY_FIELDS, TelemetryPublisher
 
 __all__ = [
     "DEFAULT_PREFIX",
@@ -33,3 +53,12 @@ __all__ = [
     "open_session",
     "parse_command",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
