@@ -153,9 +153,17 @@ class ShmMocapSource:
                       np.full(nb, -1, np.int64), np.zeros(nb, np.int64))
         self._good[1][:, 0] = 1.0
         self.torn = 0
+        self._last_seq = -2
 
     def read_into(self, out_pos, out_quat, out_t_ns, out_seq, *, out_rx_mono_ns=None) -> None:
-        if self.lock.read_into(self._scratch) >= 0:
+        """`out` must be the same arrays every call (MocapInput's): with no write since the
+        last read they already hold the frame, and nothing is copied."""
+        s = int(self.lock.seq[0])
+        if s == self._last_seq:
+            return
+        got = self.lock.read_into(self._scratch)
+        if got >= 0:
+            self._last_seq = got
             for g, s in zip(self._good, self._scratch, strict=True):
                 np.copyto(g, s)
         else:
@@ -224,9 +232,47 @@ class CoreLoop(ControlLoop):
         self.exiting = False
         self._exit_at = -1
         self.gc_every = 0
+        self._stage_record(blank)
         self.status[S_PID] = os.getpid()
         self.status[S_STARTED] = self.started_ns
         self.status[S_CTRL] = CONTROLLER_CODES[self.controller_name]
+
+    # -- the cycle record: computed in place, published by one copy ---------------------------
+    def _stage_record(self, blank) -> None:
+        """The loop's q, dq, x_w, xd_w and mocap pose are views of one staging record, so the
+        cycle writes them where the recording wants them; `_record` adds the rest."""
+        self._stage = np.array(blank)  # 0-d, the ring's dtype
+        st = self._stage
+        self.q, self.dq = st["q"], st["qd"]
+        self.x_w, self.xd_w = st["x"], st["x_d"]
+        self.x_w[:] = np.nan
+        self.xd_w[:] = np.nan
+        self.mocap.pos = st["body_position"]
+        self._r = {name: st[name] for name in (
+            "t_mono_ns", "cycle", "wake_latency_ns", "work_ns", "overrun_count",
+            "body_quat_xyzw", "pressure_cmd_bar", "pressure_meas_bar", "a_hat", "b_hat", "s",
+            "fault_mask", "controller", "state")}
+
+    def _record(self, now_ns: int, wake_ns: int, work_ns: int, p: np.ndarray) -> None:
+        r = self._r
+        r["t_mono_ns"][()] = now_ns
+        r["cycle"][()] = self.cycle
+        r["wake_latency_ns"][()] = wake_ns
+        r["work_ns"][()] = work_ns
+        r["overrun_count"][()] = self.overruns
+        quat, mq = r["body_quat_xyzw"], self.mocap.quat
+        quat[:, :3] = mq[:, 1:]
+        quat[:, 3] = mq[:, 0]
+        np.copyto(r["pressure_cmd_bar"], p)
+        np.copyto(r["pressure_meas_bar"], self.valves.measured_bar)
+        ctrl = self.controller
+        np.copyto(r["a_hat"], ctrl.a_hat)
+        np.copyto(r["b_hat"], ctrl.b_hat)
+        np.copyto(r["s"], ctrl.s)
+        r["fault_mask"][()] = int(self.faults)
+        r["controller"][()] = CONTROLLER_CODES[self.controller_name]
+        r["state"][()] = int(self.state)
+        self.recorder.ring.put(self._stage)
 
     # -- mailbox ------------------------------------------------------------------------------
     def _post(self, item: tuple) -> None:

@@ -82,6 +82,7 @@ class ControlLoop:
         self.tip = np.zeros(6)  # measured tip (x, x'), base frame, at the cycle instant
         self.zero = np.zeros(controller.n_chambers)
         self.p_cmd = np.zeros(controller.n_chambers)
+        self._p_err = np.zeros(controller.n_chambers)
         self.x_w, self.xd_w = np.full(3, np.nan), np.full(3, np.nan)
         self.e2e_ns = np.zeros(E2E_RING, dtype=np.int64)
         self.e2e_count = 0
@@ -258,9 +259,11 @@ class ControlLoop:
                 f"{self.heartbeat_s} s) while the node's NodeStatus heartbeat arrives")
 
     def _check_tracking(self) -> None:
-        meas = self.valves.measured_bar
+        d = self._p_err
+        np.subtract(self.valves.measured_bar, self.p_cmd, out=d)
+        np.abs(d, out=d)
         # NaN measured (sensor invalid) counts as far off.
-        worst = float(np.max(np.abs(meas - self.p_cmd))) if meas.size else 0.0
+        worst = float(d.max()) if d.size else 0.0
         if not worst <= self.tol_bar:
             self.tracking_bad += 1
             if self.tracking_bad > self.tol_cycles:

@@ -117,9 +117,9 @@ class Seqlock:
         self.retries = retries
 
     def write_steps(self, values: tuple[np.ndarray, ...]) -> Iterator[None]:
-        """The write, one store at a time (each array in two halves of its bytes); yields
-        between stores so a test can interleave readers or abandon it part-way. `write` runs
-        exactly these steps."""
+        """The write as a model, one store at a time (each array in two halves of its bytes),
+        yielding between stores so a test can interleave readers or abandon it part-way.
+        `write` makes the same stores in the same order without the pauses."""
         s = int(self.seq[0])
         if s & 1:  # a writer died mid-write: its data is garbage, the next write starts over
             s += 1
@@ -136,8 +136,13 @@ class Seqlock:
         self.seq[0] = s + 2
 
     def write(self, values: tuple[np.ndarray, ...]) -> None:
-        for _ in self.write_steps(values):
-            pass
+        seq = self.seq
+        s = int(seq[0])
+        s += s & 1  # a writer died mid-write: start over from the next even value
+        seq[0] = s + 1
+        for dst, src in zip(self.arrays, values, strict=True):
+            np.copyto(dst, src)
+        seq[0] = s + 2
 
     def read_into(self, out: tuple[np.ndarray, ...]) -> int:
         """Copy a consistent frame into `out`; returns its (even) sequence, or -1 when every
@@ -237,6 +242,16 @@ class RecordRing:
         if self._claimed:
             self._claimed = False
             self.head[0] += 1
+
+    def put(self, record: np.ndarray) -> bool:
+        """Publish a copy of `record` (a 0-d array of the ring's dtype): one copy, no reset."""
+        h = int(self.head[0])
+        if h - int(self.tail[0]) >= self.n:
+            self.dropped[0] += 1
+            return False
+        self.ring[h % self.n] = record
+        self.head[0] = h + 1
+        return True
 
     def drain(self, sink, limit: int = 1 << 30) -> int:
         """Hand each committed record (a view, valid until this returns) to `sink`."""
