@@ -15,6 +15,13 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 
+def _finite(x: float) -> bool:
+    try:
+        return math.isfinite(x)
+    except OverflowError:  # an int beyond float range
+        return False
+
+
 @dataclass(frozen=True)
 class Bound:
     """A finite x with lo < x (lo_open) or lo <= x, and x < hi (hi_open) or x <= hi."""
@@ -25,7 +32,7 @@ class Bound:
     hi_open: bool = False
 
     def admits(self, x: float) -> bool:
-        if not math.isfinite(x):
+        if not _finite(x):
             return False
         above = x > self.lo if self.lo_open else x >= self.lo
         below = x < self.hi if self.hi_open else x <= self.hi
@@ -46,7 +53,7 @@ class Bound:
 
     def problem(self, x: Any) -> str | None:
         """What is wrong with `x` (``must be > 0``), or None if it is admitted."""
-        if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+        if isinstance(x, bool) or not isinstance(x, int | float) or not _finite(x):
             return "must be a finite number"
         lim = self.limits()
         for key, op, ok in (("gt", ">", x > self.lo), ("ge", ">=", x >= self.lo),
