@@ -7,7 +7,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 # Imported on first use: the wire's command parser reads gain_bounds (stdlib only) and must
-# not load CasADi and the compiled laws with it (softarmctl would start twice as slowly).
+# not load CasADi and the compiled laws with it (softarmctl's start-up would pay for them).
 _EXPORTS = {
     "saturate_pressures": "softarmd.control.allocation",
     "AdaptiveGains": "softarmd.control.controller",
