@@ -1,16 +1,23 @@
 """The main job: the daemon and the virtual bus plant tracking one of the paper's trajectories.
 
-By default both run in this process (python-can `virtual` bus, Zenoh on loopback), so the demo
-runs anywhere; with `--can socketcan:vcan0 --separate-processes` the plant is its own process
-on a real SocketCAN bus. The demo drives the daemon exactly as an operator would, through Zenoh
-commands (`softarmctl` works against it meanwhile), then reads the MCAP log back for the
-figures, so what it prints is what was recorded.
+As on a lab machine, the daemon (its real-time core in a process of its own) and the plant are
+separate processes with the lab's 50 ms limits. With `--can socketcan:vcan0
+--separate-processes` they share a real SocketCAN bus. By default the demo makes a private
+network namespace for itself (`unshare -n`, or `-rn` without root: loopback up, multicast on
+`lo` only), re-executes itself there and uses python-can's `udp_multicast` between the two,
+which the daemon accepts only in such a namespace; the daemon also listens on a Unix socket,
+which crosses the namespace, for `softarmctl` outside. Where namespaces are refused the demo
+falls back to one process (python-can `virtual` bus, the core in a thread) with 0.5 s limits.
+The demo drives the daemon exactly as an operator would, through Zenoh commands, then reads
+the MCAP log back for the figures, so what it prints is what was recorded.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
+import shutil
 import subprocess
 import sys
 import time
@@ -34,25 +41,55 @@ def _progress(frac: float, text: str) -> None:
         print(line.strip(), flush=True)
 
 
-# The in-process demo shares one interpreter between the daemon and the whole simulated
-# hardware, on machines (2-core VMs) whose own scheduling stalls were measured at up to 170 ms
-# under load; so the demo runs with 0.5 s staleness, heartbeat and node-watchdog limits.
-# A lab machine keeps the 50 ms defaults (limits.mocap_stale_s, the node's 50 ms watchdog).
-DEMO_STALE_S = 0.5
+# Only the one-process fallback (daemon and the whole simulated hardware in one interpreter,
+# where namespaces are refused) relaxes the staleness, heartbeat and node-watchdog limits.
+IN_PROCESS_STALE_S = 0.5
+DEFAULT_CAN = "virtual:softarm-demo"
+NETNS_GROUP = "239.74.163.2"  # python-can's default group; nothing outside the namespace
+NETNS_SETUP = "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\""
+PLANT_FIFO_PRIORITY = 50  # below the core's loop.priority: real hardware is never starved
+
+
+def _in_private_netns() -> bool:
+    from drivers.netns import confinement_problem
+
+    return confinement_problem() is None
+
+
+def _netns_argv() -> list[str] | None:
+    """This demo again, in a private network namespace on udp_multicast; None if refused."""
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return None
+    unshare = ["unshare", "-n"] if os.geteuid() == 0 else ["unshare", "-rn"]
+    if subprocess.call([*unshare, "true"], stderr=subprocess.DEVNULL) != 0:
+        return None
+    argv = [sys.executable, "-m", "softarmd.cli.softarm", *sys.argv[1:],
+            "--can", f"udp_multicast:{NETNS_GROUP}", "--separate-processes"]
+    return [*unshare, "sh", "-c", NETNS_SETUP, *argv]
 
 
 def demo_config(args: argparse.Namespace, out: Path) -> DaemonConfig:
     iface, _, channel = args.can.partition(":")
     cfg = DaemonConfig.default()
+    listen = [f"tcp/127.0.0.1:{args.port}"]
+    limits, loop = cfg.limits, cfg.loop
+    if args.separate_processes:
+        listen.append(_unix_endpoint(out))  # reachable from outside a namespace too
+        loop = replace(loop, sched_fifo=True)  # where permitted; else a note, and it runs
+    else:
+        limits = replace(limits, mocap_stale_s=IN_PROCESS_STALE_S,
+                         valve_heartbeat_timeout_s=IN_PROCESS_STALE_S)
     return replace(
-        cfg,
-        limits=replace(cfg.limits, mocap_stale_s=DEMO_STALE_S,
-                       valve_heartbeat_timeout_s=DEMO_STALE_S),
+        cfg, limits=limits, loop=loop,
         can=replace(cfg.can, interface=iface, channel=channel or "softarm-demo"),
-        zenoh=replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{args.port}",), connect=()),
+        zenoh=replace(cfg.zenoh, listen=tuple(listen), connect=()),
         recording=replace(cfg.recording, enabled=True, directory=out),
         controller=replace(cfg.controller, default=args.controller),
     )
+
+
+def _unix_endpoint(out: Path) -> str:
+    return f"unixsock-stream/{out / 'zenoh.sock'}"
 
 
 def _path_phase(cycles: dict, path_start_s: float) -> np.ndarray:
@@ -96,6 +133,12 @@ def run_demo(args: argparse.Namespace) -> int:
     from softarmd.wire.rpc import CommandClient, NoReplyError
     from softarmd.wire.session import open_session
 
+    if args.can == DEFAULT_CAN and not args.separate_processes and not _in_private_netns():
+        argv = _netns_argv()
+        if argv is not None:
+            return subprocess.call(argv)
+        print("softarm demo: network namespaces are refused here: daemon and plant share one "
+              f"process, with {IN_PROCESS_STALE_S} s limits")
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = (args.out / f"demo-{stamp}").resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -110,18 +153,20 @@ def run_demo(args: argparse.Namespace) -> int:
     if args.separate_processes:
         cfg_path = out / "softarm.toml"
         cfg_path.write_text(cfg.to_toml())
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "sim_bus.main", "--config", str(cfg_path),
-             "--connect", endpoint, "--payload-g", str(args.payload_g),
-             "--plant", args.plant],
-            stdin=subprocess.DEVNULL)
+        plant_argv = [sys.executable, "-m", "sim_bus.main", "--config", str(cfg_path),
+                      "--connect", endpoint, "--payload-g", str(args.payload_g),
+                      "--plant", args.plant]
+        if os.geteuid() == 0 and shutil.which("chrt"):
+            plant_argv = ["chrt", "-f", str(PLANT_FIFO_PRIORITY), *plant_argv]
+        proc = subprocess.Popen(plant_argv, stdin=subprocess.DEVNULL)
     else:
         from sim_bus.config import NodeSettings, SimConfig
         from sim_bus.virtual_plant import VirtualPlant
 
         plant = VirtualPlant(SimConfig.from_daemon(cfg, payload_kg=args.payload_g / 1000.0,
                                                    plant=args.plant,
-                                                   node=NodeSettings(watchdog_s=DEMO_STALE_S)))
+                                                   node=NodeSettings(
+                                                       watchdog_s=IN_PROCESS_STALE_S)))
     daemon.start()
     if plant is not None:
         plant.start()
@@ -148,8 +193,9 @@ def run_demo(args: argparse.Namespace) -> int:
             return 1
         duration = float(reply.data["duration_s"])
         path_start = float(reply.data["path_start_s"])
+        watch = _unix_endpoint(out) if args.separate_processes else endpoint
         print(f"  running: {duration:.1f} s (approach {path_start:.1f} s, then the path); "
-              f"try `softarmctl --connect {endpoint} watch` meanwhile", flush=True)
+              f"try `softarmctl --connect {watch} watch` meanwhile", flush=True)
         t0 = time.monotonic()
         while True:
             time.sleep(0.25)
