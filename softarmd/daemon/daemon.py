@@ -84,6 +84,7 @@ class Daemon:
             raise
         self._stop = threading.Event()
         self._started = False
+        self._core_dropped = 0
         self.rt_notes: list[str] = []
 
     def start(self) -> None:
@@ -113,11 +114,16 @@ class Daemon:
 
     def _record(self, row) -> None:
         """One cycle record from the core's ring into the recorder's (companion side)."""
-        slot = self.recorder.slot()
+        rec = self.recorder
+        lost = int(self.core.records.dropped[0])  # the core's ring was full: count those too
+        if lost != self._core_dropped:
+            rec.dropped += lost - self._core_dropped
+            self._core_dropped = lost
+        slot = rec.slot()
         if slot is None:
             return
         slot.setfield(row, row.dtype)  # one copy; commit() then sets its dropped_total
-        self.recorder.commit()
+        rec.commit()
 
     @property
     def state(self) -> State:
