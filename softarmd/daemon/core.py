@@ -22,6 +22,8 @@ dead core (CORE_DEAD) and stops the systemd watchdog pings.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import gc
 import os
 import pickle
@@ -450,6 +452,15 @@ def core_main(cfg: DaemonConfig, conn, in_thread: bool = False, can_bus=None) ->
                 seg.close()
 
 
+PR_SET_NAME = 15
+CORE_COMM = b"softarmd-core"  # what ps, top and /proc/PID/comm show for the core
+
+
 def process_entry(cfg: DaemonConfig, conn) -> None:
     """Target of the spawned core process."""
+    try:
+        ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").prctl(
+            PR_SET_NAME, ctypes.c_char_p(CORE_COMM), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
     os._exit(core_main(cfg, conn))
