@@ -89,9 +89,6 @@ def test_ac_beats_the_other_controllers_on_the_rod(cells, traj: str, speed: str,
         assert other["max_pressure_bar"] <= table2.PRESSURE_MAX_BAR
 
 
-@pytest.mark.xfail(strict=True, reason="issue 11 target missed at the default Lambda 6.3: back "
-                   "within 1.5x of 0.041 cm after 7.0 s, not 5 s (Lambda 10 meets it offline, "
-                   "0.5 s, but chatters on the cross-process rig; docs/control.md)")
 def test_a_payload_added_mid_path_is_recovered_from_on_the_rod(cells) -> None:
     res = cells[("rod", "payload", "low", 0, "AC")]
     text = (f"steady {res['steady_cm']:.3f} cm, worst window after the change "
