@@ -19,6 +19,7 @@ from softarmd.daemon.companion import CoreLink, CoreProxy, SharedMocapSubscriber
 from softarmd.daemon.config import DaemonConfig
 from softarmd.daemon.notify import Notifier
 from softarmd.daemon.planner import ProcessPlanner
+from softarmd.daemon.rt import process_fifo
 from softarmd.daemon.states import State
 from softarmd.daemon.telemetry_thread import TelemetryThread
 from softarmd.recording import Recorder
@@ -29,6 +30,10 @@ from softarmd.wire.telemetry import TelemetryPublisher
 
 log = logging.getLogger("softarmd")
 SWITCH_INTERVAL_S = 2e-4
+# With loop.sched_fifo the companion's threads run SCHED_FIFO too, far below the core
+# (loop.priority) and a plant: the mocap frames reach the core through its Zenoh callbacks,
+# which a loaded host otherwise delayed past the 50 ms staleness limit (docs/realtime.md).
+COMPANION_FIFO_PRIORITY = 10
 
 
 class StartupError(RuntimeError):
@@ -106,7 +111,10 @@ class Daemon:
             sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._started = True
         self.core.start()
-        self.rt_notes = self.core.rt_notes
+        self.rt_notes = list(self.core.rt_notes)
+        lc = self.cfg.loop
+        if lc.sched_fifo and not self.core.in_thread and lc.priority > COMPANION_FIFO_PRIORITY:
+            self.rt_notes.append(process_fifo(COMPANION_FIFO_PRIORITY))
         for note in self.rt_notes:
             log.info("real time: %s", note)
         self.notifier.ready()

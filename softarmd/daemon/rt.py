@@ -74,3 +74,20 @@ def apply_realtime(*, sched_fifo: bool, priority: int, cpu: int, mlockall: bool)
         else:
             notes.append("memory locked (mlockall)")
     return notes
+
+
+def process_fifo(priority: int) -> str:
+    """SCHED_FIFO at `priority` for every thread of this process (Zenoh's included; threads
+    started later inherit it from their creator); returns a note."""
+    tids = [int(t) for t in os.listdir("/proc/self/task")]
+    try:
+        for tid in tids:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as e:
+        for tid in tids:  # all or nothing: a half-real-time process is harder to reason about
+            try:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass
+        return f"companion SCHED_FIFO {priority} not permitted ({e}); it runs SCHED_OTHER"
+    return f"companion SCHED_FIFO priority {priority} ({len(tids)} threads)"
