@@ -276,7 +276,9 @@ class CoreLink:
                 fut.set_result(Reply(False, NOT_RUNNING))
 
     def read_tele(self) -> tuple[np.ndarray, ...] | None:
-        b = self._tele_bufs
+        """A consistent copy of the telemetry block in fresh arrays (several companion
+        threads read it: telemetry, status replies, run planning), or None."""
+        b = tuple(np.empty_like(a) for a in self._tele_bufs)
         return b if self.tele.read_into(b) > 0 else None
 
     def stop(self, timeout_s: float = 5.0) -> None:
