@@ -114,7 +114,7 @@ def figures(cycles: dict, mask: np.ndarray) -> dict[str, float]:
         "max_error_cm": float(err.max()) if err.size else math.nan,
         "mean_error_cm": float(err.mean()) if err.size else math.nan,
         "std_error_cm": float(err.std()) if err.size else math.nan,
-        "max_pressure_bar": float(np.nanmax(p)) if p.size else 0.0,
+        "max_commanded_bar": float(np.nanmax(p)) if p.size else 0.0,
         "cycles": len(cycles["cycle"]),
         "missing_cycles": int(np.count_nonzero(np.diff(cycles["cycle"].astype(np.int64)) != 1)),
         "wake_p50_us": float(np.percentile(wake, 50)),
@@ -232,7 +232,7 @@ def run_demo(args: argparse.Namespace) -> int:
           f"{args.payload_g:g} g, {args.plant} plant), Euclidean tip error on the path:")
     print(f"    {'Me [cm]':>8} {'mu_e [cm]':>10} {'sigma_e [cm]':>13} {'p_max [bar]':>12}")
     print(f"    {f['max_error_cm']:8.2f} {f['mean_error_cm']:10.2f} {f['std_error_cm']:13.2f} "
-          f"{f['max_pressure_bar']:12.2f}")
+          f"{f['max_commanded_bar']:12.2f}")
     print(f"  Loop: {f['cycles']} cycles recorded, {f['missing_cycles']} gaps, "
           f"{f['overruns']} overruns; wake-up latency p50 {f['wake_p50_us']:.0f} us, "
           f"p99 {f['wake_p99_us']:.0f} us; work p50 {f['work_p50_us']:.0f} us, "
@@ -241,6 +241,6 @@ def run_demo(args: argparse.Namespace) -> int:
     mcaps = sorted(out.glob("*.mcap"))
     print(f"  MCAP: {', '.join(str(p) for p in mcaps)}")
     print(f"  PNG:  {', '.join(str(p) for p in pngs)}")
-    if f["max_pressure_bar"] > PRESSURE_LIMIT_BAR + 1e-9 or not math.isfinite(f["mean_error_cm"]):
+    if f["max_commanded_bar"] > PRESSURE_LIMIT_BAR + 1e-9 or not math.isfinite(f["mean_error_cm"]):
         rc = 1
     return rc

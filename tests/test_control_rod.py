@@ -31,6 +31,6 @@ def test_ac_on_the_measured_tip_meets_the_rod_circle_target() -> None:
     measured, model = out["measured"], out["model"]
     assert measured["mean_error_cm"] <= 0.3  # issue 11, rod plant, circle
     assert measured["saturated_fraction"] <= 0.05
-    assert measured["max_pressure_bar"] <= PRESSURE_LIMIT_BAR
+    assert measured["max_commanded_bar"] <= PRESSURE_LIMIT_BAR
     # The former law tracks its belief: the PCC tip of the estimate is ~1 cm off the arm's.
     assert model["mean_error_cm"] > 3 * measured["mean_error_cm"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -71,8 +72,8 @@ def test_metrics_match_a_numpy_computation(tmp_path: Path) -> None:
     assert m["mean_error_cm"] == pytest.approx(err.mean(), rel=1e-12)
     assert m["std_error_cm"] == pytest.approx(err.std(), rel=1e-12)
     assert m["rms_error_cm"] == pytest.approx(np.sqrt(np.mean(err**2)), rel=1e-12)
-    assert m["max_pressure_bar"] == pytest.approx(1.19)
-    assert m["max_pressure_cmd_bar"] == pytest.approx(recs["pressure_cmd_bar"][run].max())
+    assert m["max_measured_bar"] == pytest.approx(1.19)
+    assert m["max_commanded_bar"] == pytest.approx(recs["pressure_cmd_bar"][run].max())
     t = recs["t_mono_ns"][run]
     assert m["duration_s"] == pytest.approx((t[-1] - t[0]) / 1e9)
     assert m["missing_cycles"] == 1 and m["recorder_dropped"] == 0
@@ -85,7 +86,7 @@ def test_metrics_match_a_numpy_computation(tmp_path: Path) -> None:
     assert "max_error_cm" in format_metrics(m)
 
     everything = tracking_metrics(read_cycles(tmp_path), only_running=False)
-    assert everything["cycles"] == len(recs) and everything["max_pressure_bar"] == 1.2
+    assert everything["cycles"] == len(recs) and everything["max_measured_bar"] == 1.2
     assert everything["max_error_cm"] > m["max_error_cm"]
 
 
@@ -134,3 +135,21 @@ def test_command_line_prints_metrics_as_json(tmp_path: Path, capsys) -> None:
     assert out["cycles"] == (circle_run()["state"] == RUNNING).sum()
     assert main(["info", str(tmp_path / "nothing")]) == 1
     assert "no recording" in capsys.readouterr().err
+
+
+def test_both_command_lines_print_missing_figures_alike(tmp_path: Path, capsys) -> None:
+    from softarmd.cli.softarm import main as softarm_main
+    from softarmd.recording.__main__ import main
+
+    recs = circle_run()
+    recs["state"] = ARMED  # no RUNNING cycle: the tracking figures have nothing to go on
+    log_dir = record(tmp_path, recs)
+    assert main(["metrics", str(log_dir), "--json"]) == 0
+    out = capsys.readouterr().out
+    assert softarm_main(["metrics", str(log_dir)]) == 0
+    assert capsys.readouterr().out == out
+    m = json.loads(out, parse_constant=lambda c: pytest.fail(f"{c} is not JSON"))
+    assert m["max_error_cm"] is None and m["max_measured_bar"] is None and m["cycles"] == 0
+    assert main(["metrics", str(log_dir)]) == 0
+    text = capsys.readouterr().out
+    assert re.search(r"max_error_cm: n/a$", text, re.M) and "nan" not in text.lower()

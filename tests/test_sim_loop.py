@@ -51,7 +51,7 @@ def test_ac_on_the_slow_circle_within_the_documented_figures(ac_run) -> None:
     assert ac_run.end_state == "ARMED" and ac_run.faults == []
     assert m["mean_error_cm"] <= 0.12, m
     assert m["max_error_cm"] <= 0.25, m
-    assert m["max_pressure_bar"] <= LIMIT_BAR
+    assert m["max_commanded_bar"] <= LIMIT_BAR
     assert m["saturated_fraction"] == 0.0
     # What the loop saw (the mocap tip) is what the plant did, within mocap noise and lag.
     assert abs(m["mean_error_measured_cm"] - m["mean_error_cm"]) < 0.1, m

@@ -70,7 +70,7 @@ def test_ac_meets_the_plant_targets(cells, plant: str, traj: str, speed: str,
     ac = cells[(plant, traj, speed, load_g, "AC")]
     cell = f"{plant} {traj}-{speed} {load_g} g: {ac}"
     assert ac["mean_error_cm"] <= table2.AC_MEAN_MAX_CM[plant][traj], cell
-    assert ac["max_pressure_bar"] <= table2.PRESSURE_MAX_BAR, cell
+    assert ac["max_commanded_bar"] <= table2.PRESSURE_MAX_BAR, cell
     assert ac["saturated_fraction"] <= table2.AC_SATURATED_MAX[plant], cell
     if plant == "rod":
         pcc = cells[("pcc", traj, speed, load_g, "AC")]
@@ -86,7 +86,7 @@ def test_ac_beats_the_other_controllers_on_the_rod(cells, traj: str, speed: str,
         limit = table2.AC_TO_ID_MAX if ctl == "ID" else table2.AC_TO_BASELINE_MAX
         ratio = ac["mean_error_cm"] / other["mean_error_cm"]
         assert ratio <= limit, f"{traj}-{speed} {load_g} g: AC/{ctl} {ratio:.2f}"
-        assert other["max_pressure_bar"] <= table2.PRESSURE_MAX_BAR
+        assert other["max_commanded_bar"] <= table2.PRESSURE_MAX_BAR
 
 
 def test_a_payload_added_mid_path_is_recovered_from_on_the_rod(cells) -> None:
@@ -95,5 +95,5 @@ def test_a_payload_added_mid_path_is_recovered_from_on_the_rod(cells) -> None:
             f"{res['worst_window_cm']:.3f} cm, back within {RECOVERY_FACTOR}x after "
             f"{res['recovered_s']:.1f} s")
     assert res["windows"] >= RECOVERY_S / WINDOW_S, text
-    assert res["max_pressure_bar"] <= table2.PRESSURE_MAX_BAR, text
+    assert res["max_commanded_bar"] <= table2.PRESSURE_MAX_BAR, text
     assert res["recovered_s"] <= RECOVERY_S, text

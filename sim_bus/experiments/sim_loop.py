@@ -263,7 +263,7 @@ class RunLog:
         sat = 0.0 if self.saturated is None else float(self.saturated[sel].mean())
         out = {"max_error_cm": float(err.max()), "mean_error_cm": float(err.mean()),
                "std_error_cm": float(err.std()),
-               "max_pressure_bar": float(self.p_cmd.max()), "saturated_fraction": sat}
+               "max_commanded_bar": float(self.p_cmd.max()), "saturated_fraction": sat}
         if self.x_meas is not None:
             meas = np.linalg.norm(self.x_meas[sel] - self.x_d[sel], axis=1) * 100.0
             out["mean_error_measured_cm"] = float(np.nanmean(meas))

@@ -96,7 +96,7 @@ def format_table(rows: list[dict]) -> str:
         lo, hi = by.get((traj, ctl, load, "low")), by.get((traj, ctl, load, "high"))
         if not (lo and hi):
             continue
-        p_max = max(lo["max_pressure_bar"], hi["max_pressure_bar"])
+        p_max = max(lo["max_commanded_bar"], hi["max_commanded_bar"])
         sat = max(lo["saturated_fraction"], hi["saturated_fraction"])
         lines.append(
             f"{traj:6} {ctl:4} {load:4d} | {lo['max_error_cm']:8.2f} {lo['mean_error_cm']:6.2f} "
@@ -139,8 +139,8 @@ def check_targets(rows: list[dict], plant: str = "pcc",
             if ratio > limit:
                 bad.append(f"{cell}: AC/{ctl} mean error {ratio:.2f} > {limit}")
     for r in rows:
-        if r["max_pressure_bar"] > PRESSURE_MAX_BAR + 1e-9:
-            bad.append(f"{' '.join(str(v) for v in _key(r))}: {r['max_pressure_bar']:.3f} bar "
+        if r["max_commanded_bar"] > PRESSURE_MAX_BAR + 1e-9:
+            bad.append(f"{' '.join(str(v) for v in _key(r))}: {r['max_commanded_bar']:.3f} bar "
                        f"> {PRESSURE_MAX_BAR} bar")
     worst = "; ".join(f"worst AC/{c} ratio {max(v):.3f}" for c, v in ratios.items() if v)
     summary = f"targets ({plant}): {'all met' if not bad else f'{len(bad)} missed'}; {worst}"

@@ -11,7 +11,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -48,10 +47,9 @@ def _plot(args: argparse.Namespace) -> int:
 
 def _metrics(args: argparse.Namespace) -> int:
     from softarmd.recording import read_cycles
-    from softarmd.recording.metrics import tracking_metrics
+    from softarmd.recording.metrics import metrics_json, tracking_metrics
 
-    m = tracking_metrics(read_cycles(args.log))
-    print(json.dumps(m, indent=1, default=str))
+    print(metrics_json(tracking_metrics(read_cycles(args.log))))
     return 0
 
 

@@ -1,11 +1,12 @@
 """Command line for recorded logs.
 
-    python -m softarmd.recording metrics PATH [--all]   Table II figures (RUNNING cycles)
-    python -m softarmd.recording plot PATH OUT_DIR       PNG figures
-    python -m softarmd.recording events PATH             events, one per line
-    python -m softarmd.recording info PATH               files, cycles, layout, truncation
+    python -m softarmd.recording metrics PATH [--all] [--json]  Table II figures (RUNNING cycles)
+    python -m softarmd.recording plot PATH OUT_DIR              PNG figures
+    python -m softarmd.recording events PATH                    events, one per line
+    python -m softarmd.recording info PATH                      files, cycles, layout, truncation
 
-PATH is one .mcap file or a directory of rotated files.
+PATH is one .mcap file or a directory of rotated files. A figure with no cycles to compute it
+from prints as n/a (null with --json, as in `softarm metrics`).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from softarmd.recording.metrics import format_metrics, tracking_metrics
+from softarmd.recording.metrics import format_metrics, metrics_json, tracking_metrics
 from softarmd.recording.reader import read_log
 
 
@@ -42,11 +43,7 @@ def main(argv: list[str] | None = None) -> int:
         log = read_log(args.path)
         if args.cmd == "metrics":
             res = tracking_metrics(log.cycles, only_running=not args.all)
-            if args.json:  # strict JSON: NaN (no such cycles) becomes null
-                res = {k: None if v != v else v for k, v in res.items()}
-                print(json.dumps(res, indent=2))
-            else:
-                print(format_metrics(res))
+            print(metrics_json(res) if args.json else format_metrics(res))
         elif args.cmd == "events":
             for e in log.events:
                 print(f"{e['t_mono_ns']} {e['kind']:>10}  {e['message']}  {json.dumps(e['data'])}")

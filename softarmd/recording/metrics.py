@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -30,6 +31,10 @@ def tracking_metrics(
 ) -> dict[str, float | int | list[str]]:
     """Tip-error and pressure figures over the selected cycles.
 
+    A figure with no cycles to compute it from is NaN (`metrics_json` writes it as null,
+    `format_metrics` as n/a). Pressures are the highest measured and commanded chamber
+    pressure [bar gauge].
+
     Error is the Euclidean distance |x - x_d| in cm over cycles where both are finite; std is
     the population std (ddof=0). `only_running` keeps cycles whose lifecycle state is
     `running_state`. Drop and overrun counts are deltas of the cumulative counters between the
@@ -53,8 +58,8 @@ def tracking_metrics(
         "mean_error_cm": math.nan,
         "std_error_cm": math.nan,
         "rms_error_cm": math.nan,
-        "max_pressure_bar": math.nan,
-        "max_pressure_cmd_bar": math.nan,
+        "max_measured_bar": math.nan,
+        "max_commanded_bar": math.nan,
         "missing_cycles": 0,
         "recorder_dropped": 0,
         "overruns": 0,
@@ -83,8 +88,8 @@ def tracking_metrics(
             rms_error_cm=float(np.sqrt(np.mean(err**2))),
         )
     for key, col in (
-        ("max_pressure_bar", "pressure_meas_bar"),
-        ("max_pressure_cmd_bar", "pressure_cmd_bar"),
+        ("max_measured_bar", "pressure_meas_bar"),
+        ("max_commanded_bar", "pressure_cmd_bar"),
     ):
         if col in cycles:
             p = cycles[col][idx]
@@ -110,8 +115,17 @@ def tracking_metrics(
 
 
 def format_metrics(m: dict) -> str:
-    """One line per figure, for terminals and reports."""
+    """One line per figure, for terminals and reports; NaN (nothing to compute from) is n/a."""
     lines = []
     for k, v in m.items():
-        lines.append(f"{k:>22}: {v:.4g}" if isinstance(v, float) else f"{k:>22}: {v}")
+        if isinstance(v, float):
+            v = f"{v:.4g}" if math.isfinite(v) else "n/a"
+        lines.append(f"{k:>22}: {v}")
     return "\n".join(lines)
+
+
+def metrics_json(m: dict) -> str:
+    """Strict JSON of a tracking_metrics() result: NaN (nothing to compute from) is null."""
+    clean = {k: None if isinstance(v, float) and not math.isfinite(v) else v
+             for k, v in m.items()}
+    return json.dumps(clean, indent=2, allow_nan=False)

@@ -94,10 +94,10 @@ def tracks_like_the_offline_simulation(rig: Rig, th: Thresholds) -> list[str]:
                       f"{m['rms_error_cm']:.2f} max {m['max_error_cm']:.2f} cm over "
                       f"{m['cycles']} cycles, offline mean {ref['mean_error_cm']:.2f} rms "
                       f"{ref_rms:.2f} max {ref['max_error_cm']:.2f} cm; p_max "
-                      f"{m['max_pressure_cmd_bar']:.2f} bar, missing cycles "
+                      f"{m['max_commanded_bar']:.2f} bar, missing cycles "
                       f"{m['missing_cycles']}, overruns {m['overruns']}")
         assert m["missing_cycles"] == 0, report[-1]
-        assert m["max_pressure_cmd_bar"] <= 1.2, report[-1]
+        assert m["max_commanded_bar"] <= 1.2, report[-1]
         # Mean and RMS: the maximum is one cycle's worth, a scheduling hiccup of the host
         # (1.5 cm for 0.14 cm offline seen in-process), so it is reported, not compared.
         assert th.same_order(m["mean_error_cm"], ref["mean_error_cm"]), report[-1]
