@@ -60,6 +60,7 @@ def synthetic(layout: CycleLayout, n: int, seed: int = 0) -> np.ndarray:
     recs["body_quat_xyzw"] = q / np.linalg.norm(q, axis=2, keepdims=True)
     recs["pressure_cmd_bar"] = rng.uniform(0, 1.2, (n, layout.n_chambers))
     recs["pressure_meas_bar"] = rng.uniform(0, 1.2, (n, layout.n_chambers))
+    recs["preview_s"] = rng.uniform(0, 0.1, n)
     recs["fault_mask"] = rng.integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32)
     recs["controller"] = rng.integers(0, len(layout.controller_names), n)
     recs["state"] = rng.integers(0, len(layout.state_names), n)
@@ -397,6 +398,19 @@ def test_events_are_their_own_channel_and_survive_odd_data(tmp_path: Path) -> No
                 d = json.loads(msg.data)
                 levels[d["message"]] = d["level"]
     assert levels["[fault] tip pose lost"] == 4 and levels["[state] IDLE -> ARMED"] == 2
+
+
+def test_the_preview_horizon_is_a_cycle_field_nan_when_not_filled(tmp_path: Path) -> None:
+    with Recorder(tmp_path, LAYOUT) as rec:
+        for i, h in enumerate((0.02, 0.037, None)):
+            s = rec.slot()
+            s["cycle"] = i
+            if h is not None:
+                s["preview_s"] = h
+            rec.commit()
+    c = read_cycles(tmp_path)
+    assert c["preview_s"][:2].tolist() == [0.02, 0.037] and np.isnan(c["preview_s"][2])
+    assert "float64 preview_s  # " in cycle_schema(LAYOUT)
 
 
 def test_event_queue_is_bounded(tmp_path: Path) -> None:

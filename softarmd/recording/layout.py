@@ -45,6 +45,7 @@ _FIELDS: tuple[tuple[str, str, str, str, str], ...] = (
     ("a_hat", "<f8", "coeffs", "float64", "adapted dynamic coefficients"),
     ("b_hat", "<f8", "q", "float64", "adapted disturbance bounds"),
     ("s", "<f8", "q", "float64", "sliding variable"),
+    ("preview_s", "<f8", "", "float64", "preview horizon the controller used (adapted by AC) [s]"),
     ("fault_mask", "<u4", "", "uint32", "fault bitmask"),
     ("controller", "<u1", "", "uint8", "controller code, see CONTROLLER_* constants"),
     ("state", "<u1", "", "uint8", "lifecycle state code, see STATE_* constants"),
