@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     can_id = ids.setpoint[0]
     msg_def = db.get_message_by_name(protocol.SETPOINT_NAME.format(0))
     seed = data_id_seed(can_id)
-    enc = SetpointEncoder(1.2)
+    enc = SetpointEncoder(protocol.PRESSURE_LIMIT_BAR)
     values = [0.31, 0.72, 1.05, 0.0, 0.44, 1.19]
     buf = bytearray(8)
     msg = can.Message(arbitration_id=can_id, is_extended_id=False, data=bytearray(8))

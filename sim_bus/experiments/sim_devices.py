@@ -29,7 +29,7 @@ class SimValves:
     """The manifold node and its chambers, as the loop's valve driver reports them."""
 
     def __init__(self, n_chambers: int, *, period_s: float, tau_s: float = 0.03,
-                 dead_time_s: float = 0.01, limit_bar: float = 1.2,
+                 dead_time_s: float = 0.01, limit_bar: float = protocol.PRESSURE_LIMIT_BAR,
                  watchdog_s: float = NODE_WATCHDOG_S) -> None:
         lay = protocol.layout()
         self.n = n_chambers
