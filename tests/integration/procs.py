@@ -36,6 +36,7 @@ from typing import Any
 
 import can
 import numpy as np
+import tomli_w
 
 from drivers import protocol
 from drivers.crc8 import frame_crc
@@ -166,10 +167,10 @@ def daemon_config(*, channel: str, listen: str, prefix: str, record_dir: Path,
 
 def sim_config_toml(timing: RigTiming, *, seed: int = 1) -> str:
     """The plant's own settings (node watchdog, step) for the rig."""
-    return (f"[node]\nwatchdog_s = {timing.node_watchdog_s!r}\n\n"
-            f"[timing]\nstep_s = {timing.plant_step_s!r}\n"
-            f"max_catchup_s = {timing.plant_max_catchup_s!r}\n\n"
-            f"[mocap]\nseed = {seed}\n")
+    return tomli_w.dumps({
+        "node": {"watchdog_s": timing.node_watchdog_s},
+        "timing": {"step_s": timing.plant_step_s, "max_catchup_s": timing.plant_max_catchup_s},
+        "mocap": {"seed": seed}})
 
 
 def log_root(default: Path) -> Path:
