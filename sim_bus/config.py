@@ -3,162 +3,154 @@
 The arm, the CAN channel and node id, the Zenoh key prefix and the base pose come from the
 daemon's TOML (`softarmd.daemon.config`), so the plant and the daemon agree on them by
 construction. What only the plant has (true payload, mocap quality, valve dynamics, node
-watchdog, step size, scheduled faults, its own Zenoh endpoints) is in an optional sim TOML:
-
-    payload_kg = 0.025            # true tip payload; default: the daemon's arm.payload_kg
-    mismatch = true               # true parameters (sim_bus.plant.truth) instead of nominal
-    plant = "pcc"                 # arm model: "pcc" (the PCC Lagrangian) or "rod" (elastic rods)
-    [mocap]                       # rate_hz, latency_s, position_noise_m, rotation_noise_rad,
-                                  # dropout_prob, seed
-    [valves]                      # tau_s, dead_time_s, supply_bar
-    [node]                        # watchdog_s, limit_bar
-    [timing]                      # step_s, max_catchup_s
-    [zenoh]                       # config, connect, listen, mode (prefix: the daemon's)
-    [[faults]]                    # at_s = 2.0, fault = "payload", kg = 0.025 (fault fields)
-
-Every problem raises ConfigError naming the field (``mocap.rate_hz: must be in (0, 1000]``).
+watchdog, step size, scheduled faults, its own Zenoh endpoints) is in an optional sim TOML
+(docs/sim_bus.md shows one). Its tables are the daemon config's kind: every problem of a file
+is reported in one ConfigError naming the field (``mocap.rate_hz: must be > 0, got 0``).
 """
 
-from __future__ import annotations
-
-import tomllib
-from dataclasses import dataclass, field, fields, replace
+import dataclasses
+from collections.abc import Iterable, Mapping
+from dataclasses import field, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
+
+from pydantic import AfterValidator, BeforeValidator, Field, PlainValidator, model_validator
 
 from drivers.protocol import DEFAULT_WATCHDOG_S, PRESSURE_LIMIT_BAR
-from sim_bus.faults import FaultCommand, Status, fault_from_fields, is_number
+from sim_bus.faults import FAULT_TYPES, MAX_PAYLOAD_KG, Status, fault_from_fields
 from sim_bus.plant import PLANT_KINDS
 from sim_bus.plant.mocap import MocapConfig
-from softarmd.daemon.config import ArmConfig, CanConfig, ConfigError, DaemonConfig, ZenohConfig
+from softarmd.daemon.config import (
+    ArmConfig,
+    CanConfig,
+    ConfigError,
+    DaemonConfig,
+    Flag,
+    Integer,
+    Table,
+    ZenohConfig,
+    invalid,
+    number,
+    one_of,
+    read_toml,
+    show,
+    table,
+    validate,
+    zenoh_problems,
+)
 
-MAX_PAYLOAD_KG = 1.0
 # Daemon listen addresses that mean "every interface": the plant connects over loopback.
 _WILDCARD_HOSTS = {"0.0.0.0": "127.0.0.1", "[::]": "[::1]"}
 
 
-def _number(value: Any, path: str, lo: float, hi: float, *, lo_open: bool = False) -> float:
-    if not is_number(value):
-        raise ConfigError(f"{path}: expected a finite number, got {value!r}")
-    if (value <= lo if lo_open else value < lo) or value > hi:
-        raise ConfigError(f"{path}: must be in {'(' if lo_open else '['}{lo:g}, {hi:g}], "
-                          f"got {value!r}")
-    return float(value)
+@table("valves")
+class ValveSettings(Table):
+    tau_s: number(gt=0, le=10) = 0.03  # first-order lag of a proportional valve + chamber
+    dead_time_s: number(ge=0, le=1) = 0.01
+    supply_bar: number(gt=0, le=10) = 2.0  # no chamber can exceed the supply, whatever it is told
 
 
-@dataclass(frozen=True)
-class ValveSettings:
-    tau_s: float = 0.03  # first-order lag of a proportional valve + chamber
-    dead_time_s: float = 0.01
-    supply_bar: float = 2.0  # no chamber can exceed the supply, whatever it is told
-
-    def __post_init__(self) -> None:
-        _number(self.tau_s, "valves.tau_s", 0, 10, lo_open=True)
-        _number(self.dead_time_s, "valves.dead_time_s", 0, 1)
-        _number(self.supply_bar, "valves.supply_bar", 0, 10, lo_open=True)
+@table("node")
+class NodeSettings(Table):
+    watchdog_s: number(gt=0, le=10) = DEFAULT_WATCHDOG_S
+    # The node's own limit (firmware configuration).
+    limit_bar: number(ge=0, le=PRESSURE_LIMIT_BAR) = PRESSURE_LIMIT_BAR
 
 
-@dataclass(frozen=True)
-class NodeSettings:
-    watchdog_s: float = DEFAULT_WATCHDOG_S
-    limit_bar: float = PRESSURE_LIMIT_BAR  # the node's own limit (firmware configuration)
-
-    def __post_init__(self) -> None:
-        _number(self.watchdog_s, "node.watchdog_s", 0, 10, lo_open=True)
-        _number(self.limit_bar, "node.limit_bar", 0, PRESSURE_LIMIT_BAR)
-
-
-@dataclass(frozen=True)
-class TimingSettings:
-    step_s: float = 0.001  # plant step: valve node + valves + one RK4 step
+@table("timing")
+class TimingSettings(Table):
+    step_s: number(ge=1e-4, le=0.01) = 0.001  # plant step: valve node + valves + one RK4 step
     # Later than this behind its deadlines, the plant skips ahead instead of catching up
     # (a suspended process must not replay seconds of simulation in a burst).
-    max_catchup_s: float = 0.2
+    max_catchup_s: number(gt=0, le=10) = 0.2
 
-    def __post_init__(self) -> None:
-        _number(self.step_s, "timing.step_s", 1e-4, 0.01)
-        _number(self.max_catchup_s, "timing.max_catchup_s", 0, 10, lo_open=True)
+    def _rules(self) -> Iterable[tuple[str, str]]:
         if self.max_catchup_s < self.step_s:
-            raise ConfigError(f"timing.max_catchup_s: must be >= timing.step_s "
-                              f"({self.step_s:g}), got {self.max_catchup_s!r}")
+            yield "max_catchup_s", (f"must be >= timing.step_s ({self.step_s:g}), got "
+                                    f"{show(self.max_catchup_s)}")
 
 
-@dataclass(frozen=True)
-class ScheduledFault:
+@table("mocap")
+class MocapSettings(MocapConfig, Table):
+    """sim_bus.plant's MocapConfig (its defaults), bounded."""
+
+    rate_hz: number(gt=0, le=1000) = MocapConfig.rate_hz
+    latency_s: number(ge=0, le=1) = MocapConfig.latency_s
+    position_noise_m: number(ge=0, le=0.1) = MocapConfig.position_noise_m
+    rotation_noise_rad: number(ge=0, le=0.5) = MocapConfig.rotation_noise_rad
+    dropout_prob: number(ge=0, le=1) = MocapConfig.dropout_prob
+    seed: Annotated[Integer, Field(ge=0)] = MocapConfig.seed
+
+
+def _mocap_settings(raw: Any) -> Any:
+    # A plain MocapConfig built in code is checked like a [mocap] table.
+    if isinstance(raw, MocapConfig) and not isinstance(raw, MocapSettings):
+        return dataclasses.asdict(raw)
+    return raw
+
+
+def _fault_command(raw: Any) -> Any:
+    if not isinstance(raw, tuple(FAULT_TYPES.values())) or isinstance(raw, Status):
+        invalid(f"must be a fault command, got {raw!r}")
+    return raw
+
+
+@table("faults[]")
+class ScheduledFault(Table):
     """A fault applied once the plant has run ``at_s`` seconds."""
 
-    at_s: float
-    fault: FaultCommand
+    at_s: number(ge=0, le=1e6)
+    fault: Annotated[Any, PlainValidator(_fault_command)]
 
-    def __post_init__(self) -> None:
-        _number(self.at_s, "faults[].at_s", 0, 1e6)
-        if isinstance(self.fault, Status) or not hasattr(self.fault, "name"):
-            raise ConfigError(f"faults[].fault: must be a fault command, got {self.fault!r}")
+    @model_validator(mode="before")
+    @classmethod
+    def _from_toml(cls, raw: Any) -> Any:
+        # A [[faults]] table: at_s, the fault's name and that fault's own fields.
+        if not isinstance(raw, Mapping) or not isinstance(raw.get("fault", ""), str):
+            return raw
+        fault_fields = dict(raw)
+        at_s, name = fault_fields.pop("at_s", None), fault_fields.pop("fault", None)
+        if at_s is None or name is None:
+            invalid("needs at_s and fault")
+        try:
+            cmd = fault_from_fields(name, fault_fields)
+        except (ValueError, TypeError) as e:
+            invalid(str(e))
+        if isinstance(cmd, Status):
+            invalid("'status' changes nothing; schedule a fault")
+        return {"at_s": at_s, "fault": cmd}
 
 
-def _check_mocap(m: MocapConfig) -> None:
-    if not isinstance(m, MocapConfig):
-        raise ConfigError(f"mocap: expected MocapConfig, got {type(m).__name__}")
-    _number(m.rate_hz, "mocap.rate_hz", 0, 1000, lo_open=True)
-    _number(m.latency_s, "mocap.latency_s", 0, 1)
-    _number(m.position_noise_m, "mocap.position_noise_m", 0, 0.1)
-    _number(m.rotation_noise_rad, "mocap.rotation_noise_rad", 0, 0.5)
-    _number(m.dropout_prob, "mocap.dropout_prob", 0, 1)
-    if type(m.seed) is not int or m.seed < 0:
-        raise ConfigError(f"mocap.seed: expected an integer >= 0, got {m.seed!r}")
-
-
-@dataclass(frozen=True)
-class SimConfig:
+@table()
+class SimConfig(Table):
     arm: ArmConfig = field(default_factory=ArmConfig)
     can: CanConfig = field(default_factory=CanConfig)
     # The plant's own session: a peer that connects to the daemon (never its listen port).
     zenoh: ZenohConfig = field(default_factory=lambda: ZenohConfig(
         listen=(), connect=("tcp/127.0.0.1:7447",)))
-    payload_kg: float | None = None  # true payload; None = arm.payload_kg
-    mismatch: bool = True
-    plant: str = "pcc"  # arm model, one of sim_bus.plant.PLANT_KINDS
-    mocap: MocapConfig = field(default_factory=MocapConfig)
+    payload_kg: number(ge=0, le=MAX_PAYLOAD_KG) | None = None  # true payload; None: arm's
+    mismatch: Flag = True
+    plant: one_of(PLANT_KINDS) = "pcc"  # arm model
+    mocap: Annotated[MocapSettings, BeforeValidator(_mocap_settings)] = field(
+        default_factory=MocapSettings)
     valves: ValveSettings = field(default_factory=ValveSettings)
     node: NodeSettings = field(default_factory=NodeSettings)
     timing: TimingSettings = field(default_factory=TimingSettings)
-    faults: tuple[ScheduledFault, ...] = ()
+    faults: Annotated[tuple[ScheduledFault, ...], Field(max_length=1000),
+                      AfterValidator(lambda fs: tuple(sorted(fs, key=lambda f: f.at_s)))] = ()
 
-    def __post_init__(self) -> None:
-        for name, cls in (("arm", ArmConfig), ("can", CanConfig), ("zenoh", ZenohConfig),
-                          ("valves", ValveSettings), ("node", NodeSettings),
-                          ("timing", TimingSettings)):
-            if not isinstance(getattr(self, name), cls):
-                raise ConfigError(f"{name}: expected {cls.__name__}, got "
-                                  f"{type(getattr(self, name)).__name__}")
-        _check_mocap(self.mocap)
-        if self.payload_kg is not None:
-            _number(self.payload_kg, "payload_kg", 0, MAX_PAYLOAD_KG)
-        elif self.arm.payload_kg > MAX_PAYLOAD_KG:
-            raise ConfigError(f"arm.payload_kg: the plant models at most {MAX_PAYLOAD_KG:g} kg, "
-                              f"got {self.arm.payload_kg!r}")
-        if type(self.mismatch) is not bool:
-            raise ConfigError(f"mismatch: expected true or false, got {self.mismatch!r}")
-        if self.plant not in PLANT_KINDS:
-            raise ConfigError(f"plant: must be one of {', '.join(PLANT_KINDS)}, got "
-                              f"{self.plant!r}")
-        if not self.zenoh.connect and not self.zenoh.listen:
-            raise ConfigError("zenoh: connect and listen are both empty: with multicast "
-                              "scouting off nothing could reach the plant")
-        if self.zenoh.mode == "client" and not self.zenoh.connect:
-            raise ConfigError("zenoh.connect: mode 'client' needs an endpoint to connect to")
-        faults = tuple(self.faults)
-        for f in faults:
-            if not isinstance(f, ScheduledFault):
-                raise ConfigError(f"faults: expected ScheduledFault entries, got {f!r}")
-        object.__setattr__(self, "faults", tuple(sorted(faults, key=lambda f: f.at_s)))
+    def _rules(self) -> Iterable[tuple[str, str]]:
+        if self.payload_kg is None and self.arm.payload_kg > MAX_PAYLOAD_KG:
+            yield "arm.payload_kg", (f"the plant models at most {MAX_PAYLOAD_KG:g} kg, got "
+                                     f"{show(self.arm.payload_kg)}")
+        yield from zenoh_problems(self.zenoh)
 
     @property
     def true_payload_kg(self) -> float:
         return self.arm.payload_kg if self.payload_kg is None else self.payload_kg
 
     @classmethod
-    def from_daemon(cls, daemon: DaemonConfig, **overrides: Any) -> SimConfig:
+    def from_daemon(cls, daemon: DaemonConfig, **overrides: Any) -> "SimConfig":
         """The plant for `daemon`: same arm, CAN channel, node id, prefix and base pose.
 
         Zenoh: a peer connecting to the daemon's connect endpoints (its router) or, if it
@@ -188,81 +180,29 @@ def _reachable(endpoint: str) -> str:
     return f"{proto}/{_WILDCARD_HOSTS.get(host, host)}{sep}{rest}" if sep else endpoint
 
 
-# ---- the sim TOML -------------------------------------------------------------------------
-
-_SECTIONS = {"mocap": MocapConfig, "valves": ValveSettings, "node": NodeSettings,
-             "timing": TimingSettings}
-_TOP_KEYS = ("payload_kg", "mismatch", "plant", *_SECTIONS, "zenoh", "faults")
-
-
-def _table(raw: Any, path: str) -> dict[str, Any]:
-    if not isinstance(raw, dict):
-        raise ConfigError(f"{path}: expected a table, got {raw!r}")
-    return raw
-
-
-def _section(cls: type, raw: Any, path: str, base: Any = None) -> Any:
-    raw = _table(raw, path)
-    known = [f.name for f in fields(cls)]
-    unknown = [k for k in raw if k not in known]
-    if unknown:
-        raise ConfigError(f"{path}.{unknown[0]}: unknown key (expected one of: "
-                          f"{', '.join(known)})")
-    try:
-        obj = replace(base, **raw) if base is not None else cls(**raw)
-    except ConfigError as e:
-        # Daemon sections name their fields without the sim file's context: add it.
-        raise ConfigError([m if m.startswith(path) else f"{path}: {m}"
-                           for m in e.errors]) from None
-    if cls is MocapConfig:
-        _check_mocap(obj)
-    return obj
-
-
-def parse_sim(data: dict[str, Any], daemon: DaemonConfig) -> SimConfig:
+def parse_sim(data: Mapping[str, Any], daemon: DaemonConfig) -> SimConfig:
     """SimConfig from a parsed sim TOML table and the daemon's config."""
-    data = _table(data, "sim configuration")
-    unknown = [k for k in data if k not in _TOP_KEYS]
-    if unknown:
-        raise ConfigError(f"{unknown[0]}: unknown key (expected one of: {', '.join(_TOP_KEYS)})")
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"sim configuration: expected a table, got {show(data)}")
     base = SimConfig.from_daemon(daemon)
-    kwargs: dict[str, Any] = {}
-    for name in ("payload_kg", "mismatch", "plant"):
-        if name in data:
-            kwargs[name] = data[name]
-    for name, cls in _SECTIONS.items():
-        if name in data:
-            kwargs[name] = _section(cls, data[name], name)
-    if "zenoh" in data:
-        z = dict(_table(data["zenoh"], "zenoh"))
-        if "prefix" in z:
-            raise ConfigError("zenoh.prefix: comes from the daemon's configuration (both must "
-                              "use the same keys)")
-        kwargs["zenoh"] = _section(ZenohConfig, z, "zenoh", base.zenoh)
-    if "faults" in data:
-        items = data["faults"]
-        if not isinstance(items, list) or len(items) > 1000:
-            raise ConfigError("faults: expected an array of up to 1000 tables "
-                              "([[faults]] at_s = ..., fault = ..., fields)")
-        sched = []
-        for i, item in enumerate(items):
-            item = dict(_table(item, f"faults[{i}]"))
-            at_s, name = item.pop("at_s", None), item.pop("fault", None)
-            try:
-                if at_s is None or name is None:
-                    raise ValueError("needs at_s and fault")
-                _number(at_s, "at_s", 0, 1e6)
-                cmd = fault_from_fields(name, item)
-                if isinstance(cmd, Status):
-                    raise ValueError("'status' changes nothing; schedule a fault")
-            except (ValueError, TypeError) as e:
-                raise ConfigError(f"faults[{i}]: {e}") from None
-            sched.append(ScheduledFault(float(at_s), cmd))
-        kwargs["faults"] = tuple(sched)
+    # What both processes must agree on is the daemon's, never the sim file's.
+    refused = [key for key in ("arm", "can") if key in data]
+    zenoh = data.get("zenoh")
+    if isinstance(zenoh, Mapping) and "prefix" in zenoh:
+        refused.append("zenoh.prefix")
+    refused = [f"{key}: comes from the daemon's configuration (both must use the same keys)"
+               for key in refused]
+    merged: dict[str, Any] = {"zenoh": base.zenoh, **data, "arm": base.arm, "can": base.can}
+    if isinstance(zenoh, Mapping):
+        merged["zenoh"] = {**base.zenoh.to_dict(), **{k: v for k, v in zenoh.items()
+                                                      if k != "prefix"}}
     try:
-        return replace(base, **kwargs)
-    except TypeError as e:
-        raise ConfigError(str(e)) from None
+        cfg: SimConfig = validate(SimConfig, merged, what="sim configuration")
+    except ConfigError as e:
+        raise ConfigError([*refused, *e.errors]) from None
+    if refused:
+        raise ConfigError(refused)
+    return cfg
 
 
 def load_sim_config(daemon: DaemonConfig, path: Path | None = None) -> SimConfig:
@@ -273,14 +213,7 @@ def load_sim_config(daemon: DaemonConfig, path: Path | None = None) -> SimConfig
     if path is None:
         return SimConfig.from_daemon(daemon)
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_bytes().decode("utf-8"))
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read: {e.strerror or e}", str(path)) from None
-    except UnicodeDecodeError as e:
-        raise ConfigError(f"{path}: not UTF-8 text (byte {e.start})", str(path)) from None
-    except ValueError as e:
-        raise ConfigError(f"{path}: TOML syntax error: {e}", str(path)) from None
+    data = read_toml(path)
     try:
         cfg = parse_sim(data, daemon)
     except ConfigError as e:

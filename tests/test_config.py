@@ -234,8 +234,8 @@ BOUND_CASES = [
     ("controller.ac.alpha", 0.5, "must be > 0.5"),
     ("controller.ac.K_D", -0.1, "must be >= 0"),
     ("controller.ac.Gamma", 0, "must be > 0"),
-    ("controller.ac.Gamma", [], "needs 1-256 entries"),
-    ("controller.ac.Gamma", ["a"], "expected a number"),
+    ("controller.ac.Gamma", [], GAMMA_LIST_REFUSAL),
+    ("controller.ac.Gamma", ["a"], GAMMA_LIST_REFUSAL),
     ("controller.ac.Psi", -1, "must be >= 0"),
     ("controller.ac.boundary_layer", 0, "must be > 0"),
     ("controller.ac.b_hat_max", -0.5, "must be >= 0"),
@@ -258,7 +258,7 @@ BOUND_CASES = [
     ("arm.base_to_world.quaternion_wxyz", [0, 0, 0, 0], "norm 0"),
     ("arm.base_to_world.quaternion_wxyz", [1, 0, 0], "4 numbers [w, x, y, z], got 3 entries"),
     ("arm.base_to_world.position", [0, 0], "3 numbers"),
-    ("arm.segments", "two", "expected an array of tables"),
+    ("arm.segments", "two", "expected an array, got string 'two'"),
 ]
 
 
@@ -279,7 +279,6 @@ def test_the_example_error_reads_exactly() -> None:
     ("arm.base_to_world.position", [0, "a", 0], "arm.base_to_world.position[1]: expected a num"),
     ("arm.base_to_world.quaternion_wxyz", [1, 0, math.nan, 0],
      "arm.base_to_world.quaternion_wxyz[2]: must be a finite number"),
-    ("controller.ac.Gamma", [1.0, -1.0], "controller.ac.Gamma[1]: must be > 0, got -1.0"),
     ("zenoh.connect", ["tcp/127.0.0.1:7447", "nope"], "zenoh.connect[1]: must look like"),
 ])
 def test_array_errors_name_the_entry(path: str, value: Any, expected: str) -> None:
@@ -446,8 +445,9 @@ def test_direct_construction_is_validated() -> None:
         dataclasses.replace(LoopConfig(), rate_hz=-3)
     with pytest.raises(ConfigError, match=r"telemetry\.rate_hz: must be <= loop\.rate_hz"):
         DaemonConfig(telemetry=TelemetryConfig(rate_hz=600.0))
-    with pytest.raises(ConfigError, match=r"arm: expected ArmConfig"):
-        DaemonConfig(arm={"name": "x"})  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=r"^arm: expected a table, got integer 5$"):
+        DaemonConfig(arm=5)  # type: ignore[arg-type]
+    assert DaemonConfig(arm={"name": "x"}).arm == ArmConfig(name="x")  # type: ignore[arg-type]
     pose = BaseToWorldConfig(position=[1, 2, 3])  # type: ignore[arg-type]
     assert pose.position == (1.0, 2.0, 3.0) and hash(pose) == hash(pose)
     assert ArmConfig().params().n == 2

@@ -620,15 +620,15 @@ def test_plant_from_a_daemon_config_uses_its_base_pose_and_channel() -> None:
 
 
 @pytest.mark.parametrize(("change", "match"), [
-    ({"mocap": MocapConfig(rate_hz=0.0)}, r"mocap.rate_hz: must be in \(0, 1000\]"),
-    ({"mocap": MocapConfig(dropout_prob=1.5)}, "mocap.dropout_prob"),
-    ({"mocap": MocapConfig(seed=-1)}, "mocap.seed"),
-    ({"payload_kg": 2.0}, r"payload_kg: must be in \[0, 1\]"),
-    ({"payload_kg": math.nan}, "payload_kg: expected a finite number"),
+    ({"mocap": MocapConfig(rate_hz=0.0)}, r"^mocap\.rate_hz: must be > 0, got 0\.0$"),
+    ({"mocap": MocapConfig(dropout_prob=1.5)}, r"mocap\.dropout_prob: must be <= 1, got 1\.5"),
+    ({"mocap": MocapConfig(seed=-1)}, r"mocap\.seed: must be >= 0, got -1"),
+    ({"payload_kg": 2.0}, r"^payload_kg: must be <= 1, got 2\.0$"),
+    ({"payload_kg": math.nan}, "payload_kg: must be a finite number"),
     ({"mismatch": "yes"}, "mismatch: expected true or false"),
-    ({"plant": "cosserat"}, "plant: must be one of pcc, rod"),
-    ({"zenoh": ZenohConfig(connect=(), listen=())}, "connect and listen are both empty"),
-    ({"faults": ("payload",)}, "expected ScheduledFault"),
+    ({"plant": "cosserat"}, "plant: must be one of 'pcc', 'rod', got 'cosserat'"),
+    ({"zenoh": ZenohConfig(connect=(), listen=())}, "zenoh.listen: zenoh.connect is empty too"),
+    ({"faults": ("payload",)}, r"faults\[0\]: expected a table, got string 'payload'"),
 ])
 def test_sim_config_refuses_bad_values(change: dict, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
@@ -638,13 +638,13 @@ def test_sim_config_refuses_bad_values(change: dict, match: str) -> None:
 def test_sim_config_sections_refuse_bad_values() -> None:
     from sim_bus.config import NodeSettings, TimingSettings, ValveSettings
 
-    with pytest.raises(ConfigError, match=r"valves.tau_s: must be in \(0, 10\]"):
+    with pytest.raises(ConfigError, match=r"^valves\.tau_s: must be > 0, got 0\.0$"):
         ValveSettings(tau_s=0.0)
-    with pytest.raises(ConfigError, match=r"node.limit_bar: must be in \[0, 1.2\]"):
+    with pytest.raises(ConfigError, match=r"^node\.limit_bar: must be <= 1\.2, got 1\.5$"):
         NodeSettings(limit_bar=1.5)
-    with pytest.raises(ConfigError, match=r"timing\.step_s"):
+    with pytest.raises(ConfigError, match=r"^timing\.step_s: must be <= 0\.01, got 0\.5$"):
         TimingSettings(step_s=0.5)
-    with pytest.raises(ConfigError, match=r"faults\[\]\.at_s"):
+    with pytest.raises(ConfigError, match=r"^faults\[\]\.at_s: must be >= 0, got -1\.0$"):
         ScheduledFault(-1.0, Payload(0.0))
 
 
@@ -682,21 +682,26 @@ kg = 0.0
     assert cfg.zenoh.config == tmp_path / "client.json5"
     assert [(f.at_s, f.fault.name) for f in cfg.faults] == [(0.5, "payload"),
                                                            (1.5, "mocap_dropout")]
-    daemon = DaemonConfig()
+    daemon = DaemonConfig().with_overrides({"zenoh": {"prefix": "lab/arm1"}})
+    assert parse_sim({}, daemon).zenoh.prefix == "lab/arm1"  # the daemon's, with or without
+    assert parse_sim({"zenoh": {"mode": "client"}}, daemon).zenoh.prefix == "lab/arm1"
     bad = [
         ({"colour": 1}, "colour: unknown key"),
-        ({"plant": "cosserat"}, "plant: must be one of pcc, rod"),
+        ({"can": {"channel": "x"}}, "can: comes from the daemon's configuration"),
+        ({"plant": "cosserat"}, "plant: must be one of 'pcc', 'rod'"),
         ({"mocap": {"rate": 100}}, "mocap.rate: unknown key"),
-        ({"mocap": {"rate_hz": -5}}, "mocap.rate_hz: must be in"),
-        ({"valves": {"tau_s": "fast"}}, "valves.tau_s: expected a finite number"),
+        ({"mocap": {"rate_hz": -5}}, "mocap.rate_hz: must be > 0, got -5"),
+        ({"valves": {"tau_s": "fast"}}, "valves.tau_s: expected a number, got string"),
         ({"zenoh": {"prefix": "x"}}, "zenoh.prefix: comes from the daemon"),
-        ({"zenoh": {"listen": ["tcp/nowhere"]}}, "zenoh.listen[0]"),
-        ({"zenoh": {"mode": "router", "connect": [], "listen": []}}, "both empty"),
+        ({"zenoh": {"listen": ["tcp/nowhere"]}}, "zenoh.listen[0]: must be tcp/HOST:PORT"),
+        ({"zenoh": {"mode": "router", "connect": [], "listen": []}},
+         "zenoh.listen: zenoh.connect is empty too"),
         ({"faults": [{"at_s": 1.0, "fault": "explode"}]}, "faults[0]: unknown fault"),
         ({"faults": [{"at_s": 1.0, "fault": "payload", "kg": 5}]}, "faults[0]: payload.kg"),
         ({"faults": [{"fault": "payload", "kg": 0.1}]}, "faults[0]: needs at_s and fault"),
         ({"faults": [{"at_s": 0, "fault": "status"}]}, "faults[0]: 'status' changes nothing"),
         ({"faults": {"at_s": 0}}, "faults: expected an array"),
+        ({"faults": [{"at_s": -1, "fault": "clear"}]}, "faults[0].at_s: must be >= 0, got -1"),
     ]
     for data, match in bad:
         with pytest.raises(ConfigError) as e:
@@ -798,7 +803,7 @@ def test_process_publishes_answers_faults_and_exits_0_on_signal(tmp_path: Path, 
 @pytest.mark.parametrize(("args", "message"), [
     (["--can", "vcan0"], "--can: expected INTERFACE:CHANNEL"),
     (["--can", "udp_multicast:x"], "multicast"),
-    (["--payload-g", "5000"], "payload_kg: must be in [0, 1]"),
+    (["--payload-g", "5000"], "payload_kg: must be <= 1, got 5.0"),
     (["--connect", "nowhere"], "zenoh.connect[0]"),
     (["--duration", "-1"], "--duration: must be a positive number"),
     (["--config", "/nonexistent/softarm.toml"], "cannot read"),

@@ -1,25 +1,18 @@
-"""Daemon configuration: one TOML file, validated at start-up into frozen dataclasses.
+"""Daemon configuration: one TOML file, validated at start-up into frozen pydantic dataclasses.
 
-Every field is declared once, in the dataclasses below, with its default and its bounds (the
-`_Spec` in the field's metadata). Parsing, validation of directly built objects (`__post_init__`),
-`to_dict()` and `to_toml()` all read those declarations, so they cannot drift apart.
+Every field is declared once, below, with its default and bounds. The tables are stdlib
+dataclasses too (`dataclasses.replace` gives a validated copy). Errors name the field by its
+TOML path and say what was wrong (``loop.rate_hz: must be > 0, got -3``); every problem of a
+file is reported in one `ConfigError`, unknown keys with a did-you-mean. Rules between fields
+are checked once the fields they read are valid. The controller's and estimator's defaults are
+read from their code at import, so retuning them needs no edit here or in the shipped file.
 
-Errors name the field by its TOML path and say what was wrong, e.g.
-``loop.rate_hz: must be > 0, got -3``. Every problem in a file is collected and reported in one
-`ConfigError`; unknown keys are errors (a typo must not silently fall back to a default) with a
-did-you-mean suggestion.
-
-The controller's and the estimator's parameters take their defaults from the code that uses
-them (`softarmd.control.AdaptiveGains`, `InverseDynamicsGains`, `ConfigurationEstimator`), read
-at import time, so that retuning those defaults needs no edit here or in the shipped file.
-
-Run ``python -m softarmd.daemon.config [PATH]`` to check a file and print the effective config,
-``--defaults`` to print the built-in defaults.
+``python -m softarmd.daemon.config [PATH]`` checks a file and prints the effective config,
+``--defaults`` the built-in defaults.
 """
 
-from __future__ import annotations
-
 import argparse
+import dataclasses
 import difflib
 import inspect
 import math
@@ -27,16 +20,29 @@ import re
 import reprlib
 import sys
 import tomllib
-from collections.abc import Mapping, Sequence
-from dataclasses import MISSING, dataclass, field, fields, replace
+import typing
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import field, fields, replace
 from functools import cache
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Annotated, Any, NoReturn, Self
 
 import tomli_w
+from pydantic import (
+    AfterValidator,
+    BeforeValidator,
+    Field,
+    PlainSerializer,
+    PlainValidator,
+    Strict,
+    ValidationError,
+    WrapSerializer,
+    model_validator,
+)
+from pydantic.dataclasses import dataclass as pydantic_dataclass
+from pydantic_core import PydanticCustomError
 
-from drivers.protocol import MAX_CHAMBERS as VALVE_NODE_CHAMBERS
-from drivers.protocol import MAX_NODE_ID as CAN_NODE_ID_MAX
+from drivers.protocol import MAX_CHAMBERS, MAX_NODE_ID, PRESSURE_LIMIT_BAR
 from softarmd.control import AdaptiveGains, InverseDynamicsGains, StaticPidGains
 from softarmd.control.gain_bounds import (
     AC_BOUNDS,
@@ -44,17 +50,11 @@ from softarmd.control.gain_bounds import (
     GAMMA_SCALE_BOUND,
     ID_BOUNDS,
     PID_BOUNDS,
-    Bound,
 )
 from softarmd.estimate import ConfigurationEstimator
-from softarmd.model.params import (
-    BASE_POSITION_M,
-    BASE_QUATERNION_WXYZ,
-    PRESSURE_LIMIT_BAR,
-    ArmParams,
-    SegmentParams,
-)
-from softarmd.wire.commands import MAX_TRAJECTORY_DURATION_S, MAX_WAYPOINTS
+from softarmd.model.params import BASE_POSITION_M, BASE_QUATERNION_WXYZ, ArmParams, SegmentParams
+from softarmd.wire.commands import CONTROLLERS, MAX_TRAJECTORY_DURATION_S, MAX_WAYPOINTS
+from softarmd.wire.keys import check_prefix
 
 DEFAULT_CONFIG_PATH = Path("/etc/softarm/softarm.toml")
 # The commented example installed with the package; it parses to `DaemonConfig.default()`.
@@ -63,7 +63,6 @@ SHIPPED_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "softa
 # Named arm parameter sets; "custom" means the explicit [[arm.segments]] tables.
 ARM_PRESETS = {"paper": ArmParams.paper}
 CUSTOM_MODEL = "custom"
-CONTROLLERS = ("AC", "ID", "PID")
 ZENOH_MODES = ("peer", "client", "router")
 ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial",
                    "vsock")
@@ -71,13 +70,9 @@ _IP_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
 # ASCII digits only: str.isdigit() also accepts '²' and other digits int() may not parse.
 _PORT_RE = re.compile(r"[0-9]{1,5}")
 # python-can interfaces that send CAN over IP multicast are refused: multicast floods every host
-# on the segment. The rule is by name, so a future multicast transport is refused as well.
+# on the segment. The rule is by name ("multicast" in it), so a future one is refused as well.
 _MULTICAST_REFUSAL = ("multicast CAN-over-UDP is not supported; use 'socketcan' (vcan0 for a "
                       "virtual bus across processes) or 'virtual' (in-process)")
-
-
-def _refused_can_interface(name: str) -> bool:
-    return "multicast" in name
 # Quaternions within this of unit norm are renormalized; further off is a typo, not rounding.
 _QUAT_NORM_TOLERANCE = 1e-3
 
@@ -100,34 +95,17 @@ class ConfigError(ValueError):
 
 
 # ---------------------------------------------------------------------------------------------
-# Field specs: parse a raw (TOML or Python) value into the stored type, or raise _Invalid.
-
-
-class _Invalid(Exception):
-    """Problems found in one value, as (path relative to that value, message) pairs."""
-
-    def __init__(self, message: str = "", problems: Sequence[tuple[str, str]] = ()) -> None:
-        super().__init__(message)
-        self.problems = list(problems) if problems else [("", message)]
-
+# Messages: pydantic's errors in the file's words, each prefixed with its TOML path.
 
 _repr = reprlib.Repr()
-_repr.maxstring = 60
-_repr.maxother = 60
+_repr.maxstring = _repr.maxother = 60
 _repr.maxlist = _repr.maxdict = _repr.maxtuple = 6
 _repr.maxlevel = 3
+_TYPE_NAMES = {bool: "boolean", int: "integer", float: "float", str: "string", list: "array",
+               tuple: "array", dict: "table"}
 
 
-def _type_name(value: Any) -> str:
-    names = {bool: "boolean", int: "integer", float: "float", str: "string",
-             list: "array", tuple: "array", dict: "table"}
-    for cls, name in names.items():
-        if isinstance(value, cls):
-            return name
-    return "table" if isinstance(value, Mapping) else type(value).__name__
-
-
-def _show(value: Any) -> str:
+def show(value: Any) -> str:
     """A value as the user wrote it, short, TOML-flavoured."""
     if isinstance(value, bool):
         return "true" if value else "false"
@@ -140,143 +118,181 @@ def _show(value: Any) -> str:
 
 
 def _describe(value: Any) -> str:
-    return f"{_type_name(value)} {_show(value)}"
+    return f"{_TYPE_NAMES.get(type(value), type(value).__name__)} {show(value)}"
 
 
-def _fmt(x: float) -> str:
+def _fmt(x: Any) -> str:
     """A bound or derived number, without a spurious '.0'."""
     if isinstance(x, float) and x.is_integer() and abs(x) < 1e15:
         return str(int(x))
     return repr(x) if isinstance(x, float) else str(x)
 
 
-def _suggest(word: str, options: Sequence[str]) -> str | None:
-    """Closest option to `word`, ignoring case, or None."""
+def _did_you_mean(word: str, options: Sequence[str]) -> str:
+    """``"; did you mean 'x'?"`` for the option closest to `word` (ignoring case), or ""."""
     lowered = {o.lower(): o for o in options}
     hit = difflib.get_close_matches(word.lower(), list(lowered), n=1, cutoff=0.6)
-    return lowered[hit[0]] if hit else None
+    return f"; did you mean {lowered[hit[0]]!r}?" if hit else ""
 
 
-class _Spec:
-    def parse(self, raw: Any) -> Any:
-        raise NotImplementedError
-
-    def dump(self, value: Any) -> Any:
-        """TOML-ready value; None means 'leave the key out'."""
-        return value
+def invalid(message: str) -> NoReturn:
+    """Refuse a value with `message` (a validator's way to report in the file's words)."""
+    raise PydanticCustomError("softarm", "{message}", {"message": message})
 
 
-def _number(raw: Any) -> float:
-    if isinstance(raw, bool) or not isinstance(raw, int | float):
-        raise _Invalid(f"expected a number, got {_describe(raw)}")
+_MESSAGES = {  # pydantic error type -> message; {got}: type and value, {value}: value alone
+    "float_type": "expected a number, got {got}", "int_type": "expected an integer, got {got}",
+    "bool_type": "expected true or false, got {got}", "string_type": "expected a string, got {got}",
+    "tuple_type": "expected an array, got {got}", "dataclass_type": "expected a table, got {got}",
+    "finite_number": "must be a finite number, got {value}",
+    "greater_than": "must be > {gt}{why}, got {value}",
+    "greater_than_equal": "must be >= {ge}{why}, got {value}",
+    "less_than": "must be < {lt}{why}, got {value}",
+    "less_than_equal": "must be <= {le}{why}, got {value}",
+    "too_long": "at most {max_length} entries, got {actual_length}",
+    "missing": "missing (required)", "invalid_key": "keys must be strings, got {got}",
+}
+
+
+def _lookup(root: type, loc: Sequence[str | int]) -> tuple[Any, Any]:
+    """The table class that holds the last key of `loc`, and that key's FieldInfo (or None)."""
+    owner, info, cls = root, None, root
+    for part in (p for p in loc if isinstance(p, str)):
+        owner, info = cls, cls.__pydantic_fields__.get(part)  # type: ignore[attr-defined]
+        if info is None:
+            break
+        # Into a table: the annotation is T or tuple[T, ...].
+        ann = info.annotation
+        cls = next((t for t in (ann, *typing.get_args(ann)) if dataclasses.is_dataclass(t)), cls)
+    return owner, info
+
+
+def _path(prefix: str, loc: Sequence[str | int]) -> str:
+    for part in loc:
+        prefix += f"[{part}]" if isinstance(part, int) else (f".{part}" if prefix else part)
+    return prefix
+
+
+def report(e: ValidationError, root: type, prefix: str = "", what: str = "configuration"
+           ) -> list[str]:
+    """Every error of `e` (validating `root`) as ``"toml.path: what was wrong"``."""
+    out = []
+    for err in e.errors(include_url=False):
+        loc, ctx, kind, raw = err["loc"], err.get("ctx") or {}, err["type"], err["input"]
+        if kind == "rules":  # a table's cross-field rules, each naming the field it blames
+            out += [f"{_path(prefix, (*loc, *rel.split('.')) if rel else loc)}: {m}"
+                    for rel, m in ctx["problems"]]
+            continue
+        owner, info = _lookup(root, loc)
+        if kind == "unexpected_keyword_argument":
+            known = list(owner.__pydantic_fields__)
+            noun = "section" if len(loc) == 1 and root is DaemonConfig else "key"
+            text = f"unknown {noun}" + (_did_you_mean(str(loc[-1]), known)
+                                        or f" (expected one of: {', '.join(known)})")
+        elif kind == "float_type" and type(raw) is int:  # beyond float range
+            text = f"must be a finite number, got {show(raw)}"
+        elif kind in _MESSAGES:
+            why = f" ({info.description})" if info is not None and info.description else ""
+            text = _MESSAGES[kind].format(got=_describe(raw), value=show(raw), why=why,
+                                          **{k: _fmt(v) for k, v in ctx.items()})
+        else:  # our validators' messages (and any pydantic one not worded above)
+            text = err["msg"] if kind == "softarm" else err["msg"][:1].lower() + err["msg"][1:]
+        if kind == "invalid_key":
+            loc = (*loc[:-1], show(loc[-1]))
+        out.append(f"{_path(prefix, loc) or what}: {text}")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Tables and value types.
+
+
+def table(path: str = "") -> Callable[[type], Any]:
+    """A frozen pydantic dataclass whose constructor (and so `dataclasses.replace`) raises
+    ConfigError naming its fields from `path`, the table's TOML path."""
+
+    def make(cls: type) -> Any:
+        cls = pydantic_dataclass(frozen=True, config={"extra": "forbid", "allow_inf_nan": False})(
+            cls)
+        init, names = cls.__init__, [f.name for f in fields(cls)]
+
+        def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+            try:  # positional arguments by name, so that errors name the field
+                init(self, **dict(zip(names, args, strict=False)), **kwargs)
+            except ValidationError as e:
+                raise ConfigError(report(e, cls, path)) from None
+
+        cls.__init__ = __init__  # type: ignore[method-assign]
+        return cls
+
+    return make
+
+
+def validate(cls: type, data: Any, source: str | None = None, what: str = "configuration"
+             ) -> Any:
+    """`cls` from TOML-shaped data; raise ConfigError listing every problem."""
     try:
-        x = float(raw)
-    except OverflowError:
-        raise _Invalid(f"must be a finite number, got {_show(raw)}") from None
-    if not math.isfinite(x):
-        raise _Invalid(f"must be a finite number, got {_show(raw)}")
-    return x
+        return cls.__pydantic_validator__.validate_python(data)  # type: ignore[attr-defined]
+    except ValidationError as e:
+        raise ConfigError(report(e, cls, what=what), source) from None
 
 
-def _check_bounds(x: float, raw: Any, gt: float | None, ge: float | None, lt: float | None,
-                  le: float | None, why: str) -> None:
-    note = f" ({why})" if why else ""
-    for bound, ok, op in ((gt, lambda b: x > b, ">"), (ge, lambda b: x >= b, ">="),
-                          (lt, lambda b: x < b, "<"), (le, lambda b: x <= b, "<=")):
-        if bound is not None and not ok(bound):
-            raise _Invalid(f"must be {op} {_fmt(bound)}{note}, got {_show(raw)}")
+class Table:
+    """Base of the config tables: `_rules` yields (field, message) for each broken rule between
+    fields, checked once every field is valid."""
+
+    def _rules(self) -> Iterable[tuple[str, str]]:
+        return ()
+
+    @model_validator(mode="after")
+    def _check_rules(self) -> Self:
+        if problems := list(self._rules()):
+            raise PydanticCustomError("rules", "broken rules", {"problems": problems})
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain TOML-shaped data (TOML has no null: None leaves the key out)."""
+        def strip(d: dict[str, Any]) -> dict[str, Any]:
+            return {k: strip(v) if isinstance(v, dict) else v for k, v in d.items()
+                    if v is not None}
+
+        return strip(self.__pydantic_serializer__.to_python(self, mode="json"))  # type: ignore
 
 
-@dataclass(frozen=True)
-class _Float(_Spec):
-    gt: float | None = None
-    ge: float | None = None
-    lt: float | None = None
-    le: float | None = None
-    why: str = ""
-
-    def parse(self, raw: Any) -> float:
-        x = _number(raw)
-        _check_bounds(x, raw, self.gt, self.ge, self.lt, self.le, self.why)
-        return x
+# Strict scalars: true is not 1, 1.5 not an integer; an integer is a fine float.
+Number = Annotated[float, Strict()]
+Integer = Annotated[int, Strict()]
+Flag = Annotated[bool, Strict()]
 
 
-@dataclass(frozen=True)
-class _Int(_Spec):
-    ge: int | None = None
-    le: int | None = None
-    why: str = ""
-    optional: bool = False  # None (TOML: key absent) allowed
-
-    def parse(self, raw: Any) -> int | None:
-        if raw is None and self.optional:
-            return None
-        if isinstance(raw, bool) or not isinstance(raw, int):
-            raise _Invalid(f"expected an integer, got {_describe(raw)}")
-        _check_bounds(raw, raw, None, self.ge, None, self.le, self.why)
-        return raw
+def number(**limits: Any) -> Any:
+    """A finite float within `limits` (gt, ge, lt, le; a description says why, in messages)."""
+    return Annotated[Number, Field(**limits)]
 
 
-class _Bool(_Spec):
-    def parse(self, raw: Any) -> bool:
-        if not isinstance(raw, bool):
-            raise _Invalid(f"expected true or false, got {_describe(raw)}")
-        return raw
+def _count(lo: int, hi: int | None = None, why: str | None = None) -> Any:
+    return Annotated[Integer, Field(ge=lo, le=hi, description=why)]
 
 
-def _string(raw: Any) -> str:
-    if not isinstance(raw, str):
-        raise _Invalid(f"expected a string, got {_describe(raw)}")
-    return raw
+def checked(check: Callable[[str], str], what: str = "a string") -> Any:
+    """A string as `check` returns it; it refuses one with `invalid` or a ValueError."""
+
+    def parse(raw: Any) -> str:
+        if not isinstance(raw, str):
+            invalid(f"expected {what}, got {_describe(raw)}")
+        try:
+            return check(raw)
+        except ValueError as e:
+            invalid(str(e))
+
+    return Annotated[str, PlainValidator(parse)]
 
 
-@dataclass(frozen=True)
-class _Choice(_Spec):
-    choices: tuple[str, ...]
-
-    def parse(self, raw: Any) -> str:
-        s = _string(raw)
-        if s not in self.choices:
-            options = ", ".join(repr(c) for c in self.choices)
-            hint = _suggest(s, self.choices)
-            tail = f"; did you mean {hint!r}?" if hint else ""
-            raise _Invalid(f"must be one of {options}, got {_show(s)}{tail}")
-        return s
-
-
-@dataclass(frozen=True)
-class _Text(_Spec):
-    pattern: str  # full match
-    what: str  # what the pattern allows, for the message
-
-    def parse(self, raw: Any) -> str:
-        s = _string(raw)
-        if not re.fullmatch(self.pattern, s):
-            raise _Invalid(f"must be {self.what}, got {_show(s)}")
-        return s
-
-
-class _CanInterface(_Spec):
-    def parse(self, raw: Any) -> str:
-        s = _string(raw)
-        if _refused_can_interface(s):
-            if s != "udp_multicast":
-                raise _Invalid(_MULTICAST_REFUSAL)
-            # Accepted only where its multicast cannot leave this process's private network
-            # namespace (a test rig's bus on hosts without vcan0; docs/integration.md).
-            from drivers.netns import confinement_problem
-
-            problem = confinement_problem()
-            if problem is not None:
-                raise _Invalid(f"{_MULTICAST_REFUSAL} (udp_multicast is accepted only inside a "
-                               f"private network namespace with lo alone: {problem})")
-            return s
-        known = _can_interfaces()
-        if s not in known:
-            hint = _suggest(s, known)
-            tail = f"did you mean {hint!r}?" if hint else f"known: {', '.join(known)}"
-            raise _Invalid(f"unknown python-can interface {_show(s)}; {tail}")
-        return s
+def one_of(options: Sequence[str]) -> Any:
+    """A string among `options`, with a did-you-mean."""
+    return checked(lambda s: s if s in options else invalid(
+        f"must be one of {', '.join(map(repr, options))}, got {show(s)}"
+        + _did_you_mean(s, options)))
 
 
 @cache
@@ -284,210 +300,84 @@ def _can_interfaces() -> tuple[str, ...]:
     # python-can's registry includes interfaces added by plugins (entry points).
     from can.interfaces import VALID_INTERFACES
 
-    return tuple(sorted(i for i in VALID_INTERFACES if not _refused_can_interface(i)))
+    return tuple(sorted(i for i in VALID_INTERFACES if "multicast" not in i))
 
 
-class _CanChannel(_Spec):
-    def parse(self, raw: Any) -> str:
-        # Some interfaces number their channels (kvaser: 0); keep one type, str.
-        if isinstance(raw, int) and not isinstance(raw, bool) and 0 <= raw < 2**16:
-            return str(raw)
-        s = _string(raw)
-        if not 0 < len(s) <= 64 or s != s.strip():
-            raise _Invalid(f"must be 1-64 characters without surrounding spaces, got {_show(s)}")
-        return s
+def _can_interface(s: str) -> str:
+    if s == "udp_multicast":
+        # Accepted only where its multicast cannot leave this process's private network
+        # namespace (a test rig's bus on hosts without vcan0; docs/integration.md).
+        from drivers.netns import confinement_problem
+
+        if problem := confinement_problem():
+            invalid(f"{_MULTICAST_REFUSAL} (udp_multicast is accepted only inside a private "
+                    f"network namespace with lo alone: {problem})")
+    elif "multicast" in s:
+        invalid(_MULTICAST_REFUSAL)
+    elif s not in (known := _can_interfaces()):
+        invalid(f"unknown python-can interface {show(s)}"
+                + (_did_you_mean(s, known) or f"; known: {', '.join(known)}"))
+    return s
 
 
-@dataclass(frozen=True)
-class _Path(_Spec):
-    optional: bool = False  # "" (stored as None) allowed
-
-    def parse(self, raw: Any) -> Path | None:
-        if raw is None and self.optional:
+def _file_path(optional: bool) -> Any:
+    def parse(raw: Any) -> Path | None:
+        s = str(raw) if isinstance(raw, Path) else raw
+        if optional and s in (None, ""):  # TOML "" means none
             return None
-        if isinstance(raw, Path):
-            raw = str(raw)
-        s = _string(raw)
+        if not isinstance(s, str):
+            invalid(f"expected a string, got {_describe(raw)}")
         if not s:
-            if self.optional:
-                return None
-            raise _Invalid("must be a non-empty path")
+            invalid("must be a non-empty path")
         if "\x00" in s:
-            raise _Invalid(f"must not contain NUL characters, got {_show(s)}")
+            invalid(f"must not contain NUL characters, got {show(s)}")
         return Path(s)
 
-    def dump(self, value: Path | None) -> str:
-        return "" if value is None else str(value)
+    return Annotated[Path | None if optional else Path, PlainValidator(parse),
+                     PlainSerializer(lambda p: "" if p is None else str(p))]
 
 
-def _array(raw: Any, what: str) -> Sequence[Any]:
-    if not isinstance(raw, list | tuple):
-        raise _Invalid(f"expected {what}, got {_describe(raw)}")
-    return raw
+def _vector(n: int, what: str) -> Any:
+    def check(v: tuple[float, ...]) -> tuple[float, ...]:
+        if len(v) != n:
+            invalid(f"expected an array of {n} numbers {what}, got {len(v)} entries")
+        return v
+
+    return Annotated[tuple[Number, ...], AfterValidator(check)]
 
 
-def _numbers(raw: Any, n: int | None, what: str) -> tuple[float, ...]:
-    items = _array(raw, what)
-    if n is not None and len(items) != n:
-        raise _Invalid(f"expected {what}, got {len(items)} entries")
-    out = []
-    for i, item in enumerate(items):
-        try:
-            out.append(_number(item))
-        except _Invalid as e:
-            raise _Invalid(problems=[(f"[{i}]", e.problems[0][1])]) from None
-    return tuple(out)
+def _unit_quaternion(q: tuple[float, ...]) -> tuple[float, ...]:
+    norm = math.sqrt(sum(c * c for c in q))
+    if abs(norm - 1.0) > _QUAT_NORM_TOLERANCE:
+        invalid(f"must be a unit quaternion [w, x, y, z], got {show(list(q))} "
+                f"with norm {norm:.6g}")
+    # Renormalize rounding (0.7071 for sqrt(1/2)); already-unit values stay bit-identical.
+    return q if abs(norm - 1.0) < 1e-12 else tuple(c / norm for c in q)
 
 
-class _Vector3(_Spec):
-    def parse(self, raw: Any) -> tuple[float, ...]:
-        return _numbers(raw, 3, "an array of 3 numbers [x, y, z]")
-
-    def dump(self, value: tuple[float, ...]) -> list[float]:
-        return list(value)
-
-
-class _Quaternion(_Spec):
-    def parse(self, raw: Any) -> tuple[float, ...]:
-        q = _numbers(raw, 4, "an array of 4 numbers [w, x, y, z]")
-        norm = math.sqrt(sum(c * c for c in q))
-        if abs(norm - 1.0) > _QUAT_NORM_TOLERANCE:
-            raise _Invalid(f"must be a unit quaternion [w, x, y, z], got {_show(list(q))} "
-                           f"with norm {norm:.6g}")
-        # Renormalize rounding (0.7071 for sqrt(1/2)); already-unit values stay bit-identical.
-        return q if abs(norm - 1.0) < 1e-12 else tuple(c / norm for c in q)
-
-    def dump(self, value: tuple[float, ...]) -> list[float]:
-        return list(value)
-
-
-@dataclass(frozen=True)
-class _Gains(_Spec):
-    """A positive scale, or one positive entry per adaptive coefficient."""
-
-    max_len: int = 256
-
-    def parse(self, raw: Any) -> float | tuple[float, ...]:
-        if not isinstance(raw, list | tuple):
-            x = _number(raw)
-            _check_bounds(x, raw, why="", **GAMMA_SCALE_BOUND.limits())
-            return x
-        if not 0 < len(raw) <= self.max_len:
-            raise _Invalid(f"per-coefficient list needs 1-{self.max_len} entries, got {len(raw)}")
-        values = _numbers(raw, None, "an array of numbers")
-        for i, (x, r) in enumerate(zip(values, raw, strict=True)):
-            if x <= 0:
-                raise _Invalid(problems=[(f"[{i}]", f"must be > 0, got {_show(r)}")])
-        return values
-
-    def dump(self, value: float | tuple[float, ...]) -> float | list[float]:
-        return list(value) if isinstance(value, tuple) else value
-
-
-def _endpoint_problem(endpoint: Any, listen: bool) -> str | None:
-    if not isinstance(endpoint, str):
-        return f"expected a string endpoint, got {_describe(endpoint)}"
-    proto, sep, address = endpoint.partition("/")
-    if not sep or not address or any(c.isspace() for c in endpoint):
-        return f"must look like 'tcp/127.0.0.1:7447', got {_show(endpoint)}"
-    if proto not in ZENOH_PROTOCOLS:
-        hint = _suggest(proto, ZENOH_PROTOCOLS)
-        tail = f"; did you mean {hint!r}?" if hint else ""
-        return f"unknown Zenoh protocol {_show(proto)} in {_show(endpoint)}{tail}"
-    if proto in _IP_PROTOCOLS:
+def _endpoints(listen: bool) -> Any:
+    def check(endpoint: str) -> str:
+        proto, sep, address = endpoint.partition("/")
+        if not sep or not address or any(c.isspace() for c in endpoint):
+            invalid(f"must look like 'tcp/127.0.0.1:7447', got {show(endpoint)}")
+        if proto not in ZENOH_PROTOCOLS:
+            invalid(f"unknown Zenoh protocol {show(proto)} in {show(endpoint)}"
+                    + _did_you_mean(proto, ZENOH_PROTOCOLS))
+        if proto not in _IP_PROTOCOLS:
+            return endpoint
         hostport = re.split(r"[?#]", address, maxsplit=1)[0]
         if not hostport.isascii():
             # '7447²' or Arabic-Indic digits pass str.isdigit() (and some int()) but name no
             # socket address.
-            return f"{proto}/HOST:PORT must be ASCII (port digits 0-9), got {_show(endpoint)}"
+            invalid(f"{proto}/HOST:PORT must be ASCII (port digits 0-9), got {show(endpoint)}")
         host, colon, port = hostport.rpartition(":")
         if not colon or not host or not _PORT_RE.fullmatch(port) or not 0 <= int(port) <= 65535:
-            return f"must be {proto}/HOST:PORT with PORT in 0..65535, got {_show(endpoint)}"
+            invalid(f"must be {proto}/HOST:PORT with PORT in 0..65535, got {show(endpoint)}")
         if int(port) == 0 and not listen:
-            return f"port 0 only makes sense for listening, got {_show(endpoint)}"
-    return None
+            invalid(f"port 0 only makes sense for listening, got {show(endpoint)}")
+        return endpoint
 
-
-@dataclass(frozen=True)
-class _Endpoints(_Spec):
-    listen: bool
-
-    def parse(self, raw: Any) -> tuple[str, ...]:
-        items = _array(raw, "an array of endpoint strings")
-        if len(items) > 64:
-            raise _Invalid(f"at most 64 endpoints, got {len(items)}")
-        problems = []
-        for i, item in enumerate(items):
-            problem = _endpoint_problem(item, self.listen)
-            if problem:
-                problems.append((f"[{i}]", problem))
-        if problems:
-            raise _Invalid(problems=problems)
-        return tuple(items)
-
-    def dump(self, value: tuple[str, ...]) -> list[str]:
-        return list(value)
-
-
-class _KeyPrefix(_Spec):
-    def parse(self, raw: Any) -> str:
-        from softarmd.wire.keys import check_prefix
-
-        s = _string(raw)
-        try:
-            return check_prefix(s)
-        except ValueError as e:
-            raise _Invalid(str(e)) from None
-
-
-@dataclass(frozen=True)
-class _Tables(_Spec):
-    """An array of tables, each parsed into `cls`."""
-
-    cls: type
-    max_len: int
-
-    def parse(self, raw: Any) -> tuple[Any, ...]:
-        items = _array(raw, "an array of tables")
-        if len(items) > self.max_len:
-            raise _Invalid(f"at most {self.max_len} entries, got {len(items)}")
-        out, problems = [], []
-        for i, item in enumerate(items):
-            obj, sub = _parse_table(self.cls, item)
-            out.append(obj)
-            problems += [(_join(f"[{i}]", p), m) for p, m in sub]
-        if problems:
-            raise _Invalid(problems=problems)
-        return tuple(out)
-
-    def dump(self, value: tuple[Any, ...]) -> list[dict[str, Any]] | None:
-        return [_to_dict(v) for v in value] or None
-
-
-# Field metadata: {"spec": _Spec} for a value, _SECTION for a sub-table (its default_factory
-# is its class).
-_SECTION = {"section": True}
-
-
-def _spec(default: Any, spec: _Spec) -> Any:
-    return field(default=default, metadata={"spec": spec})
-
-
-def _required(spec: _Spec) -> Any:
-    return field(metadata={"spec": spec})
-
-
-def _ac_default(key: str) -> float:
-    return float(getattr(_AC_DEFAULTS, AC_GAIN_FIELDS[key]))
-
-
-def _gain(default: float, bound: Bound) -> Any:
-    """A gain field: the controller's default and its bound from control.gain_bounds."""
-    return _spec(float(default), _Float(**bound.limits()))
-
-
-def _ac_gain(key: str) -> Any:
-    return _gain(_ac_default(key), AC_BOUNDS[AC_GAIN_FIELDS[key]])
+    return Annotated[tuple[checked(check, "a string endpoint"), ...], Field(max_length=64)]
 
 
 def _estimator_default(name: str) -> float:
@@ -498,170 +388,75 @@ def _estimator_default(name: str) -> float:
 
 
 # Read once, at import: the config's defaults are whatever the code's defaults are.
-_AC_DEFAULTS = AdaptiveGains()
-_ID_DEFAULTS = InverseDynamicsGains()
-_PID_DEFAULTS = StaticPidGains()
+_AC, _ID, _PID = AdaptiveGains(), InverseDynamicsGains(), StaticPidGains()
 
 
-def _is_required(f: Any) -> bool:
-    return f.default is MISSING and f.default_factory is MISSING
-
-
-def _join(prefix: str, rel: str) -> str:
-    if not prefix:
-        return rel
-    if not rel:
-        return prefix
-    return prefix + rel if rel.startswith("[") else f"{prefix}.{rel}"
-
-
-# ---------------------------------------------------------------------------------------------
-# Generic table machinery over the dataclasses.
-
-
-class _Table:
-    """Base of every config dataclass: validates its fields on construction."""
-
-    _path: ClassVar[str] = ""  # TOML path, for messages about directly built objects
-
-    @classmethod
-    def _prepare(cls, raw: Mapping[str, Any]) -> Mapping[str, Any]:
-        """Hook to fill keys implied by others before parsing."""
-        return raw
-
-    def __post_init__(self) -> None:
-        problems = _field_problems(self)
-        if problems:
-            raise ConfigError([f"{_join(self._path, p)}: {m}" for p, m in problems])
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain TOML-shaped data; `parse_config` of it gives back an equal object."""
-        return _to_dict(self)
-
-
-def _field_problems(obj: Any) -> list[tuple[str, str]]:
-    problems: list[tuple[str, str]] = []
-    for f in fields(obj):
-        value = getattr(obj, f.name)
-        section = f.default_factory if f.metadata.get("section") else None
-        if section is not None:
-            if not isinstance(value, section):
-                problems.append((f.name, f"expected {section.__name__}, got {_describe(value)}"))
-            continue
-        try:
-            object.__setattr__(obj, f.name, f.metadata["spec"].parse(value))
-        except _Invalid as e:
-            problems += [(_join(f.name, p), m) for p, m in e.problems]
-    return problems
-
-
-def _unknown_key(key: Any, known: Sequence[str], kind: str) -> tuple[str, str]:
-    if not isinstance(key, str):
-        return _show(key), f"keys must be strings, got {_describe(key)}"
-    hint = _suggest(key, known)
-    if hint:
-        return key, f"unknown {kind}; did you mean {hint!r}?"
-    return key, f"unknown {kind} (expected one of: {', '.join(known)})"
-
-
-def _parse_table(cls: type, raw: Any, kind: str = "key") -> tuple[Any, list[tuple[str, str]]]:
-    """(object, problems). Bad fields keep their defaults so parsing goes on to the end; the
-    object is None when a required field is bad or missing (the caller reports, not uses it)."""
-    if isinstance(raw, cls):
-        return raw, []
-    if not isinstance(raw, Mapping):
-        obj = None if any(_is_required(f) for f in fields(cls)) else cls()
-        return obj, [("", f"expected a table, got {_describe(raw)}")]
-    raw = cls._prepare(raw)
-    kwargs: dict[str, Any] = {}
-    problems: list[tuple[str, str]] = []
-    known = [f.name for f in fields(cls)]
-    for f in fields(cls):
-        if f.name not in raw:
-            if _is_required(f):
-                problems.append((f.name, "missing (required)"))
-            continue
-        section = f.default_factory if f.metadata.get("section") else None
-        if section is not None:
-            obj, sub = _parse_table(section, raw[f.name])
-            kwargs[f.name] = obj
-            problems += [(_join(f.name, p), m) for p, m in sub]
-            continue
-        try:
-            kwargs[f.name] = f.metadata["spec"].parse(raw[f.name])
-        except _Invalid as e:
-            problems += [(_join(f.name, p), m) for p, m in e.problems]
-    problems += [_unknown_key(k, known, kind) for k in raw if k not in known]
-    complete = all(f.name in kwargs for f in fields(cls) if _is_required(f))
-    return (cls(**kwargs) if complete else None), problems
-
-
-def _to_dict(obj: Any) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for f in fields(obj):
-        value = getattr(obj, f.name)
-        if f.metadata.get("section") is not None:
-            out[f.name] = _to_dict(value)
-            continue
-        dumped = f.metadata["spec"].dump(value)
-        if dumped is not None:
-            out[f.name] = dumped
-    return out
+def _ac_gain(key: str) -> Any:
+    """A [controller.ac] gain, bounded by control.gain_bounds like validate() and the wire."""
+    return number(**AC_BOUNDS[AC_GAIN_FIELDS[key]].limits())
 
 
 # ---------------------------------------------------------------------------------------------
 # The schema. TOML keys are the field names; bounds are safety and sanity limits.
 
 
-@dataclass(frozen=True)
-class SegmentConfig(_Table):
+@table("arm.segments[]")
+class SegmentConfig(Table):
     """One PCC segment of a custom arm ([[arm.segments]]). Only `chambers` has a default: a
     forgotten physical parameter must be an error, not some other arm's value."""
 
-    _path: ClassVar[str] = "arm.segments[]"
-
-    mass_kg: float = _required(_Float(gt=0, le=100))
-    length_m: float = _required(_Float(gt=0, le=10))
-    stiffness_Nm: float = _required(_Float(gt=0))  # per rad of bending
-    damping_Nms: float = _required(_Float(gt=0))  # per rad/s
-    actuator_gain_Nm_per_bar: float = _required(_Float(gt=0))
-    chambers: int = _spec(3, _Int(ge=3, le=VALVE_NODE_CHAMBERS))
+    mass_kg: number(gt=0, le=100)
+    length_m: number(gt=0, le=10)
+    stiffness_Nm: number(gt=0)  # per rad of bending
+    damping_Nms: number(gt=0)  # per rad/s
+    actuator_gain_Nm_per_bar: number(gt=0)
+    chambers: _count(3, MAX_CHAMBERS) = 3
 
     def params(self) -> SegmentParams:
         return SegmentParams(self.mass_kg, self.length_m, self.stiffness_Nm, self.damping_Nms,
                              self.actuator_gain_Nm_per_bar, self.chambers)
 
 
-@dataclass(frozen=True)
-class BaseToWorldConfig(_Table):
+@table("arm.base_to_world")
+class BaseToWorldConfig(Table):
     """Pose of the arm's base frame in the world (mocap) frame.
 
     The base frame's z axis points DOWN along the hanging arm while world z points up, so a
     base mounted level needs the 180-degree rotation about x, [w, x, y, z] = [0, 1, 0, 0].
     """
 
-    _path: ClassVar[str] = "arm.base_to_world"
+    position: _vector(3, "[x, y, z]") = BASE_POSITION_M  # m, in world
+    quaternion_wxyz: Annotated[_vector(4, "[w, x, y, z]"), AfterValidator(_unit_quaternion)] = (
+        BASE_QUATERNION_WXYZ)
 
-    position: tuple[float, ...] = _spec(BASE_POSITION_M, _Vector3())  # m, in world
-    quaternion_wxyz: tuple[float, ...] = _spec(BASE_QUATERNION_WXYZ, _Quaternion())
 
+@table("arm")
+class ArmConfig(Table):
+    name: checked(lambda s: s if re.fullmatch(r"[A-Za-z0-9_-]{1,64}", s) else invalid(
+        f"must be 1-64 of [A-Za-z0-9_-], got {show(s)}")) = "arm0"
+    model: one_of((*ARM_PRESETS, CUSTOM_MODEL)) = "paper"
+    segments: Annotated[tuple[SegmentConfig, ...], Field(max_length=16),
+                        WrapSerializer(lambda v, dump: dump(v) or None)] = ()
+    payload_kg: number(ge=0, le=100) = 0.0
+    base_to_world: BaseToWorldConfig = field(default_factory=BaseToWorldConfig)
 
-@dataclass(frozen=True)
-class ArmConfig(_Table):
-    _path: ClassVar[str] = "arm"
-
-    name: str = _spec("arm0", _Text(r"[A-Za-z0-9_-]{1,64}", "1-64 of [A-Za-z0-9_-]"))
-    model: str = _spec("paper", _Choice((*ARM_PRESETS, CUSTOM_MODEL)))
-    segments: tuple[SegmentConfig, ...] = _spec((), _Tables(SegmentConfig, max_len=16))
-    payload_kg: float = _spec(0.0, _Float(ge=0, le=100))
-    base_to_world: BaseToWorldConfig = field(default_factory=BaseToWorldConfig, metadata=_SECTION)
-
+    @model_validator(mode="before")
     @classmethod
-    def _prepare(cls, raw: Mapping[str, Any]) -> Mapping[str, Any]:
+    def _segments_imply_custom(cls, raw: Any) -> Any:
         # Giving segments without naming a model means the segments are the model.
-        if "segments" in raw and "model" not in raw:
+        if isinstance(raw, Mapping) and "segments" in raw and "model" not in raw:
             return {**raw, "model": CUSTOM_MODEL}
         return raw
+
+    def _rules(self) -> Iterable[tuple[str, str]]:
+        if self.model == CUSTOM_MODEL and not self.segments:
+            yield "segments", "arm.model = 'custom' needs at least one [[arm.segments]] table"
+        if self.model != CUSTOM_MODEL and self.segments:
+            yield "segments", (f"not used by the preset arm.model = {self.model!r}; set "
+                               "arm.model = 'custom' to use explicit segments")
+        if (n := sum(seg.chambers for seg in self.segments)) > MAX_CHAMBERS:
+            yield "segments", (f"{n} chambers in total, more than the {MAX_CHAMBERS} "
+                               "one valve node drives")
 
     def params(self) -> ArmParams:
         """The physical parameters: the named preset, or the explicit segments."""
@@ -670,330 +465,256 @@ class ArmConfig(_Table):
         return ARM_PRESETS[self.model](payload_mass=self.payload_kg)
 
 
-@dataclass(frozen=True)
-class LoopConfig(_Table):
-    _path: ClassVar[str] = "loop"
-
-    rate_hz: float = _spec(500.0, _Float(gt=0, le=10_000))
-    sched_fifo: bool = _spec(False, _Bool())
-    priority: int = _spec(80, _Int(ge=1, le=99, why="SCHED_FIFO priorities are 1..99"))
-    cpu: int = _spec(-1, _Int(ge=-1, le=4095, why="-1 means no pinning"))
-    mlockall: bool = _spec(False, _Bool())
-    freeze_gc: bool = _spec(True, _Bool())
-    max_consecutive_overruns: int = _spec(10, _Int(ge=1, le=1_000_000))
+@table("loop")
+class LoopConfig(Table):
+    rate_hz: number(gt=0, le=10_000) = 500.0
+    sched_fifo: Flag = False
+    priority: _count(1, 99, "SCHED_FIFO priorities are 1..99") = 80
+    cpu: _count(-1, 4095, "-1 means no pinning") = -1
+    mlockall: Flag = False
+    freeze_gc: Flag = True
+    max_consecutive_overruns: _count(1, 1_000_000) = 10
 
     @property
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
 
 
-@dataclass(frozen=True)
-class LimitsConfig(_Table):
-    _path: ClassVar[str] = "limits"
-
-    pressure_max_bar: float = _spec(PRESSURE_LIMIT_BAR, _Float(
-        gt=0, le=PRESSURE_LIMIT_BAR,
-        why=f"{_fmt(PRESSURE_LIMIT_BAR)} bar gauge is the hard ceiling of the chambers"))
-    mocap_stale_s: float = _spec(0.05, _Float(gt=0, le=1.0))
+@table("limits")
+class LimitsConfig(Table):
+    pressure_max_bar: number(gt=0, le=PRESSURE_LIMIT_BAR, description=(
+        f"{_fmt(PRESSURE_LIMIT_BAR)} bar gauge is the hard ceiling of the chambers")) = (
+        PRESSURE_LIMIT_BAR)
+    mocap_stale_s: number(gt=0, le=1.0) = 0.05
     # Fastest a rigid body can move between two of its mocap samples; faster is rejected as a
     # jump (another source or a tracking glitch), with 1 cm of slack for noise.
-    mocap_speed_max_m_s: float = _spec(3.0, _Float(gt=0, le=100.0))
-    valve_heartbeat_timeout_s: float = _spec(0.2, _Float(gt=0, le=1.0))
-    pressure_tracking_tolerance_bar: float = _spec(0.3, _Float(gt=0, le=PRESSURE_LIMIT_BAR))
-    pressure_tracking_time_s: float = _spec(0.5, _Float(gt=0, le=10.0))
+    mocap_speed_max_m_s: number(gt=0, le=100.0) = 3.0
+    valve_heartbeat_timeout_s: number(gt=0, le=1.0) = 0.2
+    pressure_tracking_tolerance_bar: number(gt=0, le=PRESSURE_LIMIT_BAR) = 0.3
+    pressure_tracking_time_s: number(gt=0, le=10.0) = 0.5
     # References the arm can follow (docs/config.md gives the paper's figures behind them).
-    reference_speed_max_m_s: float = _spec(0.2, _Float(gt=0, le=2.0))
-    reference_accel_max_m_s2: float = _spec(0.5, _Float(gt=0, le=20.0))
-    trajectory_duration_max_s: float = _spec(120.0, _Float(gt=0, le=MAX_TRAJECTORY_DURATION_S))
-    waypoints_max: int = _spec(MAX_WAYPOINTS, _Int(ge=1, le=MAX_WAYPOINTS, why=(
-        f"a run command carries at most {MAX_WAYPOINTS} waypoints")))
+    reference_speed_max_m_s: number(gt=0, le=2.0) = 0.2
+    reference_accel_max_m_s2: number(gt=0, le=20.0) = 0.5
+    trajectory_duration_max_s: number(gt=0, le=MAX_TRAJECTORY_DURATION_S) = 120.0
+    waypoints_max: _count(1, MAX_WAYPOINTS, f"a run command carries at most {MAX_WAYPOINTS} "
+                          "waypoints") = MAX_WAYPOINTS
+
+    def _rules(self) -> Iterable[tuple[str, str]]:
+        if self.pressure_tracking_tolerance_bar >= self.pressure_max_bar:
+            yield "pressure_tracking_tolerance_bar", (
+                f"must be < limits.pressure_max_bar ({_fmt(self.pressure_max_bar)}), got "
+                f"{_fmt(self.pressure_tracking_tolerance_bar)}")
 
 
-@dataclass(frozen=True)
-class CanConfig(_Table):
-    _path: ClassVar[str] = "can"
-
-    interface: str = _spec("virtual", _CanInterface())
-    channel: str = _spec("softarm0", _CanChannel())
-    node_id: int = _spec(1, _Int(ge=0, le=CAN_NODE_ID_MAX,
-                                 why="node n uses CAN IDs 0x200 + 0x20 n .. +0x1F"))
-    bitrate: int | None = _spec(None, _Int(ge=10_000, le=1_000_000, optional=True))
-
-
-@dataclass(frozen=True)
-class ZenohConfig(_Table):
-    _path: ClassVar[str] = "zenoh"
-
-    # A Zenoh json5 file to start from; TOML "" (stored as None) means none.
-    config: Path | None = field(default=None, metadata={"spec": _Path(optional=True)})
-    connect: tuple[str, ...] = _spec((), _Endpoints(listen=False))
-    listen: tuple[str, ...] = _spec(("tcp/127.0.0.1:7447",), _Endpoints(listen=True))
-    prefix: str = _spec("softarm/arm0", _KeyPrefix())
-    mode: str = _spec("peer", _Choice(ZENOH_MODES))
+@table("can")
+class CanConfig(Table):
+    interface: checked(_can_interface) = "virtual"
+    # Some interfaces number their channels (kvaser: 0); keep one type, str.
+    channel: Annotated[checked(lambda s: s if 0 < len(s) <= 64 and s == s.strip() else invalid(
+        f"must be 1-64 characters without surrounding spaces, got {show(s)}")), BeforeValidator(
+            lambda raw: str(raw) if type(raw) is int and 0 <= raw < 2**16 else raw)] = "softarm0"
+    node_id: _count(0, MAX_NODE_ID, "node n uses CAN IDs 0x200 + 0x20 n .. +0x1F") = 1
+    bitrate: _count(10_000, 1_000_000) | None = None
 
 
-@dataclass(frozen=True)
-class AdaptiveControllerConfig(_Table):
+@table("zenoh")
+class ZenohConfig(Table):
+    config: _file_path(optional=True) = None  # a Zenoh json5 file to start from
+    connect: _endpoints(listen=False) = ()
+    listen: _endpoints(listen=True) = ("tcp/127.0.0.1:7447",)
+    prefix: checked(check_prefix) = "softarm/arm0"
+    mode: one_of(ZENOH_MODES) = "peer"
+
+
+def zenoh_problems(z: ZenohConfig) -> Iterable[tuple[str, str]]:
+    """Rules of a Zenoh session's endpoints (the daemon's and the plant's)."""
+    if z.mode == "client" and not z.connect:
+        yield "zenoh.connect", "mode 'client' needs at least one endpoint to connect to"
+    if not (z.connect or z.listen):
+        yield "zenoh.listen", ("zenoh.connect is empty too: with multicast scouting off no "
+                               "node could ever reach this one")
+
+
+def _refused_by_controller(gains: Callable[[], Any]) -> Iterable[tuple[str, str]]:
+    # The controller's own checks are the last word: a config that passes must build gains it
+    # accepts (the fields' bounds are validate()'s table; this catches any rule beyond it).
+    try:
+        gains().validate()
+    except ValueError as e:
+        yield "", f"refused by the controller: {e}"
+
+
+@table("controller.ac")
+class AdaptiveControllerConfig(Table):
     """[controller.ac]: the paper's names for the fields of softarmd.control.AdaptiveGains,
-    whose defaults these are. Bounds are control.gain_bounds', as for validate() and the wire."""
+    whose defaults these are."""
 
-    _path: ClassVar[str] = "controller.ac"
-
-    Lambda: float = _ac_gain("Lambda")
-    alpha: float = _ac_gain("alpha")  # sig^alpha exponent
-    K_D: float = _ac_gain("K_D")
-    # A scale on every relative rate gamma_* of AdaptiveGains. A list parses (so its entries
-    # get precise messages) but is refused as a whole (GAMMA_LIST_REFUSAL).
-    Gamma: float | tuple[float, ...] = _spec(1.0, _Gains())
-    Psi: float = _ac_gain("Psi")  # adaptation gain of b_hat
-    boundary_layer: float = _ac_gain("boundary_layer")  # Phi [rad/s]
-    b_hat_max: float = _ac_gain("b_hat_max")  # ceiling of b_hat [N m]
-    sig_eps: float = _ac_gain("sig_eps")  # smoothing of sig^alpha
+    Lambda: _ac_gain("Lambda") = float(_AC.Lambda)
+    alpha: _ac_gain("alpha") = float(_AC.alpha)  # sig^alpha exponent
+    K_D: _ac_gain("K_D") = float(_AC.K_D)
+    # A scale on every relative rate gamma_* of AdaptiveGains. The controller applies no
+    # per-coefficient list: one would be validated and ignored, so it is refused.
+    Gamma: Annotated[number(**GAMMA_SCALE_BOUND.limits()), BeforeValidator(
+        lambda raw: invalid(GAMMA_LIST_REFUSAL) if isinstance(raw, list | tuple) else raw)] = 1.0
+    Psi: _ac_gain("Psi") = float(_AC.Psi)  # adaptation gain of b_hat
+    boundary_layer: _ac_gain("boundary_layer") = float(_AC.boundary)  # Phi [rad/s]
+    b_hat_max: _ac_gain("b_hat_max") = float(_AC.b_max)  # ceiling of b_hat [N m]
+    sig_eps: _ac_gain("sig_eps") = float(_AC.sig_eps)  # smoothing of sig^alpha
     # Extra regressor columns that adapt to an unknown tip payload.
-    payload_columns: bool = _spec(False, _Bool())
+    payload_columns: Flag = False
 
     def gains(self) -> AdaptiveGains:
         """These values on AdaptiveGains' defaults (fields not in the file keep theirs)."""
         base = AdaptiveGains()
-        changes: dict[str, float] = {g: getattr(self, k) for k, g in AC_GAIN_FIELDS.items()}
-        if not isinstance(self.Gamma, tuple):
-            changes.update({f: getattr(base, f) * self.Gamma for f in GAMMA_RATE_FIELDS})
-        return replace(base, **changes)
+        return replace(base, **{g: getattr(self, k) for k, g in AC_GAIN_FIELDS.items()},
+                       **{f: getattr(base, f) * self.Gamma for f in GAMMA_RATE_FIELDS})
+
+    def _rules(self) -> Iterable[tuple[str, str]]:
+        return _refused_by_controller(self.gains)
 
 
-@dataclass(frozen=True)
-class InverseDynamicsConfig(_Table):
+@table("controller.id")
+class InverseDynamicsConfig(Table):
     """[controller.id]: softarmd.control.InverseDynamicsGains, whose defaults these are."""
 
-    _path: ClassVar[str] = "controller.id"
-
-    Kp: float = _gain(_ID_DEFAULTS.Kp, ID_BOUNDS["Kp"])  # [1/s^2]
-    Kd: float = _gain(_ID_DEFAULTS.Kd, ID_BOUNDS["Kd"])  # [1/s]
+    Kp: number(**ID_BOUNDS["Kp"].limits()) = float(_ID.Kp)  # [1/s^2]
+    Kd: number(**ID_BOUNDS["Kd"].limits()) = float(_ID.Kd)  # [1/s]
 
     def gains(self) -> InverseDynamicsGains:
         return replace(InverseDynamicsGains(), Kp=self.Kp, Kd=self.Kd)
 
+    def _rules(self) -> Iterable[tuple[str, str]]:
+        return _refused_by_controller(self.gains)
 
-@dataclass(frozen=True)
-class StaticPidConfig(_Table):
+
+@table("controller.pid")
+class StaticPidConfig(Table):
     """[controller.pid]: softarmd.control.StaticPidGains (statics feedforward + task-space PID),
     whose defaults these are."""
 
-    _path: ClassVar[str] = "controller.pid"
-
-    Kp: float = _gain(_PID_DEFAULTS.Kp, PID_BOUNDS["Kp"])  # [N/m]
-    Ki: float = _gain(_PID_DEFAULTS.Ki, PID_BOUNDS["Ki"])  # [N/(m s)]
-    Kd: float = _gain(_PID_DEFAULTS.Kd, PID_BOUNDS["Kd"])  # [N s/m]
-    i_max: float = _gain(_PID_DEFAULTS.i_max, PID_BOUNDS["i_max"])  # [m s]
+    Kp: number(**PID_BOUNDS["Kp"].limits()) = float(_PID.Kp)  # [N/m]
+    Ki: number(**PID_BOUNDS["Ki"].limits()) = float(_PID.Ki)  # [N/(m s)]
+    Kd: number(**PID_BOUNDS["Kd"].limits()) = float(_PID.Kd)  # [N s/m]
+    i_max: number(**PID_BOUNDS["i_max"].limits()) = float(_PID.i_max)  # [m s]
 
     def gains(self) -> StaticPidGains:
         return replace(StaticPidGains(), Kp=self.Kp, Ki=self.Ki, Kd=self.Kd, i_max=self.i_max)
 
 
-@dataclass(frozen=True)
-class ControllerConfig(_Table):
-    _path: ClassVar[str] = "controller"
-
-    default: str = _spec("AC", _Choice(CONTROLLERS))
-    ac: AdaptiveControllerConfig = field(default_factory=AdaptiveControllerConfig,
-                                         metadata=_SECTION)
-    id: InverseDynamicsConfig = field(default_factory=InverseDynamicsConfig, metadata=_SECTION)
-    pid: StaticPidConfig = field(default_factory=StaticPidConfig, metadata=_SECTION)
+@table("controller")
+class ControllerConfig(Table):
+    default: one_of(CONTROLLERS) = "AC"
+    ac: AdaptiveControllerConfig = field(default_factory=AdaptiveControllerConfig)
+    id: InverseDynamicsConfig = field(default_factory=InverseDynamicsConfig)
+    pid: StaticPidConfig = field(default_factory=StaticPidConfig)
 
 
-@dataclass(frozen=True)
-class EstimatorConfig(_Table):
+@table("estimator")
+class EstimatorConfig(Table):
     """[estimator]: the constant-velocity Kalman filter of softarmd.estimate, on the bending
     vectors (u, v) = theta (cos phi, sin phi) of each segment; defaults are its own."""
 
-    _path: ClassVar[str] = "estimator"
-
     # Noise of one mocap-derived bending vector sample [rad].
-    meas_std_rad: float = _spec(_estimator_default("meas_std"), _Float(gt=0))
+    meas_std_rad: number(gt=0) = _estimator_default("meas_std")
     # White-noise acceleration of the constant-velocity model [rad/s^2]: larger follows faster
     # motion, smaller smooths the rates more.
-    accel_std_rad_s2: float = _spec(_estimator_default("accel_std"), _Float(gt=0))
+    accel_std_rad_s2: number(gt=0) = _estimator_default("accel_std")
 
 
-@dataclass(frozen=True)
-class RecordingConfig(_Table):
-    _path: ClassVar[str] = "recording"
-
-    enabled: bool = _spec(True, _Bool())
-    directory: Path = field(default=Path("/var/lib/softarm/runs"), metadata={"spec": _Path()})
-    rotate_mb: int = _spec(256, _Int(ge=1, le=1_048_576))  # MiB
-    rotate_s: float = _spec(3600.0, _Float(gt=0, le=7 * 86_400))
-    queue_len: int = _spec(4096, _Int(ge=16, le=1_048_576))
+@table("recording")
+class RecordingConfig(Table):
+    enabled: Flag = True
+    directory: _file_path(optional=False) = Path("/var/lib/softarm/runs")
+    rotate_mb: _count(1, 1_048_576) = 256  # MiB
+    rotate_s: number(gt=0, le=7 * 86_400) = 3600.0
+    queue_len: _count(16, 1_048_576) = 4096
 
     @property
     def rotate_bytes(self) -> int:
         return self.rotate_mb * 1024 * 1024
 
 
-@dataclass(frozen=True)
-class TelemetryConfig(_Table):
-    _path: ClassVar[str] = "telemetry"
-
-    rate_hz: float = _spec(50.0, _Float(gt=0, le=1000))
+@table("telemetry")
+class TelemetryConfig(Table):
+    rate_hz: number(gt=0, le=1000) = 50.0
 
 
-@dataclass(frozen=True)
-class DaemonConfig(_Table):
+@table()
+class DaemonConfig(Table):
     """The whole validated configuration of one daemon."""
 
-    arm: ArmConfig = field(default_factory=ArmConfig, metadata=_SECTION)
-    loop: LoopConfig = field(default_factory=LoopConfig, metadata=_SECTION)
-    limits: LimitsConfig = field(default_factory=LimitsConfig, metadata=_SECTION)
-    can: CanConfig = field(default_factory=CanConfig, metadata=_SECTION)
-    zenoh: ZenohConfig = field(default_factory=ZenohConfig, metadata=_SECTION)
-    controller: ControllerConfig = field(default_factory=ControllerConfig, metadata=_SECTION)
-    estimator: EstimatorConfig = field(default_factory=EstimatorConfig, metadata=_SECTION)
-    recording: RecordingConfig = field(default_factory=RecordingConfig, metadata=_SECTION)
-    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig, metadata=_SECTION)
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    can: CanConfig = field(default_factory=CanConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
 
-    def __post_init__(self) -> None:
-        problems = _field_problems(self)
-        if not problems:
-            problems = [(path, msg) for _, path, msg in _relations(self)]
-        if problems:
-            raise ConfigError([f"{p}: {m}" for p, m in problems])
+    def _rules(self) -> Iterable[tuple[str, str]]:
+        loop, limits = self.loop, self.limits
+        at_rate = f"one loop period, {_fmt(loop.period_s)} s at loop.rate_hz = {_fmt(loop.rate_hz)}"
+        for name in ("mocap_stale_s", "valve_heartbeat_timeout_s", "pressure_tracking_time_s"):
+            if (value := getattr(limits, name)) <= loop.period_s:
+                yield f"limits.{name}", f"must be longer than {at_rate}, got {_fmt(value)}"
+        if self.telemetry.rate_hz > loop.rate_hz:
+            yield "telemetry.rate_hz", (f"must be <= loop.rate_hz ({_fmt(loop.rate_hz)}), got "
+                                        f"{_fmt(self.telemetry.rate_hz)}")
+        yield from zenoh_problems(self.zenoh)
 
     @classmethod
-    def default(cls) -> DaemonConfig:
+    def default(cls) -> "DaemonConfig":
         return cls()
 
     def controller_gains(self) -> tuple[AdaptiveGains, InverseDynamicsGains]:
-        """The controller's gain dataclasses for this configuration; Gamma is folded into the
-        gamma_* rates."""
+        """The controller's gain dataclasses; Gamma is folded into the gamma_* rates."""
         return self.controller.ac.gains(), self.controller.id.gains()
 
-    def with_overrides(self, overrides: Mapping[str, Any]) -> DaemonConfig:
+    def with_overrides(self, overrides: Mapping[str, Any]) -> "DaemonConfig":
         """Copy with a (partial, TOML-shaped) table merged in, validated like a file."""
-        return parse_config(_merge(self.to_dict(), overrides))
+        def merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+            return {**base, **{k: merge(base[k], v) if isinstance(v, Mapping) and isinstance(
+                base.get(k), dict) else v for k, v in over.items()}}
+
+        return parse_config(merge(self.to_dict(), overrides))
 
     def to_toml(self) -> str:
         return tomli_w.dumps(self.to_dict())
 
 
 # ---------------------------------------------------------------------------------------------
-# Rules that involve more than one field.
-
-
-def _relations(s: Any) -> list[tuple[tuple[str, ...], str, str]]:
-    """(fields involved, field blamed, message) for each broken cross-field rule.
-
-    `s` has the section attributes of a DaemonConfig (it may be a namespace of sections).
-    """
-    out: list[tuple[tuple[str, ...], str, str]] = []
-
-    def rule(ok: bool, blame: str, message: str, *also: str) -> None:
-        if not ok:
-            out.append(((blame, *also), blame, message))
-
-    arm, loop, limits = s.arm, s.loop, s.limits
-    custom = arm.model == CUSTOM_MODEL
-    rule(not custom or bool(arm.segments), "arm.segments",
-         "arm.model = 'custom' needs at least one [[arm.segments]] table", "arm.model")
-    rule(custom or not arm.segments, "arm.segments",
-         f"not used by the preset arm.model = {arm.model!r}; set arm.model = 'custom' "
-         "to use explicit segments", "arm.model")
-    n_chambers = sum(seg.chambers for seg in arm.segments)
-    rule(n_chambers <= VALVE_NODE_CHAMBERS, "arm.segments",
-         f"{n_chambers} chambers in total, more than the {VALVE_NODE_CHAMBERS} one valve node "
-         "drives")
-
-    period_s = loop.period_s
-    at_rate = f"one loop period, {_fmt(period_s)} s at loop.rate_hz = {_fmt(loop.rate_hz)}"
-    for name in ("mocap_stale_s", "valve_heartbeat_timeout_s", "pressure_tracking_time_s"):
-        value = getattr(limits, name)
-        rule(value > period_s, f"limits.{name}", f"must be longer than {at_rate}, got "
-             f"{_fmt(value)}", "loop.rate_hz")
-    rule(limits.pressure_tracking_tolerance_bar < limits.pressure_max_bar,
-         "limits.pressure_tracking_tolerance_bar",
-         f"must be < limits.pressure_max_bar ({_fmt(limits.pressure_max_bar)}), got "
-         f"{_fmt(limits.pressure_tracking_tolerance_bar)}", "limits.pressure_max_bar")
-
-    rule(s.telemetry.rate_hz <= loop.rate_hz, "telemetry.rate_hz",
-         f"must be <= loop.rate_hz ({_fmt(loop.rate_hz)}), got {_fmt(s.telemetry.rate_hz)}",
-         "loop.rate_hz")
-
-    zenoh = s.zenoh
-    rule(zenoh.mode != "client" or bool(zenoh.connect), "zenoh.connect",
-         "mode 'client' needs at least one endpoint to connect to", "zenoh.mode")
-    rule(bool(zenoh.connect or zenoh.listen), "zenoh.listen",
-         "zenoh.connect is empty too: with multicast scouting off no node could ever reach "
-         "this one", "zenoh.connect")
-
-    ac, idc = s.controller.ac, s.controller.id
-    # The controller's own checks are the last word: a config that passes must build gains it
-    # accepts (the fields' bounds are validate()'s table; this catches any rule beyond it).
-    for section, gains in (("controller.ac", ac.gains), ("controller.id", idc.gains)):
-        try:
-            gains().validate()
-        except ValueError as e:
-            rule(False, section, f"refused by the controller: {e}")
-
-    # The controller adapts with one scale on its relative rates; a per-coefficient list would
-    # be validated and then ignored, so it is refused here, the one place start-up checks too.
-    rule(not isinstance(ac.Gamma, tuple), "controller.ac.Gamma", GAMMA_LIST_REFUSAL)
-    return out
-
-
-def _blocked(paths: Sequence[str], bad: set[str]) -> bool:
-    """True if a rule's inputs overlap a field that already failed (its default stood in)."""
-    def overlap(a: str, b: str) -> bool:
-        return a == b or a.startswith((b + ".", b + "[")) or b.startswith((a + ".", a + "["))
-
-    return any(overlap(p, b) for p in paths for b in bad)
-
-
-# ---------------------------------------------------------------------------------------------
 # Entry points.
 
 
-def parse_config(data: Mapping[str, Any]) -> DaemonConfig:
+def parse_config(data: Mapping[str, Any], source: str | None = None) -> DaemonConfig:
     """Validate TOML-shaped data (as from `tomllib`); raise ConfigError listing every problem."""
-    sections, problems = _parse_sections(data)
-    bad = {p for p, _ in problems}
-    problems += [(path, msg) for involved, path, msg in _relations(sections)
-                 if not _blocked(involved, bad)]
-    if problems:
-        raise ConfigError([f"{p}: {m}" for p, m in problems])
-    return DaemonConfig(**vars(sections))
-
-
-class _Sections:
-    """The parsed sections before cross-field rules have been checked."""
-
-
-def _parse_sections(data: Any) -> tuple[_Sections, list[tuple[str, str]]]:
-    sections = _Sections()
-    problems: list[tuple[str, str]] = []
-    if not isinstance(data, Mapping):
-        problems.append(("configuration", f"expected a table, got {_describe(data)}"))
-        data = {}
-    known = [f.name for f in fields(DaemonConfig)]
-    for f in fields(DaemonConfig):
-        section = f.default_factory
-        obj, sub = _parse_table(section, data[f.name]) if f.name in data else (section(), [])
-        setattr(sections, f.name, obj)
-        problems += [(_join(f.name, p), m) for p, m in sub]
-    problems += [_unknown_key(k, known, "section") for k in data if k not in known]
-    return sections, problems
+    return validate(DaemonConfig, data, source)  # type: ignore[no-any-return]
 
 
 def parse_toml(text: str, source: str = "<string>") -> DaemonConfig:
     """Parse and validate TOML text; `source` names it in syntax errors."""
+    return parse_config(_toml(text, source), source)
+
+
+def _toml(text: str, source: str) -> dict[str, Any]:
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except ValueError as e:  # TOMLDecodeError, or an integer beyond Python's digit limit
         raise ConfigError(f"{source}: TOML syntax error: {e}", source) from None
     except RecursionError:
         raise ConfigError(f"{source}: TOML nested too deeply", source) from None
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """A TOML file's table; ConfigError (naming the file) if it cannot be read or parsed."""
     try:
-        return parse_config(data)
-    except ConfigError as e:
-        raise ConfigError(e.errors, source) from None
+        return _toml(path.read_bytes().decode("utf-8"), str(path))
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read: {e.strerror or e}", str(path)) from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {e.start})", str(path)) from None
 
 
 def load_config(path: Path | None = None) -> DaemonConfig:
@@ -1008,31 +729,12 @@ def load_config(path: Path | None = None) -> DaemonConfig:
             return DaemonConfig.default()
         path = DEFAULT_CONFIG_PATH
     path = Path(path)
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read: {e.strerror or e}", str(path)) from None
-    except UnicodeDecodeError as e:
-        raise ConfigError(f"{path}: not UTF-8 text (byte {e.start})", str(path)) from None
-    cfg = parse_toml(text, str(path))
-    base = path.parent
-    zenoh_cfg = cfg.zenoh.config
-    if zenoh_cfg is not None and not zenoh_cfg.is_absolute():
-        cfg = replace(cfg, zenoh=replace(cfg.zenoh, config=base / zenoh_cfg))
-    if not cfg.recording.directory.is_absolute():
-        cfg = replace(cfg, recording=replace(cfg.recording,
-                                             directory=base / cfg.recording.directory))
+    cfg = parse_config(read_toml(path), str(path))
+    if (zenoh_cfg := cfg.zenoh.config) is not None and not zenoh_cfg.is_absolute():
+        cfg = replace(cfg, zenoh=replace(cfg.zenoh, config=path.parent / zenoh_cfg))
+    if not (rec := cfg.recording).directory.is_absolute():
+        cfg = replace(cfg, recording=replace(rec, directory=path.parent / rec.directory))
     return cfg
-
-
-def _merge(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in overrides.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = value
-    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1054,8 +756,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         cfg = load_config(args.path)
     except ConfigError as e:
-        where = f" {e.source}" if e.source else ""
-        print(f"invalid configuration{where}:", file=sys.stderr)
+        print(f"invalid configuration{f' {e.source}' if e.source else ''}:", file=sys.stderr)
         for line in e.errors:
             print(f"  {line}", file=sys.stderr)
         return 1
