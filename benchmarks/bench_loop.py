@@ -182,6 +182,8 @@ def stats_us(ns: np.ndarray) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration-s", type=float, default=30.0)
+    ap.add_argument("--bare-duration-s", type=float, default=None,
+                    help="the bare loop's duration (default: --duration-s)")
     ap.add_argument("--rate-hz", type=float, default=500.0)
     ap.add_argument("--port", type=int, default=7491)
     ap.add_argument("--load", action="store_true",
@@ -198,10 +200,11 @@ def main() -> int:
     hog = subprocess.Popen([sys.executable, "-c", HOG]) if a.load else None
     try:
         load = "one core kept busy" if a.load else "no added load"
-        print(f"loop timing at {a.rate_hz:.0f} Hz, {a.duration_s:.0f} s each, {load}, "
+        print(f"loop timing at {a.rate_hz:.0f} Hz, daemon {a.duration_s:.0f} s, bare loop "
+              f"{a.bare_duration_s or a.duration_s:.0f} s, {load}, "
               f"{'SCHED_FIFO' if a.fifo else 'SCHED_OTHER'}; load average "
               f"{os.getloadavg()[0]:.2f}")
-        bare = bare_loop(a.duration_s, a.rate_hz, a.fifo, tmp)
+        bare = bare_loop(a.bare_duration_s or a.duration_s, a.rate_hz, a.fifo, tmp)
         print(f"  bare loop    wake-up {stats_us(bare['wake_ns'])}, missed {bare['missed']}")
         d = daemon_run(a.duration_s, a.rate_hz, a.port, a.fifo, a.plan_every_s, tmp)
     finally:
@@ -219,6 +222,10 @@ def main() -> int:
         print(f"  end-to-end   mocap publication -> CAN frame: {stats_us(d['e2e_ns'])}")
     print(f"  core CPU share {100 * d['cpu_share']:.1f} % of one core; {d['cycles']} cycles "
           f"recorded; {d['plans']} plans meanwhile; faults: {d['faults'] or 'none'}")
+    bare_s = a.bare_duration_s or a.duration_s
+    if bare_s != a.duration_s:
+        print(f"  (bare loop {bare_s:.0f} s: its missed count scaled to the daemon's duration "
+              f"is {bare['missed'] * a.duration_s / bare_s:.0f})")
     p99_ratio = np.percentile(d["wake_ns"], 99) / max(1.0, np.percentile(bare["wake_ns"], 99))
     e2e_p99 = np.percentile(d["e2e_ns"], 99) / 1e3 if d["e2e_ns"].size else float("nan")
     print(f"  p99 ratio daemon/bare {p99_ratio:.2f} (target <= 1.5); overruns "

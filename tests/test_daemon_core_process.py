@@ -76,6 +76,31 @@ def test_a_dead_core_is_reported_and_refuses_commands() -> None:
         daemon.stop()
 
 
+def test_commands_reach_a_core_process_and_status_shows_their_effect() -> None:
+    """The mailbox round trip to a spawned core (no plant: it stays IDLE)."""
+    daemon = Daemon(_cfg("cmds"), core_in_thread=False)
+    try:
+        daemon.start()
+        h = daemon.handler
+        reply = h(wc.SelectController("ID"))
+        assert reply.ok and reply.data == {"controller": "ID"}, reply
+        assert h.status()["controller"] == "ID"
+        reply = h(wc.SetGains((("Lambda", 4.5),)))
+        assert reply.ok, reply.reason
+        assert h.status()["gains"]["Lambda"] == 4.5  # the companion's copy, after the reply
+        reply = h(wc.Arm())  # refused by the core: no node, no mocap
+        assert not reply.ok and "not live" in reply.reason, reply
+        reply = h(wc.Reset())
+        assert not reply.ok and reply.reason == "reset needs state FAULT or ESTOP, the " \
+                                                "daemon is IDLE"
+        st = h.status()
+        assert st["state"] == "IDLE" and st["faults"] == [] and st["cycle"] > 0
+        assert st["valve_counters"]["tx_ok"] > 0  # the core's driver counters, via the cells
+    finally:
+        daemon.stop()
+    assert daemon.loop.cycle > 0 and daemon.core.proc.exitcode == 0
+
+
 HELPER = r"""
 import json, sys, time
 from dataclasses import replace, asdict

@@ -144,7 +144,8 @@ class CommandHandler:
         lp = self.loop
         # What a command changes is part of the key: a status asked right after a command's
         # reply must show its effect, never the snapshot from before it.
-        key = (lp.state, int(lp.faults), id(self._pending), id(lp.trajectory), lp.controller_name)
+        key = (lp.state, int(lp.faults), id(self._pending), id(lp.trajectory), lp.controller_name,
+               id(lp.controller.gains), id(lp.controller.id_gains))
         cached = self._status_cache
         if cached is not None and now - cached[0] < STATUS_SNAPSHOT_S and cached[1] == key:
             return cached[2]
