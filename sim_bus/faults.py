@@ -17,15 +17,14 @@ Faults and their fields (docs/sim_bus.md has the full table):
     status         -                                        reply data describes the plant
 """
 
-from __future__ import annotations
-
-import math
 from collections.abc import Callable
-from dataclasses import MISSING, dataclass, fields
-from typing import Any, ClassVar
+from dataclasses import fields
+from typing import Annotated, Any, ClassVar
 
 import zenoh
+from pydantic import Field
 
+from softarmd.daemon.config import ConfigError, Flag, Table, checked, number, table, validate
 from softarmd.wire.codec import PayloadError, dumps, loads_object
 from softarmd.wire.commands import MAX_REASON_CHARS, Refusal, Reply
 from softarmd.wire.keys import WireKeys, check_chunk, check_prefix
@@ -38,111 +37,58 @@ MAX_NOISE_HZ = 20_000.0
 MAX_PAYLOAD_KG = 1.0  # ArmPlant's bound: beyond it the hanging arm model is meaningless
 
 
-def _flag(value: Any, what: str) -> bool:
-    if type(value) is not bool:
-        raise ValueError(f"{what}: must be true or false, got {value!r}")
-    return value
-
-
-def is_number(value: Any) -> bool:
-    """A finite int or float (not a bool)."""
-    # bool is an int subclass, but true is not a rate; numpy floats are float subclasses.
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return False
-    try:
-        return math.isfinite(value)
-    except OverflowError:  # an integer beyond float range
-        return False
-
-
-def _rate(value: Any, what: str) -> float:
-    if not is_number(value):
-        raise ValueError(f"{what}: must be a finite number of frames/s, got {value!r}")
-    if not 0 <= value <= MAX_NOISE_HZ:
-        raise ValueError(f"{what}: must be in [0, {MAX_NOISE_HZ:g}] frames/s, got {value!r}")
-    return float(value)
-
-
-@dataclass(frozen=True)
-class MocapDropout:
+@table("mocap_dropout")
+class MocapDropout(Table):
     """Stop publishing ``bodies`` (``on``), or resume them; ``()`` means every body."""
 
     name: ClassVar[str] = "mocap_dropout"
-    on: bool
-    bodies: tuple[str, ...] = ()
-
-    def __post_init__(self) -> None:
-        _flag(self.on, "mocap_dropout.on")
-        if not isinstance(self.bodies, list | tuple) or len(self.bodies) > 64:
-            raise ValueError(f"mocap_dropout.bodies: must be a list of up to 64 body names, "
-                             f"got {self.bodies!r}")
-        for i, b in enumerate(self.bodies):
-            check_chunk(b, f"mocap_dropout.bodies[{i}]: body")
-        object.__setattr__(self, "bodies", tuple(self.bodies))
+    on: Flag
+    bodies: Annotated[tuple[checked(lambda b: check_chunk(b, "body")), ...],
+                      Field(max_length=64)] = ()
 
 
-@dataclass(frozen=True)
-class MocapFreeze:
+@table("mocap_freeze")
+class MocapFreeze(Table):
     """Republish the last published pose (new timestamps and seq) while ``on``."""
 
     name: ClassVar[str] = "mocap_freeze"
-    on: bool
-
-    def __post_init__(self) -> None:
-        _flag(self.on, "mocap_freeze.on")
+    on: Flag
 
 
-@dataclass(frozen=True)
-class NodeSilence:
+@table("node_silence")
+class NodeSilence(Table):
     """The valve node sends nothing (no feedback, no heartbeat) and ignores every frame."""
 
     name: ClassVar[str] = "node_silence"
-    on: bool
-
-    def __post_init__(self) -> None:
-        _flag(self.on, "node_silence.on")
+    on: Flag
 
 
-@dataclass(frozen=True)
-class CanNoise:
-    """Error frames and frames on IDs nobody owns, at these rates (0 = off)."""
+@table("can_noise")
+class CanNoise(Table):
+    """Error frames and frames on IDs nobody owns, at these rates [frames/s] (0 = off)."""
 
     name: ClassVar[str] = "can_noise"
-    error_frames_hz: float = 0.0
-    unknown_frames_hz: float = 0.0
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "error_frames_hz",
-                           _rate(self.error_frames_hz, "can_noise.error_frames_hz"))
-        object.__setattr__(self, "unknown_frames_hz",
-                           _rate(self.unknown_frames_hz, "can_noise.unknown_frames_hz"))
+    error_frames_hz: number(ge=0, le=MAX_NOISE_HZ) = 0.0
+    unknown_frames_hz: number(ge=0, le=MAX_NOISE_HZ) = 0.0
 
 
-@dataclass(frozen=True)
-class Payload:
+@table("payload")
+class Payload(Table):
     """Set the true tip payload [kg] now (the controller's model is not told)."""
 
     name: ClassVar[str] = "payload"
-    kg: float
-
-    def __post_init__(self) -> None:
-        kg = self.kg
-        if not is_number(kg):
-            raise ValueError(f"payload.kg: must be a finite number, got {kg!r}")
-        if not 0 <= kg <= MAX_PAYLOAD_KG:
-            raise ValueError(f"payload.kg: must be in [0, {MAX_PAYLOAD_KG:g}] kg, got {kg!r}")
-        object.__setattr__(self, "kg", float(kg))
+    kg: number(ge=0, le=MAX_PAYLOAD_KG)
 
 
-@dataclass(frozen=True)
-class Clear:
+@table("clear")
+class Clear(Table):
     """End mocap dropout and freeze, node silence and CAN noise (the payload stays)."""
 
     name: ClassVar[str] = "clear"
 
 
-@dataclass(frozen=True)
-class Status:
+@table("status")
+class Status(Table):
     """Change nothing; the reply data describes the plant."""
 
     name: ClassVar[str] = "status"
@@ -156,20 +102,11 @@ FAULT_NAMES = tuple(FAULT_TYPES)
 
 
 def fault_from_fields(name: Any, obj: dict[str, Any]) -> FaultCommand:
-    """Build the fault ``name`` from its fields (no ``"v"``); raises ValueError saying why."""
+    """Build the fault ``name`` from its fields (no ``"v"``); raises ValueError saying why
+    (every problem, ``"payload.kg: must be <= 1, got 2"``)."""
     if not isinstance(name, str) or name not in FAULT_TYPES:
         raise ValueError(f"unknown fault {name!r}; expected one of {', '.join(FAULT_NAMES)}")
-    cls = FAULT_TYPES[name]
-    known = [f.name for f in fields(cls)]
-    unknown = sorted(str(k) for k in obj if k not in known)
-    if unknown:
-        allowed = ", ".join(known) or "none"
-        raise ValueError(f"{name}: unknown field(s) {', '.join(unknown)} (allowed: {allowed})")
-    missing = [f.name for f in fields(cls)
-               if f.default is MISSING and f.default_factory is MISSING and f.name not in obj]
-    if missing:
-        raise ValueError(f"{name}: missing field(s) {', '.join(missing)}")
-    return cls(**obj)
+    return validate(FAULT_TYPES[name], obj, prefix=name)  # type: ignore[no-any-return]
 
 
 def parse_fault(name: str, payload: bytes | bytearray | memoryview | str | None
@@ -185,6 +122,8 @@ def parse_fault(name: str, payload: bytes | bytearray | memoryview | str | None
                 return Refusal(f"{name}: {e}"[:MAX_REASON_CHARS], e.field)
         obj = {k: v for k, v in obj.items() if k != "v"}
         return fault_from_fields(name, obj)
+    except ConfigError as e:
+        return Refusal("; ".join(e.errors)[:MAX_REASON_CHARS])
     except ValueError as e:
         return Refusal(str(e)[:MAX_REASON_CHARS])
     except Exception as e:  # hostile input must never raise into the Zenoh callback

@@ -503,25 +503,25 @@ def test_fault_commands_over_zenoh_apply_and_reply(make_rig) -> None:
 
 
 MALFORMED = [
-    ("payload", b'{"v":1,"kg":-1}', "payload.kg: must be in [0, 1] kg"),
-    ("payload", b'{"v":1,"kg":2}', "payload.kg: must be in [0, 1] kg"),
-    ("payload", b'{"v":1}', "missing field(s) kg"),
-    ("payload", b'{"v":1,"kg":true}', "finite number"),
+    ("payload", b'{"v":1,"kg":-1}', "payload.kg: must be >= 0, got -1"),
+    ("payload", b'{"v":1,"kg":2}', "payload.kg: must be <= 1, got 2"),
+    ("payload", b'{"v":1}', "payload.kg: missing (required)"),
+    ("payload", b'{"v":1,"kg":true}', "payload.kg: expected a number, got boolean"),
     ("payload", b'{"v":1,"kg":1e999}', "finite number"),
-    ("payload", b'{"v":1,"kg":"0.1"}', "finite number"),
-    ("payload", b'{"v":1,"g":25}', "unknown field(s) g"),
-    ("mocap_freeze", b'{"v":1,"on":1}', "must be true or false"),
+    ("payload", b'{"v":1,"kg":"0.1"}', "payload.kg: expected a number, got string"),
+    ("payload", b'{"v":1,"g":25}', "payload.g: unknown key; did you mean 'kg'?"),
+    ("mocap_freeze", b'{"v":1,"on":1}', "mocap_freeze.on: expected true or false, got integer 1"),
     ("mocap_freeze", b'{"v":2,"on":true}', "wire version"),
     ("mocap_freeze", b'{"on":true}', 'missing field "v"'),
     ("mocap_freeze", b"not json", "not valid UTF-8 JSON"),
     ("mocap_freeze", b"[true]", "must be a JSON object"),
     ("mocap_freeze", b"\xff\xfe", "not valid UTF-8 JSON"),
     ("mocap_dropout", b'{"v":1,"on":true,"bodies":["seg9"]}', "unknown body 'seg9'"),
-    ("mocap_dropout", b'{"v":1,"on":true,"bodies":"base"}', "list of up to 64 body names"),
+    ("mocap_dropout", b'{"v":1,"on":true,"bodies":"base"}', "bodies: expected an array"),
     ("mocap_dropout", b'{"v":1,"on":true,"bodies":["Bad Name"]}', "not a valid key chunk"),
-    ("can_noise", b'{"v":1,"error_frames_hz":1e6}', "[0, 20000] frames/s"),
-    ("can_noise", b'{"v":1,"unknown_frames_hz":-1}', "[0, 20000] frames/s"),
-    ("node_silence", b'{"v":1,"on":true,"extra":1}', "unknown field(s) extra"),
+    ("can_noise", b'{"v":1,"error_frames_hz":1e6}', "error_frames_hz: must be <= 20000"),
+    ("can_noise", b'{"v":1,"unknown_frames_hz":-1}', "unknown_frames_hz: must be >= 0"),
+    ("node_silence", b'{"v":1,"on":true,"extra":1}', "node_silence.extra: unknown key"),
     ("node_silence", b"{" * 5000, "limit is 4096"),
     ("explode", b"", "unknown fault 'explode'"),
 ]
@@ -541,15 +541,15 @@ def test_malformed_fault_commands_are_refused_and_change_nothing(make_rig) -> No
 
 
 @pytest.mark.parametrize(("call", "match"), [
-    (lambda p: p.set_payload(-0.1), r"payload.kg: must be in \[0, 1\] kg, got -0.1"),
+    (lambda p: p.set_payload(-0.1), r"^payload\.kg: must be >= 0, got -0\.1$"),
     (lambda p: p.set_payload(float("nan")), "payload.kg: must be a finite number"),
-    (lambda p: p.set_payload("0.1"), "payload.kg: must be a finite number"),
-    (lambda p: p.set_can_noise(-1.0), "can_noise.error_frames_hz"),
-    (lambda p: p.set_can_noise(0, math.inf), "can_noise.unknown_frames_hz"),
+    (lambda p: p.set_payload("0.1"), "payload.kg: expected a number, got string"),
+    (lambda p: p.set_can_noise(-1.0), "can_noise.error_frames_hz: must be >= 0"),
+    (lambda p: p.set_can_noise(0, math.inf), "can_noise.unknown_frames_hz: must be a finite"),
     (lambda p: p.set_mocap_dropout(True, ["tip"]), "unknown body 'tip'"),
-    (lambda p: p.set_mocap_dropout("yes"), "mocap_dropout.on: must be true or false"),
-    (lambda p: p.set_mocap_frozen(1), "mocap_freeze.on: must be true or false"),
-    (lambda p: p.set_node_silent(None), "node_silence.on: must be true or false"),
+    (lambda p: p.set_mocap_dropout("yes"), "mocap_dropout.on: expected true or false"),
+    (lambda p: p.set_mocap_frozen(1), "mocap_freeze.on: expected true or false"),
+    (lambda p: p.set_node_silent(None), "node_silence.on: expected true or false"),
 ])
 def test_fault_methods_refuse_bad_input(make_rig, call, match: str) -> None:
     r = make_rig()

@@ -228,13 +228,13 @@ def table(path: str = "") -> Callable[[type], Any]:
     return make
 
 
-def validate(cls: type, data: Any, source: str | None = None, what: str = "configuration"
-             ) -> Any:
+def validate(cls: type, data: Any, source: str | None = None, what: str = "configuration",
+             prefix: str = "") -> Any:
     """`cls` from TOML-shaped data; raise ConfigError listing every problem."""
     try:
         return cls.__pydantic_validator__.validate_python(data)  # type: ignore[attr-defined]
     except ValidationError as e:
-        raise ConfigError(report(e, cls, what=what), source) from None
+        raise ConfigError(report(e, cls, prefix, what), source) from None
 
 
 class Table:
