@@ -216,6 +216,7 @@ def test_a_hung_companion_makes_the_core_vent_within_two_cycles(tmp_path: Path) 
     before = cycle == lost - 1
     assert before.any() and running[before].all()  # running until the loss was noticed
     assert cyc["pressure_cmd_bar"][before].max() > 0.0  # with pressure in the chambers
+    assert np.isfinite(cyc["preview_s"][running]).all()  # the AC's adapted preview, recorded
     assert first - lost <= 2, (lost, first)  # vented within 2 cycles of noticing
     vented = cycle >= first
     assert np.all(cyc["pressure_cmd_bar"][vented] == 0.0)

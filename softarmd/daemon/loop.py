@@ -301,6 +301,9 @@ class ControlLoop:
         slot["fault_mask"] = int(self.faults)
         slot["controller"] = CONTROLLER_CODES[self.controller_name]
         slot["state"] = int(self.state)
+        h = getattr(self.controller, "h", None)  # the task-space AC's adapted preview [s]
+        if h is not None and "preview_s" in slot.dtype.names:
+            slot["preview_s"] = h[0]
         rec.commit()
 
     def _snapshot(self, now_ns: int, p: np.ndarray) -> None:
