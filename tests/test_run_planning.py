@@ -180,3 +180,16 @@ def test_the_thread_planner_cancels_within_a_batch(kinematics) -> None:
         assert ok.result(timeout=60).name == "circle-high"
     finally:
         planner.close()
+
+
+def test_a_measured_start_just_outside_the_model_is_snapped_onto_it(kinematics) -> None:
+    # Hanging straight, the tip is on the edge of the model's reach (0.27 m from the base):
+    # 3 mm further out (noise, a stretched arm) the approach is planned from the closest
+    # reachable tip instead of being refused; 3 cm out, the start is refused, saying why.
+    beyond = plan(PlanRequest("circle", "low", rest_m=(0.0, 0.0, -0.273)), kinematics)
+    assert np.linalg.norm(beyond.base.x[0]) <= 0.27 + 1e-6
+    assert np.linalg.norm(beyond.base.x[0] - [0.0, 0.0, 0.273]) < 4e-3
+    inside = plan(PlanRequest("circle", "low", rest_m=(0.01, 0.0, -0.265)), kinematics)
+    np.testing.assert_allclose(inside.base.x[0], [0.01, 0.0, 0.265], atol=1e-9)
+    with pytest.raises(ValueError, match=r"measured tip .* outside the model's reachable"):
+        plan(PlanRequest("circle", "low", rest_m=(0.0, 0.0, -0.30)), kinematics)

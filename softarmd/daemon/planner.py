@@ -40,6 +40,7 @@ from softarmd.trajectory import (
     waypoints,
 )
 from softarmd.trajectory.paths import rest_tip
+from softarmd.trajectory.workspace import reachable_start
 
 WORKER_NICE = 10  # below the daemon's threads: the loop keeps both cores when it needs them
 
@@ -89,6 +90,9 @@ def plan(req: PlanRequest, model: ArmModel, current_generation=None) -> Plan:
     t0 = time.monotonic()
     check_request(req)
     rest = None if req.rest_m is None else np.asarray(req.rest_m, float)
+    R, p = np.asarray(req.base_rotation, float), np.asarray(req.base_position, float)
+    if rest is not None:  # plan from the closest point the model reaches (world frame)
+        rest = R @ reachable_start(model, R.T @ (rest - p)) + p
     if req.kind == "circle":
         traj = circle(req.speed, rest=rest)
     elif req.kind == "star":
@@ -99,8 +103,7 @@ def plan(req: PlanRequest, model: ArmModel, current_generation=None) -> Plan:
     else:
         raise ValueError(f"unknown trajectory {req.kind!r}")
     check_reference(traj, req.limits)
-    base = traj.to_base(np.asarray(req.base_rotation, float),
-                        np.asarray(req.base_position, float))
+    base = traj.to_base(R, p)
     gen = current_generation
 
     def cancelled() -> bool:

@@ -107,6 +107,32 @@ def _batch_newton(kin: _Kinematics, targets: np.ndarray, q: np.ndarray, damping:
     return np.linalg.norm(targets - x, axis=1)
 
 
+REST_SNAP_MAX_M = 0.01  # a measured start this far outside the model's reach is snapped onto it
+
+
+def reachable_start(model: ArmModel, start_base: np.ndarray, *, tol_m: float = 2e-3,
+                    snap_max_m: float = REST_SNAP_MAX_M) -> np.ndarray:
+    """Where a path may start from, given the measured tip (base frame).
+
+    The arm hanging straight sits on the edge of the model's workspace, so mocap noise, a
+    stretched arm or a slightly long real segment put the measured tip a few millimetres
+    outside it, and an approach planned from there would be refused. Within `snap_max_m` the
+    start moves to the closest tip the model reaches; beyond it the measurement and the model
+    disagree too much to plan from (UnreachableError saying so).
+    """
+    start = np.asarray(start_base, float)
+    kin = _Kinematics(model)
+    q, err = _solve_point(model, kin, start, np.zeros(model.nq), tol_m)
+    if err <= tol_m:
+        return start
+    if err > snap_max_m:
+        raise UnreachableError(
+            f"the measured tip {np.round(start, 4).tolist()} m (base frame) is "
+            f"{err * 1000:.1f} mm outside the model's reachable workspace (more than "
+            f"{snap_max_m * 1000:.0f} mm): check the [arm] parameters and the mocap calibration")
+    return kin(q)[0][0]
+
+
 def check_reachable(traj_base: Trajectory, model: ArmModel, *, tol_m: float = 2e-3,
                     stride_s: float = COARSE_STRIDE_S, damping: float = 1e-3,
                     should_stop: Callable[[], bool] | None = None) -> np.ndarray:
