@@ -61,7 +61,8 @@ def test_a_dead_core_is_reported_and_refuses_commands() -> None:
     daemon = Daemon(_cfg("dead"), core_in_thread=False)
     try:
         daemon.start()
-        assert daemon.loop.cycle > 0 and daemon.loop.watchdog_ok()
+        # A loaded host can stall a fresh core past the watchdog's freshness bound for a moment.
+        assert wait_until(lambda: daemon.loop.cycle > 0 and daemon.loop.watchdog_ok(), WAIT_S)
         os.kill(daemon.core.pid, signal.SIGKILL)
         assert wait_until(lambda: daemon.state == State.FAULT, WAIT_S)
         status = daemon.handler.status()
