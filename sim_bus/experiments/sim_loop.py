@@ -23,6 +23,7 @@ import numpy as np
 from sim_bus.experiments.sim_devices import SimMocap, SimValves
 from sim_bus.plant import PLANT_KINDS, MocapConfig, MocapModel, make_plant, true_params
 from softarmd.control import Controller
+from softarmd.daemon import ops
 from softarmd.daemon.commands import _arm, _select
 from softarmd.daemon.config import DaemonConfig
 from softarmd.daemon.loop import ControlLoop
@@ -106,22 +107,6 @@ def controller_for(cfg: DaemonConfig, tip_source: str = "measured") -> Controlle
                       p_max_bar=cfg.limits.pressure_max_bar, gains=gains, id_gains=id_gains,
                       pid_gains=cfg.controller.pid.gains(),
                       payload_columns=cfg.controller.ac.payload_columns, tip_source=tip_source)
-
-
-def _run_request(base: Trajectory, world: Trajectory, name: str):
-    """The loop side of the run command (softarmd.daemon.commands.CommandHandler._run)."""
-
-    def apply(lp: ControlLoop, now: int) -> Reply:
-        if lp.state != State.ARMED:
-            return Reply(False, f"run needs state ARMED, the daemon is {lp.state.name}")
-        lp.trajectory, lp.trajectory_world, lp.trajectory_name = base, world, name
-        lp.t0_ns = now
-        lp.tracking_bad = 0
-        lp.transition(State.RUNNING, f"running {name}")
-        return Reply(True, "", {"trajectory": name, "duration_s": world.duration_s,
-                                "path_start_s": world.path_start_s})
-
-    return apply
 
 
 class SimLoop:
@@ -222,7 +207,10 @@ class SimLoop:
     def run(self, world: Trajectory, name: str | None = None) -> Reply:
         """ARMED -> RUNNING on `world` (world frame), as the run command does."""
         base = world.to_base(self.loop.R_wb, self.loop.p_wb)
-        return self.request(_run_request(base, world, name or world.name))
+        name = name or world.name
+        data = {"trajectory": name, "duration_s": world.duration_s,
+                "path_start_s": world.path_start_s}
+        return self.request(lambda lp, now: ops.run(lp, now, base, name, data))
 
     def until_finished(self, max_s: float) -> State:
         """Cycle while RUNNING (the loop ends the run itself), at most `max_s` seconds."""

@@ -93,7 +93,6 @@ class ControlLoop:
         self.controller_name = cfg.controller.default
         controller.select(LAW_OF[self.controller_name])
         self.trajectory: Trajectory | None = None  # base frame
-        self.trajectory_world: Trajectory | None = None
         self.trajectory_name: str | None = None
         self.t0_ns = 0
         self.cycle = 0

@@ -113,7 +113,7 @@ def run(lp, now: int, traj: Trajectory, name: str, data: dict) -> Reply:
     """Swap a finished base-frame table in (a view: nothing is copied here)."""
     if lp.state != State.ARMED:
         return Reply(False, f"run needs state ARMED, the daemon is {lp.state.name}")
-    lp.trajectory, lp.trajectory_world, lp.trajectory_name = traj, None, name
+    lp.trajectory, lp.trajectory_name = traj, name
     lp.t0_ns = now
     lp.tracking_bad = 0
     lp.transition(State.RUNNING, f"running {name}")
