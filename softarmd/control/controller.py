@@ -11,7 +11,7 @@ measured tip), one compiled call (law, allocation, adaptation), copy the state b
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -129,7 +129,6 @@ class StepResult:
     saturated: bool = False
     finite: bool = True
     error_norm: float = 0.0
-    extra: dict = field(default_factory=dict)
 
 
 class Controller:
@@ -310,9 +309,6 @@ class Controller:
             self.h[0] = h
         self.a_hat[:] = a
         self.b_hat[:] = b
-
-    def with_gains(self, **changes: float) -> AdaptiveGains:
-        return replace(self.gains, **changes)
 
     # -- the real-time path ----------------------------------------------------------------------
     def step(self, q: np.ndarray, dq: np.ndarray, ref: np.ndarray, tip: np.ndarray

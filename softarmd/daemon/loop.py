@@ -100,7 +100,6 @@ class ControlLoop:
         self.consecutive_overruns = 0
         self.tracking_bad = 0
         self.state_since_cycle = 0
-        self.have_estimate = False
         self.cpu_share = 0.0  # loop thread CPU time / wall time of the last run()
         self.started_ns = clock()
         self.requests: SimpleQueue[LoopRequest] = SimpleQueue()
@@ -190,8 +189,9 @@ class ControlLoop:
             self.estimator.add_sample(self.mocap.quat, self.mocap.last_frame_t_ns,
                                       self.mocap.pos)
         wall_ns = self.wall_clock()
-        self.have_estimate = (self.estimator.estimate_into(wall_ns, self.q, self.dq)
-                              and self.estimator.tip_into(wall_ns, self.tip))
+        # Both leave their outputs as they were until a first frame (arming needs live mocap).
+        self.estimator.estimate_into(wall_ns, self.q, self.dq)
+        self.estimator.tip_into(wall_ns, self.tip)
         # update
         st = self.state
         if st == State.INIT:
