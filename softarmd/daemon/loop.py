@@ -24,6 +24,7 @@ from threading import Event, Lock
 import numpy as np
 
 from softarmd.control import Controller
+from softarmd.control.names import CONTROLLER_CODES
 from softarmd.daemon.config import DaemonConfig
 from softarmd.daemon.faults import Fault, fault_names
 from softarmd.daemon.mocap_input import MocapInput
@@ -35,7 +36,6 @@ from softarmd.estimate.rotations import matrix_from_quat
 from softarmd.trajectory import Trajectory
 from softarmd.wire.commands import Reply
 
-CONTROLLER_CODES = {"none": 0, "AC": 1, "ID": 2, "PID": 3}
 CONTROLLER_NAMES = {v: k for k, v in CONTROLLER_CODES.items()}
 NODE_GRACE_CYCLES = 25  # the node needs a few valid frames to leave its vented state
 E2E_RING = 1 << 16

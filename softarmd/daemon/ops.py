@@ -12,12 +12,13 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+from softarmd.control.names import CONTROLLER_LAWS
 from softarmd.daemon.faults import Fault, fault_names
 from softarmd.daemon.states import State
 from softarmd.trajectory import Trajectory
 from softarmd.wire.commands import Reply
 
-LAW_OF = {"AC": "ac_task", "ID": "id_task", "PID": "static_pid"}
+LAW_OF = CONTROLLER_LAWS
 ABANDONED = "abandoned: nobody waits for this reply"
 
 

@@ -15,10 +15,11 @@ from functools import lru_cache
 
 import numpy as np
 
+from softarmd.control.names import CONTROLLER_CODES
 from softarmd.daemon.states import STATE_NAMES, State
 from softarmd.wire.keys import body_names as wire_body_names
 
-CONTROLLER_NAMES = ("none", "AC", "ID", "PID")
+CONTROLLER_NAMES = tuple(CONTROLLER_CODES)  # indexed by code
 # State codes index the daemon's states (softarmd.daemon.states, code = State value); a log keeps
 # the names it was written with, so older logs read with theirs. Matched case-insensitively.
 RUNNING_STATE = State.RUNNING.name

@@ -17,6 +17,7 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 
 from softarmd.control.gain_bounds import AC_BOUNDS, GAMMA_SCALE_BOUND, ID_BOUNDS, Bound
+from softarmd.control.names import CONTROLLERS
 from softarmd.wire.codec import PayloadError, loads_object
 from softarmd.wire.keys import VERBS
 
@@ -30,9 +31,8 @@ MAX_COMMAND_TIMEOUT_S = 3600.0
 
 COMMON_FIELDS = ("timeout_s",)  # admitted by every verb
 Speed = Literal["low", "high"]
-Controller = Literal["AC", "ID", "PID"]
+Controller = str  # one of CONTROLLERS (softarmd.control.names)
 SPEEDS = ("low", "high")
-CONTROLLERS = ("AC", "ID", "PID")
 TRAJECTORIES = ("circle", "star", "waypoints")
 
 
