@@ -132,7 +132,11 @@ class CommandHandler:
             reply = fut.result(timeout=REPLY_TIMEOUT_S + REPLY_GRACE_S)
         except FutureTimeout:
             reply = None
-        if reply is None or reply.reason == ABANDONED:
+        if reply is None:  # it may have been carried out, its answer late (a starved host)
+            return wc.Reply(False, "the control loop did not answer within "
+                                   f"{REPLY_TIMEOUT_S + REPLY_GRACE_S:g} s; whether the command "
+                                   "was carried out is unknown: check status")
+        if reply.reason == ABANDONED:
             return wc.Reply(False, "the control loop did not answer within "
                                    f"{REPLY_TIMEOUT_S} s (is it running?); nothing was done")
         return reply

@@ -773,7 +773,11 @@ class Rig:
 
         def armed() -> bool:
             replies.append(self.command("arm"))
-            return replies[-1].ok
+            if replies[-1].ok:
+                return True
+            # An earlier try whose reply came too late for its timeout may have armed it.
+            st = self.status(quiet=True)
+            return bool(st and st["state"] == "ARMED")
 
         if not wait_until(armed, self.io_timeout_s, poll_s=0.5):
             raise RigError(f"arm refused: {replies[-1].reason if replies else '?'}\n"
