@@ -302,6 +302,8 @@ class CoreLoop(ControlLoop):
                     self.status[S_RUNS] += 1
             except Exception as e:  # a bad message must not take the loop down
                 reply = Reply(False, f"internal error: {type(e).__name__}: {e}")
+            # The status a client asks for right after this reply must show its effect.
+            self._publish_state()
             self._post(("reply", rid, reply))
 
     def _table(self, env: Envelope) -> tuple[Envelope, int]:
@@ -328,14 +330,19 @@ class CoreLoop(ControlLoop):
         self.tele_shm.write((sc, self.x_w, self.xd_w, self.q, p, self.valves.measured_bar))
         self.window_wake_max_ns = self.window_work_max_ns = self.window_cycles = 0
 
-    def publish_status(self, beat_ns: int) -> None:
+    def _publish_state(self) -> None:
+        """What commands change: state, faults, controller, whether a trajectory runs."""
         st = self.status
         st[S_STATE] = int(self.state)
         st[S_FAULTS] = int(self.faults)
-        st[S_CYCLE] = self.cycle
-        st[S_OVERRUNS] = self.overruns
         st[S_CTRL] = CONTROLLER_CODES[self.controller_name]
         st[S_TRAJ] = self.trajectory is not None
+
+    def publish_status(self, beat_ns: int) -> None:
+        self._publish_state()
+        st = self.status
+        st[S_CYCLE] = self.cycle
+        st[S_OVERRUNS] = self.overruns
         st[S_E2E] = self.e2e_count
         st[S_TORN] = self.mocap.source.torn
         cells, counters = self.valve_cells, self.valves.counters
