@@ -3,8 +3,9 @@ static-inverse + PID baseline, allocation."""
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from softarmd.lazy import lazy_exports
 
 # Imported on first use: the wire's command parser reads gain_bounds (stdlib only) and must
 # not load CasADi and the compiled laws with it (softarmctl's start-up would pay for them).
@@ -42,10 +43,4 @@ if TYPE_CHECKING:
     from softarmd.control.laws import LAWS
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_exports(__name__, _EXPORTS)

@@ -5,8 +5,9 @@ docs/zenoh.md describes the keys and payloads; softarmd.wire.keys is their sourc
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from softarmd.lazy import lazy_exports
 
 # Imported on first use: the recorder and the log reader take body names from wire.keys and
 # must not load Zenoh for them.
@@ -55,10 +56,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_exports(__name__, _EXPORTS)
