@@ -103,7 +103,7 @@ def _sim_toml() -> str:
 
 
 def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_every_s: float,
-               tmp: Path) -> dict:
+               tmp: Path, flood_hz: float = 0.0) -> dict:
     from softarmd.daemon.config import DaemonConfig
     from softarmd.daemon.daemon import Daemon
     from softarmd.daemon.faults import fault_names
@@ -135,11 +135,17 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
         return r.result(timeout=30) if hasattr(r, "result") else r
 
     plans = 0
+    flood = None
     try:
         daemon.start()
         t_end = time.monotonic() + 60
         while not call(wc.Arm()).ok and time.monotonic() < t_end:
             time.sleep(0.2)
+        if flood_hz > 0:  # status queries from a client process, as bench_command_path's
+            from bench_command_path import FLOOD  # this script's directory is on sys.path
+            flood = subprocess.Popen([sys.executable, "-c", FLOOD, f"tcp/127.0.0.1:{port}",
+                                      cfg.zenoh.prefix, str(flood_hz), str(duration_s)],
+                                     cwd=ROOT, stdout=subprocess.PIPE, text=True)
         t_stop = time.monotonic() + duration_s
         next_plan = time.monotonic() + plan_every_s
         while time.monotonic() < t_stop:
@@ -157,7 +163,11 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
                 daemon.planner.submit(req).result(timeout=30)
                 plans += 1
             time.sleep(0.2)
+        flood_counts = json.loads(flood.communicate(timeout=60)[0].splitlines()[-1]) \
+            if flood is not None else None
     finally:
+        if flood is not None and flood.poll() is None:
+            flood.kill()
         daemon.stop()
         plant.terminate()
         plant.wait(10)
@@ -170,7 +180,7 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
     return {"wake_ns": cyc["wake_latency_ns"], "work_ns": cyc["work_ns"],
             "overruns": int(lp.overruns), "e2e_ns": lp.e2e_ns[:k].copy(),
             "cpu_share": lp.cpu_share, "cycles": len(cyc["cycle"]), "faults": faults,
-            "plans": plans, "notes": daemon.rt_notes}
+            "plans": plans, "notes": daemon.rt_notes, "flood": flood_counts}
 
 
 def stats_us(ns: np.ndarray) -> str:
@@ -190,6 +200,8 @@ def main() -> int:
                     help="keep one core busy with an unrelated process during both loops")
     ap.add_argument("--fifo", action="store_true",
                     help="SCHED_FIFO (and mlockall) for both loops where permitted")
+    ap.add_argument("--status-flood-hz", type=float, default=0.0,
+                    help="a client floods status queries at this rate during the daemon's run")
     ap.add_argument("--plan-every-s", type=float, default=3.0,
                     help="plan a star in the daemon's planner worker this often (0: never)")
     a = ap.parse_args()
@@ -206,7 +218,8 @@ def main() -> int:
               f"{os.getloadavg()[0]:.2f}")
         bare = bare_loop(a.bare_duration_s or a.duration_s, a.rate_hz, a.fifo, tmp)
         print(f"  bare loop    wake-up {stats_us(bare['wake_ns'])}, missed {bare['missed']}")
-        d = daemon_run(a.duration_s, a.rate_hz, a.port, a.fifo, a.plan_every_s, tmp)
+        d = daemon_run(a.duration_s, a.rate_hz, a.port, a.fifo, a.plan_every_s, tmp,
+                       a.status_flood_hz)
     finally:
         if hog is not None:
             hog.kill()
@@ -222,6 +235,8 @@ def main() -> int:
         print(f"  end-to-end   mocap publication -> CAN frame: {stats_us(d['e2e_ns'])}")
     print(f"  core CPU share {100 * d['cpu_share']:.1f} % of one core; {d['cycles']} cycles "
           f"recorded; {d['plans']} plans meanwhile; faults: {d['faults'] or 'none'}")
+    if d["flood"] is not None:
+        print(f"  status flood {a.status_flood_hz:.0f}/s for the daemon's run: {d['flood']}")
     bare_s = a.bare_duration_s or a.duration_s
     if bare_s != a.duration_s:
         print(f"  (bare loop {bare_s:.0f} s: its missed count scaled to the daemon's duration "
