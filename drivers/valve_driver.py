@@ -119,6 +119,28 @@ class _RxStream:
         self.last_counter = -1
 
 
+def open_bus(interface: str, channel: str, bitrate: int | None = None) -> can.BusABC:
+    """The python-can bus every side of the project opens (driver, virtual plant).
+
+    A multicast interface is refused here, however the configuration was built, unless this
+    process sits in a private network namespace with loopback alone (drivers.netns): its frames
+    must never reach a real network.
+    """
+    if "multicast" in interface:
+        from drivers.netns import confinement_problem
+
+        if problem := confinement_problem():
+            raise can.CanInitializationError(
+                f"CAN interface {interface!r} is accepted only inside a private network "
+                f"namespace with lo alone: {problem}")
+    kwargs = {} if bitrate is None else {"bitrate": bitrate}
+    try:
+        return can.Bus(interface=interface, channel=channel, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise can.CanInitializationError(
+            f"cannot open CAN interface {interface!r} channel {channel!r}: {exc}") from exc
+
+
 class ValveDriver:
     """Setpoints out, measured pressures and node status in, for one manifold node."""
 
@@ -159,13 +181,7 @@ class ValveDriver:
 
         self._owns_bus = bus is None
         if bus is None:
-            kwargs = {} if cfg.bitrate is None else {"bitrate": cfg.bitrate}
-            try:
-                bus = can.Bus(interface=cfg.interface, channel=cfg.channel, **kwargs)
-            except (can.CanError, OSError, ValueError, ImportError) as exc:
-                raise can.CanInitializationError(
-                    f"cannot open CAN interface {cfg.interface!r} channel {cfg.channel!r}: {exc}"
-                ) from exc
+            bus = open_bus(cfg.interface, cfg.channel, cfg.bitrate)
         self._bus = bus
         self._closed = False
 

@@ -33,6 +33,7 @@ import zenoh
 from drivers import protocol
 from drivers.bus_errors import CAN_ERR_BUSERROR, CAN_ERR_PROT
 from drivers.protocol import NodeState, VentReason
+from drivers.valve_driver import open_bus
 from sim_bus.config import SimConfig, as_sim_config
 from sim_bus.faults import (
     CanNoise,
@@ -64,13 +65,7 @@ _CPU_EVERY = 100  # steps between CPU-time samples of the loop thread
 
 def open_can_bus(cfg: CanConfig) -> can.BusABC:
     """The bus named by the configuration (interface and channel only from there)."""
-    kwargs = {} if cfg.bitrate is None else {"bitrate": cfg.bitrate}
-    try:
-        return can.Bus(interface=cfg.interface, channel=cfg.channel, **kwargs)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise can.CanInitializationError(
-            f"cannot open CAN interface {cfg.interface!r} channel {cfg.channel!r}: {exc}"
-        ) from exc
+    return open_bus(cfg.interface, cfg.channel, cfg.bitrate)
 
 
 def open_sim_session(cfg: ZenohConfig) -> zenoh.Session:

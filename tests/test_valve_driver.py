@@ -421,3 +421,16 @@ def test_close_leaves_an_injected_bus_open_and_closes_its_own() -> None:
         own._bus.send(can.Message(arbitration_id=1, is_extended_id=False))
     bus.shutdown()
     peer.shutdown()
+
+
+def test_a_multicast_bus_is_refused_outside_a_private_namespace_however_configured() -> None:
+    # The config validator refuses it too; this is the place no built config gets around.
+    from drivers.netns import confinement_problem
+    from drivers.valve_driver import open_bus
+
+    if confinement_problem() is None:
+        pytest.skip("runs inside a private network namespace")
+    with pytest.raises(can.CanInitializationError, match="private network namespace"):
+        open_bus("udp_multicast", "239.74.163.2")
+    with pytest.raises(can.CanInitializationError, match="private network namespace"):
+        ValveDriver(ValveBusConfig(interface="udp_multicast", channel="239.74.163.2"))
