@@ -254,7 +254,11 @@ class CoreLoop(ControlLoop):
             "t_mono_ns", "cycle", "wake_latency_ns", "work_ns", "overrun_count",
             "body_quat_xyzw", "pressure_cmd_bar", "pressure_meas_bar", "a_hat", "b_hat", "s",
             "fault_mask", "controller", "state") if name in st.dtype.names}
-        self._preview = st["preview_s"] if "preview_s" in st.dtype.names else None
+        # The task-space AC's adapted preview [s], where both the record and the controller
+        # have one (test fakes may not): resolved once, not looked up every cycle.
+        h = getattr(self.controller, "h", None)
+        self._preview = (st["preview_s"], h) if "preview_s" in st.dtype.names and h is not None \
+            else None
 
     def _record(self, now_ns: int, wake_ns: int, work_ns: int, p: np.ndarray) -> None:
         r = self._r
@@ -275,9 +279,8 @@ class CoreLoop(ControlLoop):
         r["fault_mask"][()] = int(self.faults)
         r["controller"][()] = CONTROLLER_CODES[self.controller_name]
         r["state"][()] = int(self.state)
-        h = getattr(ctrl, "h", None)  # the task-space AC's adapted preview [s]
-        if self._preview is not None and h is not None:
-            self._preview[()] = h[0]
+        if self._preview is not None:
+            self._preview[0][()] = self._preview[1][0]
         self.recorder.ring.put(self._stage)
 
     # -- mailbox ------------------------------------------------------------------------------
