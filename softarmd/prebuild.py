@@ -14,6 +14,7 @@ import time
 def main() -> int:
     from sim_bus.plant import ArmPlant, true_params
     from softarmd.control import Controller
+    from softarmd.estimate.estimator import ConfigurationEstimator
     from softarmd.model import ArmModel, ArmParams
 
     t0 = time.monotonic()
@@ -23,6 +24,7 @@ def main() -> int:
         ArmModel(nominal, mass_at="tip").library,
         Controller(nominal).library, Controller(nominal, payload_columns=True).library,
         ArmPlant(true_params(0.0)).library, ArmPlant(nominal).library,
+        ConfigurationEstimator(nominal.n).library,
     ]
     for lib in built:
         print(f"  {lib.path.name}: {'compiled' if lib.compiled else 'interpreted'}")

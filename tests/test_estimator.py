@@ -12,7 +12,6 @@ from test_plant import bare_plant
 
 from sim_bus.plant import MocapConfig, MocapModel
 from softarmd.estimate import ConfigurationEstimator
-from softarmd.estimate.configuration import bending_from_rotation, pcc_from_bending
 from softarmd.estimate.rotations import quat_from_matrix, rotvec_to_matrix
 
 R_WB = np.diag([1.0, -1.0, -1.0])  # the hanging base, as in sim_loop.py
@@ -70,16 +69,29 @@ def test_straight_pose_gives_no_nan_and_holds_phi() -> None:
 
 
 def test_bending_vector_is_smooth_through_straight() -> None:
+    # One segment bent by Rz(phi) Ry(th) Rz(-phi) from an identity base: (u, v) is exact and
+    # finite down to the straight pose, and phi is held below theta_min.
+    uv, duv, q, dq = np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2)
     for th in (0.0, 1e-12, 1e-7, 1e-4, 0.3, 3.0):
         for phi in (0.0, 1.0, -2.5):
-            axis = np.array([-math.sin(phi), math.cos(phi), 0.0])  # Rz(phi) Ry(th) Rz(-phi)
-            u, v = bending_from_rotation(rotvec_to_matrix(th * axis))
-            assert math.isfinite(u) and math.isfinite(v)
-            assert u == pytest.approx(th * math.cos(phi), abs=1e-12)
-            assert v == pytest.approx(th * math.sin(phi), abs=1e-12)
-    phi, theta = pcc_from_bending(1e-5, 1e-5, phi_hold=0.9)  # below theta_min: phi held
-    assert phi == 0.9 and theta == pytest.approx(math.hypot(1e-5, 1e-5))
-    assert pcc_from_bending(0.0, 0.2, phi_hold=0.9)[0] == pytest.approx(math.pi / 2)
+            axis = np.array([-math.sin(phi), math.cos(phi), 0.0])
+            est = ConfigurationEstimator(1)
+            est.add_sample(np.array([[1.0, 0, 0, 0], quat_from_matrix(rotvec_to_matrix(
+                th * axis))]), 0)
+            assert est.estimate_bending_into(0, uv, duv)
+            assert np.isfinite(uv).all()
+            assert uv[0] == pytest.approx(th * math.cos(phi), abs=1e-12)
+            assert uv[1] == pytest.approx(th * math.sin(phi), abs=1e-12)
+    est = ConfigurationEstimator(1)
+    bent = quat_from_matrix(rotvec_to_matrix(np.array([-1.0, 0.0, 0.0]) * 0.2))  # phi = pi/2
+    est.add_sample(np.array([[1.0, 0, 0, 0], bent]), 0)
+    assert est.estimate_into(0, q, dq)
+    assert q[0] == pytest.approx(math.pi / 2) and q[1] == pytest.approx(0.2)
+    tiny = quat_from_matrix(rotvec_to_matrix(np.array([-1e-5, 1e-5, 0.0])))  # below theta_min
+    est.add_sample(np.array([[1.0, 0, 0, 0], tiny]), 1_000_000_000)  # a long gap: restart
+    assert est.estimate_into(1_000_000_000, q, dq)
+    assert q[0] == pytest.approx(math.pi / 2)  # phi held
+    assert q[1] == pytest.approx(math.hypot(1e-5, 1e-5))
 
 
 # Rate error allowed, relative to the RMS rate: the 120 Hz constant-velocity filter lags a

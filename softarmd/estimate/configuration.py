@@ -6,49 +6,58 @@ R = R_{i-1}^T R_i = Rz(phi) Ry(theta) Rz(-phi) has third column
 (u, v) = theta (cos phi, sin phi) = theta / sin(theta) * (R02, R12), which is smooth and well
 defined at the straight pose (theta -> 0, where phi is not), with theta = atan2(|(R02, R12)|, R22).
 Positions are not needed for (u, v): the orientation is far less sensitive to marker noise at
-small bending than the tip-offset direction. The relative tip position is used as a consistency
-check (`position_residual_m`), which catches swapped or mis-calibrated rigid bodies.
+small bending than the tip-offset direction.
+
+The expressions are CasADi SX: the estimator compiles them with its filter into one call
+(softarmd/estimate/estimator.py).
 """
 
 from __future__ import annotations
 
-import math
+import casadi as ca
 
-import numpy as np
+# Below this bending angle phi is not observable: it is held, and phi' is taken as 0.
+THETA_MIN = 1e-3
+# phi' = (u v' - v u') / theta^2 is regularized with theta^2 + THETA_SOFT^2 so that noise at
+# near-straight poses does not turn into huge phi rates. The controller maps (phi, theta) back to
+# bending vectors, where this costs a little tangential rate below theta ~0.05 only (Table II
+# with (phi, theta) inputs equals the one with `estimate_bending_into` to 0.001 cm).
+THETA_SOFT = 0.02
+_S_SMALL = 1e-9  # below this |(R02, R12)|, theta / sin(theta) is its series
 
-from softarmd.estimate.rotations import matrix_from_quat
+
+def third_column(q: ca.SX) -> ca.SX:
+    """Third column of the rotation of a (w, x, y, z) quaternion (normalized here)."""
+    w, x, y, z = ca.vertsplit(q / ca.norm_2(q))
+    return ca.vertcat(2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
 
 
-def bending_from_rotation(R: np.ndarray) -> tuple[float, float]:
-    """(u, v) of a relative segment rotation."""
-    sx, sy, c = R[0, 2], R[1, 2], R[2, 2]
-    s = math.hypot(sx, sy)
-    theta = math.atan2(s, c)
-    k = theta / s if s > 1e-9 else 1.0 + theta * theta / 6.0  # theta / sin(theta)
+def rotation(q: ca.SX) -> ca.SX:
+    w, x, y, z = ca.vertsplit(q / ca.norm_2(q))
+    return ca.vertcat(
+        ca.horzcat(1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        ca.horzcat(2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        ca.horzcat(2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+
+
+def bending(q_prev: ca.SX, q_next: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """(u, v) of the segment between two measured orientations."""
+    col = rotation(q_prev).T @ third_column(q_next)  # third column of R_prev^T R_next
+    sx, sy, c = col[0], col[1], col[2]
+    s = ca.sqrt(sx * sx + sy * sy)
+    theta = ca.atan2(s, c)
+    k = ca.if_else(s > _S_SMALL, theta / ca.fmax(s, _S_SMALL), 1 + theta * theta / 6)
     return k * sx, k * sy
 
 
-def pcc_from_bending(u: float, v: float, phi_hold: float, theta_min: float = 1e-3
-                     ) -> tuple[float, float]:
-    """(phi, theta) from (u, v); phi is held at its last value while theta < theta_min."""
-    theta = math.hypot(u, v)
-    phi = math.atan2(v, u) if theta >= theta_min else phi_hold
-    return phi, theta
-
-
-class PoseToBending:
-    """Measured body poses (base, tip_1..tip_n) -> (u_i, v_i) of each segment."""
-
-    def __init__(self, n_segments: int) -> None:
-        self.n = n_segments
-        self._R = np.zeros((n_segments + 1, 3, 3))
-        self.uv = np.zeros(2 * n_segments)
-
-    def update(self, quats_wxyz: np.ndarray) -> np.ndarray:
-        """quats: (n+1, 4) world orientations of base and segment tips; returns uv (view)."""
-        for b in range(self.n + 1):
-            matrix_from_quat(quats_wxyz[b], self._R[b])
-        for i in range(self.n):
-            R = self._R[i].T @ self._R[i + 1]
-            self.uv[2 * i], self.uv[2 * i + 1] = bending_from_rotation(R)
-        return self.uv
+def pcc(u: ca.SX, v: ca.SX, du: ca.SX, dv: ca.SX, phi_hold: ca.SX
+        ) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """(phi, theta, phi', theta') from a bending vector and its rate; phi is `phi_hold`
+    while theta < THETA_MIN."""
+    theta = ca.sqrt(u * u + v * v)
+    seen = theta >= THETA_MIN
+    phi = ca.if_else(seen, ca.atan2(v, u), phi_hold)
+    dtheta = ca.if_else(seen, (u * du + v * dv) / ca.fmax(theta, THETA_MIN),
+                        ca.sqrt(du * du + dv * dv))
+    dphi = (u * dv - v * du) / (theta * theta + THETA_SOFT * THETA_SOFT)
+    return phi, theta, dphi, dtheta

@@ -6,83 +6,185 @@ The tip body's position (world) goes to the arm's base frame with the configured
 instant like the configuration (which compensates the mocap latency). The task-space laws close
 their loop on it (docs/control.md: on an arm that is not constant curvature the PCC tip of the
 configuration estimate is off by about a centimetre).
+
+Pose conversion, both filters' update and prediction and the (u, v) -> (phi, theta) map are one
+compiled CasADi function (generated C, cached like the model's): the loop pays one call per cycle
+on preallocated buffers. A sample is fused at the next evaluation; a second sample before that
+fuses the first one on its own.
 """
 
 from __future__ import annotations
 
-import math
+import hashlib
+from pathlib import Path
 
+import casadi as ca
 import numpy as np
 
-from softarmd.estimate.configuration import PoseToBending
-from softarmd.estimate.filter import ConstantVelocityFilter
+from softarmd.estimate import configuration, filter
+from softarmd.estimate.configuration import bending, pcc
+from softarmd.estimate.filter import FUSE, KEEP, MAX_GAP_S, RESTART, STATE_ROWS, cv_predict, cv_step
+from softarmd.model.codegen import CompiledLibrary, FastCall
 
-# Below this bending angle phi is not observable: it is held, and phi' is taken as 0.
-THETA_MIN = 1e-3
-# phi' = (u v' - v u') / theta^2 is regularized with theta^2 + THETA_SOFT^2 so that noise at
-# near-straight poses does not turn into huge phi rates. The controller maps (phi, theta) back to
-# bending vectors, where this costs a little tangential rate below theta ~0.05 only (Table II
-# with (phi, theta) inputs equals the one with `estimate_bending_into` to 0.001 cm).
-THETA_SOFT = 0.02
 # Tip filter: meas_std is the mocap's marker-cluster noise (0.2 mm); accel_std 3 m/s^2 gives the
 # filter the same bandwidth as the configuration's (30 rad/s^2 over 2 mrad).
 TIP_MEAS_STD_M = 2e-4
 TIP_ACCEL_STD = 3.0
+# ctl input: what each filter does with the pending sample, and the time steps.
+C_MODE_UV, C_DT_UV, C_MODE_TIP, C_DT_TIP, C_PRED_UV, C_PRED_TIP, C_HOLD = range(7)
+FUNCTION = "estimate"
+
+
+def _sizes(n: int) -> tuple[int, int, int]:
+    """(uv filter state, tip filter state, whole state) lengths."""
+    uv, tip = STATE_ROWS * 2 * n, STATE_ROWS * 3
+    return uv, tip, uv + tip + n
+
+
+def build(n: int) -> ca.Function:
+    """estimate(quat, tip_w, base, ctl, state, prm) -> (state', q, dq, tip, uv, duv)."""
+    nb = n + 1
+    quat, tip_w = ca.SX.sym("quat", 4 * nb), ca.SX.sym("tip_w", 3)
+    base, ctl = ca.SX.sym("base", 12), ca.SX.sym("ctl", 7)
+    n_uv, n_tip, n_state = _sizes(n)
+    state, prm = ca.SX.sym("state", n_state), ca.SX.sym("prm", 4)
+    s_uv, s_tip, hold = state[:n_uv], state[n_uv:n_uv + n_tip], state[n_uv + n_tip:]
+    # configuration: measured bending vectors, fused, predicted, mapped to (phi, theta)
+    z = ca.vertcat(*[ca.vertcat(*bending(quat[4 * i:4 * i + 4], quat[4 * i + 4:4 * i + 8]))
+                     for i in range(n)])
+    s_uv = cv_step(s_uv, z, ctl[C_DT_UV], ctl[C_MODE_UV], prm[0], prm[1])
+    uv, duv = cv_predict(s_uv, ctl[C_PRED_UV])
+    q, dq, hold_next = [], [], []
+    for i in range(n):
+        phi, theta, dphi, dtheta = pcc(uv[2 * i], uv[2 * i + 1], duv[2 * i], duv[2 * i + 1],
+                                       hold[i])
+        q += [phi, theta]
+        dq += [dphi, dtheta]
+        hold_next.append(ca.if_else(ctl[C_HOLD] > 0.5, phi, hold[i]))
+    # tip: base frame x_b = R_wb^T (x_w - p_wb), fused, predicted
+    R_wb = ca.reshape(base[:9], 3, 3).T  # row-major in the buffer
+    tip_b = R_wb.T @ (tip_w - base[9:12])
+    s_tip = cv_step(s_tip, tip_b, ctl[C_DT_TIP], ctl[C_MODE_TIP], prm[2], prm[3])
+    x, xd = cv_predict(s_tip, ctl[C_PRED_TIP])
+    return ca.Function(FUNCTION, [quat, tip_w, base, ctl, state, prm],
+                       [ca.vertcat(s_uv, s_tip, *hold_next), ca.vertcat(*q), ca.vertcat(*dq),
+                        ca.vertcat(x, xd), uv, duv],
+                       ["quat", "tip_w", "base", "ctl", "state", "prm"],
+                       ["state_next", "q", "dq", "tip", "uv", "duv"])
+
+
+def _source_digest() -> str:
+    h = hashlib.sha256()
+    for mod in (configuration, filter):
+        h.update(Path(mod.__file__).read_bytes())
+    h.update(Path(__file__).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _mode(t_ns: int, last_ns: int | None) -> tuple[float, float]:
+    """What the filter does with a sample at t_ns after the one fused at last_ns, and dt."""
+    if last_ns is None:
+        return RESTART, 0.0
+    dt = (t_ns - last_ns) * 1e-9
+    if dt <= 0:  # older than what is fused: ignored
+        return KEEP, 0.0
+    if dt > MAX_GAP_S:
+        return RESTART, 0.0
+    return FUSE, dt
 
 
 class ConfigurationEstimator:
-    """Filtered bending vectors (u_i, v_i) of every segment, converted to (phi_i, theta_i)."""
+    """Filtered bending vectors (u_i, v_i) of every segment, converted to (phi_i, theta_i),
+    and the filtered tip in the base frame."""
 
     def __init__(self, n_segments: int, *, meas_std: float = 2e-3, accel_std: float = 30.0,
                  tip_meas_std: float = TIP_MEAS_STD_M, tip_accel_std: float = TIP_ACCEL_STD
                  ) -> None:
-        self.n = n_segments
-        self._poses = PoseToBending(n_segments)
-        self.filter = ConstantVelocityFilter(2 * n_segments, meas_std=meas_std,
-                                             accel_std=accel_std)
-        self._uv = np.zeros(2 * n_segments)
-        self._duv = np.zeros(2 * n_segments)
-        self._phi_hold = np.zeros(n_segments)
-        self.tip_filter = ConstantVelocityFilter(3, meas_std=tip_meas_std,
-                                                 accel_std=tip_accel_std)
-        self.R_wb, self.p_wb = np.eye(3), np.zeros(3)
-        self._tip_d, self._tip_b = np.zeros(3), np.zeros(3)
+        self.n = n = n_segments
+        self.library = lib = CompiledLibrary(f"estimator{n}", f"estimator|{n}|{_source_digest()}",
+                                             lambda: [build(n)])
+        self._quat, self._tip_w = np.zeros(4 * (n + 1)), np.zeros(3)
+        self._base, self._ctl = np.zeros(12), np.zeros(7)
+        self._state, self._state_next = np.zeros(_sizes(n)[2]), np.zeros(_sizes(n)[2])
+        self._prm = np.array([meas_std**2, accel_std**2, tip_meas_std**2, tip_accel_std**2])
+        self._q, self._dq, self._tip = np.zeros(2 * n), np.zeros(2 * n), np.zeros(6)
+        self._uv, self._duv = np.zeros(2 * n), np.zeros(2 * n)
+        self._call = FastCall(lib[FUNCTION], [self._quat, self._tip_w, self._base, self._ctl,
+                                              self._state, self._prm],
+                              [self._state_next, self._q, self._dq, self._tip, self._uv,
+                               self._duv])
+        self._quat_rows = self._quat.reshape(n + 1, 4)
+        self.set_base_pose(np.eye(3), np.zeros(3))
+        self._t_uv: int | None = None  # source time of the last sample each filter fused
+        self._t_tip: int | None = None
+        self._pending = False
+        self._at: int | None = None  # the instant the outputs were predicted to
+        self._held = False  # whether that evaluation moved the held phi (estimate_into's)
         self.tip_samples = 0
         self.samples = 0
         self.last_source_ns: int | None = None
 
     def set_base_pose(self, R_wb: np.ndarray, p_wb: np.ndarray) -> None:
         """The arm's base in the mocap (world) frame: x_w = R_wb x_b + p_wb."""
-        self.R_wb[:] = R_wb
-        self.p_wb[:] = p_wb
+        self._base[:9] = np.asarray(R_wb, float).ravel()
+        self._base[9:] = p_wb
+        self._at = None
 
     def add_sample(self, quats_wxyz: np.ndarray, t_source_ns: int,
                    positions: np.ndarray | None = None) -> None:
         """A complete mocap frame: (n+1, 4) orientations of base and segment tips, and their
         (n+1, 3) world positions (the last body is the tip the task-space laws close on)."""
-        uv = self._poses.update(quats_wxyz)
-        self.filter.update(uv, t_source_ns)
+        if self._pending:
+            self._evaluate(t_source_ns, hold=False)
+        ctl = self._ctl
+        ctl[C_MODE_UV], ctl[C_DT_UV] = _mode(t_source_ns, self._t_uv)
+        if ctl[C_MODE_UV] != KEEP:
+            np.copyto(self._quat_rows, quats_wxyz)
+            self._t_uv = t_source_ns
         self.samples += 1
         self.last_source_ns = t_source_ns
         if positions is not None:
-            np.subtract(positions[-1], self.p_wb, out=self._tip_d)
-            np.matmul(self._tip_d, self.R_wb, out=self._tip_b)  # R_wb^T (x_w - p_wb)
-            self.tip_filter.update(self._tip_b, t_source_ns)
+            ctl[C_MODE_TIP], ctl[C_DT_TIP] = _mode(t_source_ns, self._t_tip)
+            if ctl[C_MODE_TIP] != KEEP:
+                np.copyto(self._tip_w, positions[-1])
+                self._t_tip = t_source_ns
             self.tip_samples += 1
+        self._pending = True
 
     def reset(self) -> None:
-        self.filter.t_ns = None
-        self.tip_filter.t_ns = None
+        self._t_uv = self._t_tip = None
+        self._ctl[C_MODE_UV] = self._ctl[C_MODE_TIP] = KEEP
+        self._pending = False
+        self._at = None
         self.samples = 0
         self.tip_samples = 0
         self.last_source_ns = None
+
+    def _evaluate(self, t_ns: int, hold: bool) -> None:
+        """Fuse the pending sample and predict everything to t_ns: the one compiled call.
+        The held phi follows the estimates `estimate_into` reports, no other evaluation."""
+        ctl = self._ctl
+        ctl[C_HOLD] = 1.0 if hold else 0.0
+        ctl[C_PRED_UV] = 0.0 if self._t_uv is None else max(0.0, (t_ns - self._t_uv) * 1e-9)
+        ctl[C_PRED_TIP] = 0.0 if self._t_tip is None else max(0.0, (t_ns - self._t_tip) * 1e-9)
+        self._call()
+        np.copyto(self._state, self._state_next)
+        ctl[C_MODE_UV] = ctl[C_MODE_TIP] = KEEP
+        self._pending = False
+        self._at = t_ns
+        self._held = hold
+
+    def _ready(self, t_ns: int, hold: bool = False) -> None:
+        if self._pending or t_ns != self._at or (hold and not self._held):
+            self._evaluate(t_ns, hold)
 
     def tip_into(self, t_ns: int, tip_out: np.ndarray) -> bool:
         """Measured tip (x, x') in the base frame predicted to t_ns into tip_out (6); False
         until a frame with positions arrived."""
         if self.tip_samples == 0:
             return False
-        self.tip_filter.predict_into(t_ns, tip_out[0:3], tip_out[3:6])
+        self._ready(t_ns)
+        np.copyto(tip_out, self._tip)
         return True
 
     def estimate_bending_into(self, t_ns: int, uv_out: np.ndarray, duv_out: np.ndarray) -> bool:
@@ -93,26 +195,16 @@ class ConfigurationEstimator:
         """
         if self.samples == 0:
             return False
-        self.filter.predict_into(t_ns, uv_out, duv_out)
+        self._ready(t_ns)
+        np.copyto(uv_out, self._uv)
+        np.copyto(duv_out, self._duv)
         return True
 
     def estimate_into(self, t_ns: int, q_out: np.ndarray, dq_out: np.ndarray) -> bool:
         """(phi, theta, ...) and rates predicted to t_ns; False until a sample arrived."""
         if self.samples == 0:
             return False
-        self.filter.predict_into(t_ns, self._uv, self._duv)
-        uv, duv, hold = self._uv, self._duv, self._phi_hold
-        for i in range(self.n):
-            u, v = uv[2 * i], uv[2 * i + 1]
-            du, dv = duv[2 * i], duv[2 * i + 1]
-            theta = math.hypot(u, v)
-            if theta >= THETA_MIN:
-                hold[i] = math.atan2(v, u)
-                dtheta = (u * du + v * dv) / theta
-            else:
-                dtheta = math.hypot(du, dv)
-            q_out[2 * i] = hold[i]
-            q_out[2 * i + 1] = theta
-            dq_out[2 * i] = (u * dv - v * du) / (theta * theta + THETA_SOFT * THETA_SOFT)
-            dq_out[2 * i + 1] = dtheta
+        self._ready(t_ns, hold=True)
+        np.copyto(q_out, self._q)
+        np.copyto(dq_out, self._dq)
         return True
