@@ -1,14 +1,12 @@
 """Daemon configuration: one TOML file, validated at start-up into frozen pydantic dataclasses.
 
-Every field is declared once, below, with its default and bounds. The tables are stdlib
-dataclasses too (`dataclasses.replace` gives a validated copy). Errors name the field by its
-TOML path and say what was wrong (``loop.rate_hz: must be > 0, got -3``); every problem of a
-file is reported in one `ConfigError`, unknown keys with a did-you-mean. Rules between fields
+Every field is declared once, below, with its default and bounds; `dataclasses.replace` gives a
+validated copy. Every problem of a file is reported in one `ConfigError`, each by its TOML path
+(``loop.rate_hz: must be > 0, got -3``), unknown keys with a did-you-mean. Rules between fields
 are checked once the fields they read are valid. The controller's and estimator's defaults are
 read from their code at import, so retuning them needs no edit here or in the shipped file.
 
-``python -m softarmd.daemon.config [PATH]`` checks a file and prints the effective config,
-``--defaults`` the built-in defaults.
+``python -m softarmd.daemon.config [PATH | --defaults]`` checks a file and prints the result.
 """
 
 import argparse
@@ -28,29 +26,15 @@ from pathlib import Path
 from typing import Annotated, Any, NoReturn, Self
 
 import tomli_w
-from pydantic import (
-    AfterValidator,
-    BeforeValidator,
-    Field,
-    PlainSerializer,
-    PlainValidator,
-    Strict,
-    ValidationError,
-    WrapSerializer,
-    model_validator,
-)
+from pydantic import AfterValidator, BeforeValidator, Field, PlainValidator, Strict, model_validator
 from pydantic.dataclasses import dataclass as pydantic_dataclass
-from pydantic_core import PydanticCustomError
+from pydantic.functional_serializers import PlainSerializer, WrapSerializer
+from pydantic_core import PydanticCustomError, ValidationError
 
 from drivers.protocol import MAX_CHAMBERS, MAX_NODE_ID, PRESSURE_LIMIT_BAR
 from softarmd.control import AdaptiveGains, InverseDynamicsGains, StaticPidGains
-from softarmd.control.gain_bounds import (
-    AC_BOUNDS,
-    AC_NAMES,
-    GAMMA_SCALE_BOUND,
-    ID_BOUNDS,
-    PID_BOUNDS,
-)
+from softarmd.control.gain_bounds import AC_BOUNDS, GAMMA_SCALE_BOUND, ID_BOUNDS, PID_BOUNDS
+from softarmd.control.gain_bounds import AC_NAMES as AC_GAIN_FIELDS
 from softarmd.estimate import ConfigurationEstimator
 from softarmd.model.params import BASE_POSITION_M, BASE_QUATERNION_WXYZ, ArmParams, SegmentParams
 from softarmd.wire.commands import CONTROLLERS, MAX_TRAJECTORY_DURATION_S, MAX_WAYPOINTS
@@ -59,26 +43,16 @@ from softarmd.wire.keys import check_prefix
 DEFAULT_CONFIG_PATH = Path("/etc/softarm/softarm.toml")
 # The commented example installed with the package; it parses to `DaemonConfig.default()`.
 SHIPPED_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "softarm.toml"
-
-# Named arm parameter sets; "custom" means the explicit [[arm.segments]] tables.
 ARM_PRESETS = {"paper": ArmParams.paper}
-CUSTOM_MODEL = "custom"
+CUSTOM_MODEL = "custom"  # the explicit [[arm.segments]] tables
 ZENOH_MODES = ("peer", "client", "router")
-ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial",
-                   "vsock")
-_IP_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
-# ASCII digits only: str.isdigit() also accepts '²' and other digits int() may not parse.
-_PORT_RE = re.compile(r"[0-9]{1,5}")
-# python-can interfaces that send CAN over IP multicast are refused: multicast floods every host
-# on the segment. The rule is by name ("multicast" in it), so a future one is refused as well.
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+ZENOH_PROTOCOLS = (*_IP_PROTOCOLS, "unixsock-stream", "unixpipe", "serial", "vsock")
+_PORT_RE = re.compile(r"[0-9]{1,5}")  # not str.isdigit(): it takes '²', which int() may not
+# Multicast CAN floods every host on the segment; refused by name, so a future one is too.
 _MULTICAST_REFUSAL = ("multicast CAN-over-UDP is not supported; use 'socketcan' (vcan0 for a "
                       "virtual bus across processes) or 'virtual' (in-process)")
-# Quaternions within this of unit norm are renormalized; further off is a typo, not rounding.
-_QUAT_NORM_TOLERANCE = 1e-3
-
-# [controller.ac] keys -> fields of softarmd.control.AdaptiveGains (the paper's names in the
-# file, the controller's in code). Gamma and payload_columns are not AdaptiveGains fields.
-AC_GAIN_FIELDS = AC_NAMES
+_QUAT_NORM_TOLERANCE = 1e-3  # closer to unit norm is rounding (renormalized), further a typo
 GAMMA_LIST_REFUSAL = ("per-coefficient lists are not applied by the controller; give a scale "
                       "(a number)")
 # The relative adaptation rates a scalar Gamma multiplies: every gamma_* of AdaptiveGains.
@@ -109,12 +83,10 @@ def show(value: Any) -> str:
     """A value as the user wrote it, short, TOML-flavoured."""
     if isinstance(value, bool):
         return "true" if value else "false"
-    if isinstance(value, float):
-        return repr(value)
     if isinstance(value, int):
         # str() of a huge int raises (Python's digit limit); say how big it is instead.
         return str(value) if abs(value) < 10**30 else f"<{value.bit_length()}-bit integer>"
-    return _repr.repr(value)
+    return repr(value) if isinstance(value, float) else _repr.repr(value)
 
 
 def _describe(value: Any) -> str:
@@ -184,21 +156,22 @@ def report(e: ValidationError, root: type, prefix: str = "", what: str = "config
                     for rel, m in ctx["problems"]]
             continue
         owner, info = _lookup(root, loc)
+        if kind == "float_type" and type(raw) is int:  # an integer beyond float range
+            kind = "finite_number"
         if kind == "unexpected_keyword_argument":
             known = list(owner.__pydantic_fields__)
             noun = "section" if len(loc) == 1 and root is DaemonConfig else "key"
             text = f"unknown {noun}" + (_did_you_mean(str(loc[-1]), known)
                                         or f" (expected one of: {', '.join(known)})")
-        elif kind == "float_type" and type(raw) is int:  # beyond float range
-            text = f"must be a finite number, got {show(raw)}"
         elif kind in _MESSAGES:
             why = f" ({info.description})" if info is not None and info.description else ""
             text = _MESSAGES[kind].format(got=_describe(raw), value=show(raw), why=why,
                                           **{k: _fmt(v) for k, v in ctx.items()})
+        elif kind == "value_error":  # a validator's ValueError says what was wrong itself
+            text = str(ctx["error"])
         else:  # our validators' messages (and any pydantic one not worded above)
             text = err["msg"] if kind == "softarm" else err["msg"][:1].lower() + err["msg"][1:]
-        if kind == "invalid_key":
-            loc = (*loc[:-1], show(loc[-1]))
+        loc = (*loc[:-1], show(loc[-1])) if kind == "invalid_key" else loc
         out.append(f"{_path(prefix, loc) or what}: {text}")
     return out
 
@@ -212,8 +185,8 @@ def table(path: str = "") -> Callable[[type], Any]:
     ConfigError naming its fields from `path`, the table's TOML path."""
 
     def make(cls: type) -> Any:
-        cls = pydantic_dataclass(frozen=True, config={"extra": "forbid", "allow_inf_nan": False})(
-            cls)
+        cls = pydantic_dataclass(cls, frozen=True, config={"extra": "forbid",
+                                                           "allow_inf_nan": False})
         init, names = cls.__init__, [f.name for f in fields(cls)]
 
         def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
@@ -276,16 +249,8 @@ def _count(lo: int, hi: int | None = None, why: str | None = None) -> Any:
 
 def checked(check: Callable[[str], str], what: str = "a string") -> Any:
     """A string as `check` returns it; it refuses one with `invalid` or a ValueError."""
-
-    def parse(raw: Any) -> str:
-        if not isinstance(raw, str):
-            invalid(f"expected {what}, got {_describe(raw)}")
-        try:
-            return check(raw)
-        except ValueError as e:
-            invalid(str(e))
-
-    return Annotated[str, PlainValidator(parse)]
+    return Annotated[str, PlainValidator(lambda raw: check(raw) if isinstance(raw, str) else
+                                         invalid(f"expected {what}, got {_describe(raw)}"))]
 
 
 def one_of(options: Sequence[str]) -> Any:
@@ -297,16 +262,15 @@ def one_of(options: Sequence[str]) -> Any:
 
 @cache
 def _can_interfaces() -> tuple[str, ...]:
-    # python-can's registry includes interfaces added by plugins (entry points).
-    from can.interfaces import VALID_INTERFACES
+    from can.interfaces import VALID_INTERFACES  # with those plugins add (entry points)
 
     return tuple(sorted(i for i in VALID_INTERFACES if "multicast" not in i))
 
 
 def _can_interface(s: str) -> str:
     if s == "udp_multicast":
-        # Accepted only where its multicast cannot leave this process's private network
-        # namespace (a test rig's bus on hosts without vcan0; docs/integration.md).
+        # Only where its multicast cannot leave a private network namespace (a test rig's bus
+        # on hosts without vcan0; docs/integration.md).
         from drivers.netns import confinement_problem
 
         if problem := confinement_problem():
@@ -327,10 +291,8 @@ def _file_path(optional: bool) -> Any:
             return None
         if not isinstance(s, str):
             invalid(f"expected a string, got {_describe(raw)}")
-        if not s:
-            invalid("must be a non-empty path")
-        if "\x00" in s:
-            invalid(f"must not contain NUL characters, got {show(s)}")
+        if not s or "\x00" in s:
+            invalid(f"must be a non-empty path without NUL characters, got {show(s)}")
         return Path(s)
 
     return Annotated[Path | None if optional else Path, PlainValidator(parse),
@@ -366,9 +328,7 @@ def _endpoints(listen: bool) -> Any:
         if proto not in _IP_PROTOCOLS:
             return endpoint
         hostport = re.split(r"[?#]", address, maxsplit=1)[0]
-        if not hostport.isascii():
-            # '7447²' or Arabic-Indic digits pass str.isdigit() (and some int()) but name no
-            # socket address.
+        if not hostport.isascii():  # '7447²' passes str.isdigit() but names no socket address
             invalid(f"{proto}/HOST:PORT must be ASCII (port digits 0-9), got {show(endpoint)}")
         host, colon, port = hostport.rpartition(":")
         if not colon or not host or not _PORT_RE.fullmatch(port) or not 0 <= int(port) <= 65535:
@@ -413,17 +373,13 @@ class SegmentConfig(Table):
     chambers: _count(3, MAX_CHAMBERS) = 3
 
     def params(self) -> SegmentParams:
-        return SegmentParams(self.mass_kg, self.length_m, self.stiffness_Nm, self.damping_Nms,
-                             self.actuator_gain_Nm_per_bar, self.chambers)
+        return SegmentParams(*dataclasses.astuple(self))
 
 
 @table("arm.base_to_world")
 class BaseToWorldConfig(Table):
-    """Pose of the arm's base frame in the world (mocap) frame.
-
-    The base frame's z axis points DOWN along the hanging arm while world z points up, so a
-    base mounted level needs the 180-degree rotation about x, [w, x, y, z] = [0, 1, 0, 0].
-    """
+    """Pose of the arm's base frame in the world (mocap) frame. The base frame's z axis points
+    DOWN along the hanging arm, world z up: a level base is [w, x, y, z] = [0, 1, 0, 0]."""
 
     position: _vector(3, "[x, y, z]") = BASE_POSITION_M  # m, in world
     quaternion_wxyz: Annotated[_vector(4, "[w, x, y, z]"), AfterValidator(_unit_quaternion)] = (
@@ -443,7 +399,6 @@ class ArmConfig(Table):
     @model_validator(mode="before")
     @classmethod
     def _segments_imply_custom(cls, raw: Any) -> Any:
-        # Giving segments without naming a model means the segments are the model.
         if isinstance(raw, Mapping) and "segments" in raw and "model" not in raw:
             return {**raw, "model": CUSTOM_MODEL}
         return raw
@@ -486,8 +441,8 @@ class LimitsConfig(Table):
         f"{_fmt(PRESSURE_LIMIT_BAR)} bar gauge is the hard ceiling of the chambers")) = (
         PRESSURE_LIMIT_BAR)
     mocap_stale_s: number(gt=0, le=1.0) = 0.05
-    # Fastest a rigid body can move between two of its mocap samples; faster is rejected as a
-    # jump (another source or a tracking glitch), with 1 cm of slack for noise.
+    # A rigid body faster than this between two of its mocap samples is a jump (another source
+    # or a tracking glitch); 1 cm of slack for noise.
     mocap_speed_max_m_s: number(gt=0, le=100.0) = 3.0
     valve_heartbeat_timeout_s: number(gt=0, le=1.0) = 0.2
     pressure_tracking_tolerance_bar: number(gt=0, le=PRESSURE_LIMIT_BAR) = 0.3
@@ -535,19 +490,24 @@ def zenoh_problems(z: ZenohConfig) -> Iterable[tuple[str, str]]:
                                "node could ever reach this one")
 
 
-def _refused_by_controller(gains: Callable[[], Any]) -> Iterable[tuple[str, str]]:
-    # The controller's own checks are the last word: a config that passes must build gains it
-    # accepts (the fields' bounds are validate()'s table; this catches any rule beyond it).
-    try:
-        gains().validate()
-    except ValueError as e:
-        yield "", f"refused by the controller: {e}"
+class _Gains(Table):
+    """A [controller.*] table: the fields of a gain dataclass, whose defaults these are."""
+
+    def gains(self) -> Any:
+        raise NotImplementedError
+
+    def _rules(self) -> Iterable[tuple[str, str]]:
+        # The controller's own checks are the last word: a config that passes must build gains
+        # it accepts (the fields' bounds are validate()'s table; this catches any rule beyond).
+        try:
+            self.gains().validate()
+        except ValueError as e:
+            yield "", f"refused by the controller: {e}"
 
 
 @table("controller.ac")
-class AdaptiveControllerConfig(Table):
-    """[controller.ac]: the paper's names for the fields of softarmd.control.AdaptiveGains,
-    whose defaults these are."""
+class AdaptiveControllerConfig(_Gains):
+    """AdaptiveGains under the paper's names (AC_GAIN_FIELDS maps them to its fields)."""
 
     Lambda: _ac_gain("Lambda") = float(_AC.Lambda)
     alpha: _ac_gain("alpha") = float(_AC.alpha)  # sig^alpha exponent
@@ -560,8 +520,7 @@ class AdaptiveControllerConfig(Table):
     boundary_layer: _ac_gain("boundary_layer") = float(_AC.boundary)  # Phi [rad/s]
     b_hat_max: _ac_gain("b_hat_max") = float(_AC.b_max)  # ceiling of b_hat [N m]
     sig_eps: _ac_gain("sig_eps") = float(_AC.sig_eps)  # smoothing of sig^alpha
-    # Extra regressor columns that adapt to an unknown tip payload.
-    payload_columns: Flag = False
+    payload_columns: Flag = False  # extra regressor columns for an unknown tip payload
 
     def gains(self) -> AdaptiveGains:
         """These values on AdaptiveGains' defaults (fields not in the file keep theirs)."""
@@ -569,28 +528,19 @@ class AdaptiveControllerConfig(Table):
         return replace(base, **{g: getattr(self, k) for k, g in AC_GAIN_FIELDS.items()},
                        **{f: getattr(base, f) * self.Gamma for f in GAMMA_RATE_FIELDS})
 
-    def _rules(self) -> Iterable[tuple[str, str]]:
-        return _refused_by_controller(self.gains)
-
 
 @table("controller.id")
-class InverseDynamicsConfig(Table):
-    """[controller.id]: softarmd.control.InverseDynamicsGains, whose defaults these are."""
-
+class InverseDynamicsConfig(_Gains):
     Kp: number(**ID_BOUNDS["Kp"].limits()) = float(_ID.Kp)  # [1/s^2]
     Kd: number(**ID_BOUNDS["Kd"].limits()) = float(_ID.Kd)  # [1/s]
 
     def gains(self) -> InverseDynamicsGains:
-        return replace(InverseDynamicsGains(), Kp=self.Kp, Kd=self.Kd)
-
-    def _rules(self) -> Iterable[tuple[str, str]]:
-        return _refused_by_controller(self.gains)
+        return InverseDynamicsGains(**dataclasses.asdict(self))
 
 
 @table("controller.pid")
-class StaticPidConfig(Table):
-    """[controller.pid]: softarmd.control.StaticPidGains (statics feedforward + task-space PID),
-    whose defaults these are."""
+class StaticPidConfig(_Gains):
+    """StaticPidGains (statics feedforward + task-space PID); ik_null keeps its default."""
 
     Kp: number(**PID_BOUNDS["Kp"].limits()) = float(_PID.Kp)  # [N/m]
     Ki: number(**PID_BOUNDS["Ki"].limits()) = float(_PID.Ki)  # [N/(m s)]
@@ -598,7 +548,7 @@ class StaticPidConfig(Table):
     i_max: number(**PID_BOUNDS["i_max"].limits()) = float(_PID.i_max)  # [m s]
 
     def gains(self) -> StaticPidGains:
-        return replace(StaticPidGains(), Kp=self.Kp, Ki=self.Ki, Kd=self.Kd, i_max=self.i_max)
+        return StaticPidGains(**dataclasses.asdict(self))
 
 
 @table("controller")
@@ -611,13 +561,11 @@ class ControllerConfig(Table):
 
 @table("estimator")
 class EstimatorConfig(Table):
-    """[estimator]: the constant-velocity Kalman filter of softarmd.estimate, on the bending
-    vectors (u, v) = theta (cos phi, sin phi) of each segment; defaults are its own."""
+    """The constant-velocity Kalman filter of softarmd.estimate on each segment's bending
+    vector (u, v) = theta (cos phi, sin phi); defaults are its own."""
 
-    # Noise of one mocap-derived bending vector sample [rad].
-    meas_std_rad: number(gt=0) = _estimator_default("meas_std")
-    # White-noise acceleration of the constant-velocity model [rad/s^2]: larger follows faster
-    # motion, smaller smooths the rates more.
+    meas_std_rad: number(gt=0) = _estimator_default("meas_std")  # of one mocap sample
+    # White-noise acceleration [rad/s^2]: larger follows faster motion, smaller smooths more.
     accel_std_rad_s2: number(gt=0) = _estimator_default("accel_std")
 
 
@@ -718,17 +666,14 @@ def read_toml(path: Path) -> dict[str, Any]:
 
 
 def load_config(path: Path | None = None) -> DaemonConfig:
-    """Load the daemon configuration.
+    """The file at `path`, or with None DEFAULT_CONFIG_PATH if it exists, else the defaults.
 
-    `path=None` reads DEFAULT_CONFIG_PATH if it exists and otherwise returns the defaults; an
-    explicit path must exist. Relative paths inside the file (zenoh.config, recording.directory)
-    are taken relative to the file's directory, not to the working directory of the process.
+    Relative paths inside the file (zenoh.config, recording.directory) are taken relative to the
+    file's directory, not to the working directory of the process.
     """
-    if path is None:
-        if not DEFAULT_CONFIG_PATH.exists():
-            return DaemonConfig.default()
-        path = DEFAULT_CONFIG_PATH
-    path = Path(path)
+    if path is None and not DEFAULT_CONFIG_PATH.exists():
+        return DaemonConfig.default()
+    path = Path(DEFAULT_CONFIG_PATH if path is None else path)
     cfg = parse_config(read_toml(path), str(path))
     if (zenoh_cfg := cfg.zenoh.config) is not None and not zenoh_cfg.is_absolute():
         cfg = replace(cfg, zenoh=replace(cfg.zenoh, config=path.parent / zenoh_cfg))
@@ -748,19 +693,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--defaults", action="store_true",
                         help="print the built-in defaults (no file is read)")
     args = parser.parse_args(argv)
-    if args.defaults:
-        if args.path is not None:
-            parser.error("--defaults reads no file; give either PATH or --defaults")
-        print(DaemonConfig.default().to_toml(), end="")
-        return 0
+    if args.defaults and args.path is not None:
+        parser.error("--defaults reads no file; give either PATH or --defaults")
     try:
-        cfg = load_config(args.path)
+        cfg = DaemonConfig.default() if args.defaults else load_config(args.path)
     except ConfigError as e:
-        print(f"invalid configuration{f' {e.source}' if e.source else ''}:", file=sys.stderr)
-        for line in e.errors:
-            print(f"  {line}", file=sys.stderr)
+        print(f"invalid configuration{f' {e.source}' if e.source else ''}:",
+              *(f"  {line}" for line in e.errors), sep="\n", file=sys.stderr)
         return 1
-    if not args.quiet:
+    if args.defaults or not args.quiet:
         print(cfg.to_toml(), end="")
     return 0
 
