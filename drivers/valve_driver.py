@@ -142,7 +142,9 @@ def open_bus(interface: str, channel: str, bitrate: int | None = None) -> can.Bu
 
 
 class ValveDriver:
-    """Setpoints out, measured pressures and node status in, for one manifold node."""
+    """Setpoints out, measured pressures and node status in, for one manifold node: the
+    daemon's `drivers.interfaces.ValveBus` on CAN (`measured_bar`, `node_reports_vented`,
+    `node_vent_reason` and `counters` are its state interfaces)."""
 
     def __init__(self, cfg: ValveBusConfig, bus: can.BusABC | None = None) -> None:
         lay = protocol.layout()  # loads and checks the DBC: once, at start-up

@@ -155,7 +155,6 @@ class CommandHandler:
             return cached[2]
         snap = lp.tele  # replaced whole by the loop, never mutated: reading it needs no lock
         g, gi = lp.controller.gains, lp.controller.id_gains
-        decoder = getattr(lp.mocap.source, "decoder", None)  # fakes in tests may have none
         pending = self._pending
         state = lp.state
         status = {
@@ -168,8 +167,7 @@ class CommandHandler:
             "gains": {"Lambda": g.Lambda, "alpha": g.alpha, "K_D": g.K_D, "Psi": g.Psi,
                       "boundary_layer": g.boundary, "Gamma_scale": self.gamma_scale,
                       "Kp": gi.Kp, "Kd": gi.Kd},
-            "mocap_rejected": dict(decoder.rejected) if decoder is not None else {},
-            "valve_counters": dict(getattr(lp.valves, "counters", {})),
+            **lp.interface_counters(),
             "cycle": lp.cycle, "overruns": lp.overruns,
             "tip_error_m": snap.get("tip_error_m"),
         }

@@ -21,7 +21,6 @@ import time
 from collections import deque
 from concurrent.futures import Future
 from dataclasses import replace
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -337,26 +336,16 @@ class _Gains:
         self.gains, self.id_gains = gains, id_gains
 
 
-class _Valves:
-    def __init__(self, cells: np.ndarray) -> None:
-        self._cells = cells
-
-    @property
-    def counters(self) -> dict[str, int]:
-        return dict(zip(COUNTER_NAMES, self._cells.tolist(), strict=True))
-
-
 class CoreProxy:
     """The loop as the companion sees it (CommandHandler, TelemetryThread, tests)."""
 
-    def __init__(self, cfg: DaemonConfig, link: CoreLink, mocap_source) -> None:
+    def __init__(self, cfg: DaemonConfig, link: CoreLink, mocap: MocapSubscriber) -> None:
         self.cfg = cfg
         self.link = link
         self.events = link.events
         gains, id_gains = cfg.controller_gains()
         self.controller = _Gains(gains, id_gains)
-        self.mocap = SimpleNamespace(source=mocap_source)
-        self.valves = _Valves(link.valve_cells)
+        self._mocap = mocap
         b2w = cfg.arm.base_to_world
         self.R_wb = matrix_from_quat(np.asarray(b2w.quaternion_wxyz, float))
         self.p_wb = np.asarray(b2w.position, float)
@@ -434,6 +423,13 @@ class CoreProxy:
             "trajectory": self._traj_name if active else None,
             "trajectory_t": traj_t if active else None,
         }
+
+    def interface_counters(self) -> dict[str, dict[str, int]]:
+        """ControlLoop.interface_counters, from here: the core's valve counters (its cells)
+        and the rejections of the subscriber this process runs."""
+        return {"valve_counters": dict(zip(COUNTER_NAMES, self.link.valve_cells.tolist(),
+                                           strict=True)),
+                "mocap_rejected": dict(self._mocap.decoder.rejected)}
 
     # -- commands -----------------------------------------------------------------------------
     def submit_envelope(self, env: Envelope) -> Future:

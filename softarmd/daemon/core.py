@@ -33,6 +33,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from drivers.interfaces import ValveBus
 from drivers.valve_driver import COUNTER_NAMES, ValveBusConfig, ValveDriver
 from softarmd.control import Controller
 from softarmd.daemon.config import DaemonConfig
@@ -143,8 +144,8 @@ def build_parts(cfg: DaemonConfig, can_bus=None) -> tuple[Controller, Configurat
 
 
 class ShmMocapSource:
-    """The mocap frame from the seqlock, for `MocapInput` (same `read_into` as the
-    subscriber). A read that overlapped a write every time keeps the last consistent frame."""
+    """The mocap frame from the seqlock: the core's `drivers.interfaces.MocapSource`. A read
+    that overlapped a write every time keeps the last consistent frame (counted in `torn`)."""
 
     def __init__(self, views: dict, n_bodies: int) -> None:
         self.lock = Seqlock(views, "mocap", MOCAP_FIELDS)
@@ -157,7 +158,8 @@ class ShmMocapSource:
         self.torn = 0
         self._last_seq = -2
 
-    def read_into(self, out_pos, out_quat, out_t_ns, out_seq, *, out_rx_mono_ns=None) -> None:
+    def read_into(self, out_pos: np.ndarray, out_quat: np.ndarray, out_t_ns: np.ndarray,
+                  out_seq: np.ndarray, *, out_rx_mono_ns: np.ndarray | None = None) -> None:
         """`out` must be the same arrays every call (MocapInput's): with no write since the
         last read they already hold the frame, and nothing is copied."""
         s = int(self.lock.seq[0])
@@ -211,13 +213,13 @@ class _Stop:
 
 
 class CoreLoop(ControlLoop):
-    def __init__(self, cfg: DaemonConfig, *, views: dict, valves, controller: Controller,
-                 estimator: ConfigurationEstimator, blank, ppid: int | None,
-                 companion_timeout_s: float = COMPANION_TIMEOUT_S) -> None:
+    def __init__(self, cfg: DaemonConfig, *, views: dict, valves: ValveBus,
+                 controller: Controller, estimator: ConfigurationEstimator, blank,
+                 ppid: int | None, companion_timeout_s: float = COMPANION_TIMEOUT_S) -> None:
         self.out = MsgRing(views, "out")
         self.cmd = MsgRing(views, "cmd")
-        super().__init__(cfg, valves=valves, mocap_source=ShmMocapSource(views,
-                                                                         controller.n + 1),
+        self.shm_mocap = ShmMocapSource(views, controller.n + 1)  # its torn reads: status cell
+        super().__init__(cfg, valves=valves, mocap_source=self.shm_mocap,
                          controller=controller, estimator=estimator,
                          recorder=CoreRecorder(RecordRing(views, "rec", blank), self.out))
         self.status = views["status"]
@@ -347,10 +349,10 @@ class CoreLoop(ControlLoop):
         st[S_CYCLE] = self.cycle
         st[S_OVERRUNS] = self.overruns
         st[S_E2E] = self.e2e_count
-        st[S_TORN] = self.mocap.source.torn
+        st[S_TORN] = self.shm_mocap.torn
         cells, counters = self.valve_cells, self.valves.counters
-        for i, name in enumerate(COUNTER_NAMES):
-            cells[i] = counters[name]
+        for i, name in enumerate(COUNTER_NAMES):  # the cells' order; a bus may count fewer
+            cells[i] = counters.get(name, 0)
         st[S_BEAT] = beat_ns
 
     def tick(self, now: int, wake: int) -> int:

@@ -23,6 +23,7 @@ from threading import Event, Lock
 
 import numpy as np
 
+from drivers.interfaces import MocapSource, ValveBus
 from softarmd.control import Controller
 from softarmd.control.names import CONTROLLER_CODES
 from softarmd.daemon.config import DaemonConfig
@@ -50,9 +51,9 @@ class LoopRequest:
 
 
 class ControlLoop:
-    def __init__(self, cfg: DaemonConfig, *, valves, mocap_source, controller: Controller,
-                 estimator: ConfigurationEstimator, recorder=None, notifier=None,
-                 clock: Callable[[], int] = time.monotonic_ns,
+    def __init__(self, cfg: DaemonConfig, *, valves: ValveBus, mocap_source: MocapSource,
+                 controller: Controller, estimator: ConfigurationEstimator, recorder=None,
+                 notifier=None, clock: Callable[[], int] = time.monotonic_ns,
                  wall_clock: Callable[[], int] = time.time_ns) -> None:
         self.cfg = cfg
         self.valves = valves
@@ -256,6 +257,12 @@ class ControlLoop:
         since = "from every bank yet" if math.isinf(fb) else f"for {fb:.3f} s"
         return (f"valve feedback missing: no pressure feedback frame {since} (limit "
                 f"{self.heartbeat_s} s) while the node's NodeStatus heartbeat arrives")
+
+    def interface_counters(self) -> dict[str, dict[str, int]]:
+        """The hardware interfaces' counters for status replies (copies; never in the cycle).
+        A MocapSource counts no rejections: the Zenoh subscriber does, where it runs (the
+        companion: CoreProxy.interface_counters)."""
+        return {"valve_counters": dict(self.valves.counters), "mocap_rejected": {}}
 
     def _check_tracking(self) -> None:
         d = self._p_err

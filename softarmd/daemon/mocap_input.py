@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from drivers.interfaces import MocapSource
+
 FROZEN_FRAMES = 6  # identical consecutive frames before the feed counts as frozen (~50 ms)
 
 
 class MocapInput:
-    def __init__(self, source, n_bodies: int) -> None:
-        self.source = source  # has read_into(pos, quat, t_ns, seq, out_rx_mono_ns=...)
+    def __init__(self, source: MocapSource, n_bodies: int) -> None:
+        self.source = source
         nb = n_bodies
         self.pos = np.zeros((nb, 3))
         self.quat = np.zeros((nb, 4))

@@ -33,7 +33,8 @@ SEQ_SLACK = 10
 
 
 class MocapSubscriber:
-    """Subscribes to ``{prefix}/mocap/{body}`` for each of ``bodies`` (row order = given order).
+    """Subscribes to ``{prefix}/mocap/{body}`` for each of ``bodies`` (row order = given order):
+    a `drivers.interfaces.MocapSource` over Zenoh.
 
     Until a body has a valid sample its row reads seq = -1, t_ns = 0, position 0 and the
     identity quaternion. Rejected samples are counted in ``decoder.rejected`` by reason.
