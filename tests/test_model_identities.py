@@ -183,6 +183,22 @@ def test_update_fills_the_workspace_with_the_analysis_values() -> None:
             getattr(m, name).shape), rtol=1e-15)
 
 
+def test_each_user_has_its_own_workspace_on_one_model() -> None:
+    m = model(2)
+    states = [(np.array([0.3, 0.5, -1.0, 0.8]), np.array([0.1, -0.4, 0.2, 0.3])),
+              (np.array([-0.7, 0.2, 0.4, 1.1]), np.array([0.5, 0.0, -0.3, 0.2]))]
+    d1, d2 = m.create_data(), m.create_data()
+    m.update(np.zeros(4), np.zeros(4))
+    M_own = m.M.copy()
+    for d, (q, dq) in zip((d1, d2), states, strict=True):
+        d.update(q, dq)
+    for d, (q, dq) in zip((d1, d2), states, strict=True):
+        for name, ref in zip(("M", "C", "D", "g", "k", "A"), m._dyn(q, dq), strict=True):
+            np.testing.assert_allclose(getattr(d, name), np.asarray(ref).reshape(
+                getattr(d, name).shape), rtol=1e-15)
+    np.testing.assert_array_equal(m.M, M_own)  # the model's own workspace untouched
+
+
 def test_damping_and_elastic_forms() -> None:
     # Rayleigh 1/2 k_d |d(u, v)/dt|^2 -> D = k_d diag(theta^2, 1) per segment in (phi, theta);
     # U_e = 1/2 k_s theta^2 -> k = (0, k_s theta).

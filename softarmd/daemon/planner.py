@@ -137,7 +137,9 @@ def _init_worker(params: ArmParams, generation, avoid_cpu: int) -> None:
             os.sched_setaffinity(0, cpus - {avoid_cpu})
     except (OSError, AttributeError):
         pass
-    _worker_model = ArmModel(params)  # loaded from the compiled cache, once
+    # No model crosses a process boundary: this process loads its own from the compiled cache,
+    # once; every plan then takes its workspaces from it.
+    _worker_model = ArmModel(params)
     _worker_generation = generation
 
 
@@ -200,7 +202,8 @@ class ProcessPlanner(_Planner):
 
 
 class ThreadPlanner(_Planner):
-    """The same planning in a thread of this process (tests, tools on a fake clock)."""
+    """The same planning in a thread of this process (tests, tools on a fake clock), on the
+    caller's model: `plan()` only reads it and takes its own workspaces."""
 
     class _Counter:
         def __init__(self) -> None:

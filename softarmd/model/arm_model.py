@@ -1,9 +1,12 @@
-"""`ArmModel`: the compiled dynamics of one arm with a numpy interface.
+"""`ArmModel`: the compiled dynamics of one arm with a numpy interface; `ArmData`: a workspace.
 
-Like Pinocchio's model/data split, the model is immutable after construction and `update()`
-fills a preallocated workspace (attributes M, C, g, k, D, A) in one compiled call without
-allocating. The convenience methods (`mass_matrix(q)` ...) allocate their results and are meant
-for analysis and tests, not for the control loop.
+Pinocchio's model/data split: the model (parameters, coefficient layout, compiled functions) is
+immutable after construction and shared by every user, in any thread; each user that evaluates
+the per-cycle dynamics owns an `ArmData` from `model.create_data()`, whose `update(q, dq)` fills
+its preallocated M, C, D, g, k, A in one compiled call without allocating. A second thread
+needs a second data object, never a second model. The model's analysis methods
+(`mass_matrix(q)` ...) allocate their results and share nothing: for analysis and tests, not
+for the control loop.
 """
 
 from __future__ import annotations
@@ -39,18 +42,15 @@ class ArmModel:
         # code, ~60 % of the compile time at n = 8, and not needed by update()) on first use.
         self.library = CompiledLibrary(self._tag, self._desc, self._build_functions)
         self._regressor_library: CompiledLibrary | None = None
-        nq, nc = self.nq, self.n_chambers
-        # Workspace for update(): column-major so CasADi writes straight into it.
-        self._q = np.zeros(nq)
-        self._dq = np.zeros(nq)
-        self.M = np.zeros((nq, nq), order="F")
-        self.C = np.zeros((nq, nq), order="F")
-        self.D = np.zeros((nq, nq), order="F")
-        self.g = np.zeros(nq)
-        self.k = np.zeros(nq)
-        self.A = np.zeros((nq, nc), order="F")
-        self._update = FastCall(self.library["dyn"], [self._q, self._dq],
-                                [self.M, self.C, self.D, self.g, self.k, self.A])
+        # The model's own workspace, for a single user's `model.update()` and `model.M` ...
+        # (scripts, tests); any further user takes its own from create_data().
+        self.data = self.create_data()
+        d = self.data
+        self.M, self.C, self.D, self.g, self.k, self.A = d.M, d.C, d.D, d.g, d.k, d.A
+
+    def create_data(self) -> ArmData:
+        """A new workspace for `ArmData.update` (Pinocchio's `model.createData()`)."""
+        return ArmData(self)
 
     def _expressions(self) -> ArmExpressions:
         return ArmExpressions.build(self.params, self.coords, self.mass_at)
@@ -85,10 +85,8 @@ class ArmModel:
 
     # -- the per-cycle path -------------------------------------------------------------------
     def update(self, q: np.ndarray, dq: np.ndarray) -> None:
-        """Fill M, C, D, g, k, A for (q, dq) in one compiled call; no allocation."""
-        self._q[:] = q
-        self._dq[:] = dq
-        self._update()
+        """`self.data.update(q, dq)`: fills the model's own M, C, D, g, k, A; no allocation."""
+        self.data.update(q, dq)
 
     # -- analysis interface (allocates) ---------------------------------------------------------
     def _vec(self, x: np.ndarray, name: str, size: int | None = None) -> np.ndarray:
@@ -148,3 +146,32 @@ class ArmModel:
         if tau_ext is not None:
             rhs = rhs + tau_ext
         return np.linalg.solve(M, rhs)
+
+
+class ArmData:
+    """One user's workspace for an `ArmModel`'s per-cycle dynamics (Pinocchio's Data).
+
+    M, C, D, g, k, A are column-major so the compiled call writes straight into them; they are
+    the same arrays for the workspace's life. Not to be shared between threads.
+    """
+
+    __slots__ = ("A", "C", "D", "M", "_call", "_dq", "_q", "g", "k")
+
+    def __init__(self, model: ArmModel) -> None:
+        nq, nc = model.nq, model.n_chambers
+        self._q = np.zeros(nq)
+        self._dq = np.zeros(nq)
+        self.M = np.zeros((nq, nq), order="F")
+        self.C = np.zeros((nq, nq), order="F")
+        self.D = np.zeros((nq, nq), order="F")
+        self.g = np.zeros(nq)
+        self.k = np.zeros(nq)
+        self.A = np.zeros((nq, nc), order="F")
+        self._call = FastCall(model.library["dyn"], [self._q, self._dq],
+                              [self.M, self.C, self.D, self.g, self.k, self.A])
+
+    def update(self, q: np.ndarray, dq: np.ndarray) -> None:
+        """Fill M, C, D, g, k, A for (q, dq) in one compiled call; no allocation."""
+        self._q[:] = q
+        self._dq[:] = dq
+        self._call()

@@ -33,8 +33,9 @@ class PlanCancelled(Exception):
 
 
 class _Kinematics:
-    """The compiled tip kinematics on preallocated buffers (FastCall): one posture, or
-    BATCH_ROWS postures at once through the function mapped over columns."""
+    """One planning call's workspace on the shared model's compiled tip kinematics (the
+    model/data split of softarmd.model.arm_model): preallocated buffers (FastCall) for one
+    posture, or BATCH_ROWS postures at once through the function mapped over columns."""
 
     def __init__(self, model: ArmModel, rows: int = 1) -> None:
         kin = model.library["kin"]
