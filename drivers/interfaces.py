@@ -41,7 +41,7 @@ class ValveBus(Protocol):
         """Seconds since the node's last status heartbeat; inf before the first."""
 
     def feedback_age_s(self, now_ns: int) -> float:
-        """Seconds since the stalest pressure feedback; inf until every chamber reported."""
+        """Age of the stalest pressure feedback [s]; inf until every chamber has reported."""
 
     # -- state interfaces --------------------------------------------------------------------
     @property
@@ -55,7 +55,7 @@ class ValveBus(Protocol):
 
     @property
     def node_vent_reason(self) -> VentReason | None:
-        """Why the node last vented, from its latest heartbeat; None before the first."""
+        """Why the node last vented, from its latest status report; None before the first."""
 
     @property
     def counters(self) -> Mapping[str, int]:
