@@ -176,11 +176,44 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
     new = np.flatnonzero(mask[1:] & ~mask[:-1])
     faults = [", ".join(fault_names(int(mask[i + 1] & ~mask[i]))) for i in new]
     lp = daemon.loop
+    counters = lp.interface_counters()["valve_counters"]
     k = min(lp.e2e_count, len(lp.e2e_ns))
     return {"wake_ns": cyc["wake_latency_ns"], "work_ns": cyc["work_ns"],
             "overruns": int(lp.overruns), "e2e_ns": lp.e2e_ns[:k].copy(),
             "cpu_share": lp.cpu_share, "cycles": len(cyc["cycle"]), "faults": faults,
-            "plans": plans, "notes": daemon.rt_notes, "flood": flood_counts}
+            "plans": plans, "notes": daemon.rt_notes, "flood": flood_counts,
+            "tx_frames": counters["tx_ok"], "rx_frames": counters["rx_frames"]}
+
+
+def transport_cost(tx_per_cycle: float, rx_per_cycle: float, cycles: int = 3000) -> np.ndarray:
+    """What python-can's udp_multicast alone costs the core per cycle, in this namespace: the
+    driver's sends and a drain of everything it receives (its own frames come back on loopback,
+    and the node's), on two fresh buses, with nothing else running. ns per cycle."""
+    import can
+
+    daemon_bus = can.Bus(interface="udp_multicast", channel=GROUP)
+    node_bus = can.Bus(interface="udp_multicast", channel=GROUP)
+    try:
+        msg = can.Message(arbitration_id=0x101, data=bytearray(8), is_extended_id=False)
+        own = round(tx_per_cycle)
+        node = round(rx_per_cycle - tx_per_cycle)
+        cost = np.zeros(cycles, dtype=np.int64)
+        for i in range(cycles):
+            for _ in range(node):
+                node_bus.send(msg, timeout=0.0)
+            t0 = time.perf_counter_ns()
+            for _ in range(own):
+                daemon_bus.send(msg, timeout=0.0)
+            for _ in range(256):  # as ValveDriver.poll: until the bus has nothing more
+                if daemon_bus.recv(0.0) is None:
+                    break
+            cost[i] = time.perf_counter_ns() - t0
+            while node_bus.recv(0.0) is not None:  # keep the node's socket from filling up
+                pass
+        return cost
+    finally:
+        daemon_bus.shutdown()
+        node_bus.shutdown()
 
 
 def stats_us(ns: np.ndarray) -> str:
@@ -231,6 +264,12 @@ def main() -> int:
     print(f"  softarmd     work    {stats_us(work)} "
           f"({100 * np.median(work) / 1e3 / period_us:.1f} % of the period median, "
           f"{100 * np.percentile(work, 99) / 1e3 / period_us:.1f} % p99)")
+    tx, rx = d["tx_frames"] / d["cycles"], d["rx_frames"] / d["cycles"]
+    transport = transport_cost(tx, rx)
+    print(f"  transport    python-can udp_multicast alone, {tx:.1f} sends + {rx:.1f} receives "
+          f"per cycle: {stats_us(transport)}")
+    print(f"  (the daemon's work less the median transport cost: median "
+          f"{(np.median(work) - np.median(transport)) / 1e3:.1f} us)")
     if d["e2e_ns"].size:
         print(f"  end-to-end   mocap publication -> CAN frame: {stats_us(d['e2e_ns'])}")
     print(f"  core CPU share {100 * d['cpu_share']:.1f} % of one core; {d['cycles']} cycles "
