@@ -156,12 +156,12 @@ def test_gains_accessors():
         (
             "run",
             '{"v": 1, "trajectory": "waypoints", "points_m": [[0,0,3.0]], "times_s": [0]}',
-            "points_m[0]",
+            "points_m[0][2]",
         ),
         (
             "run",
             '{"v": 1, "trajectory": "waypoints", "points_m": [[0,0,1e300]], "times_s": [0]}',
-            "points_m[0]",
+            "points_m[0][2]",
         ),
         (
             "run",

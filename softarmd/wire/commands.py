@@ -6,15 +6,33 @@ wrong types, NaN/inf, values outside the documented ranges, unknown or missing f
 verbs and oversized waypoint lists are all refused, and a refused command reaches no handler,
 so it changes nothing. Ranges of gains are softarmd.control.gain_bounds', the ones the config
 file and the controller apply too: sanity bounds, not tuning advice.
+
+Each verb's payload is declared once as a pydantic model (`_SCHEMAS`) that builds the command;
+the commands themselves are plain frozen dataclasses, since code that builds one directly is not
+a client (and the daemon still checks what it applies, gains by the controller's validate()).
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field, replace
-from typing import Any, ClassVar, Literal
+import json
+import reprlib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Annotated, Any, ClassVar, Literal, get_args
 
 import numpy as np
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    TypeAdapter,
+    ValidationError,
+    create_model,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
 
 from softarmd.control.gain_bounds import AC_BOUNDS, GAMMA_SCALE_BOUND, ID_BOUNDS, Bound
 from softarmd.control.names import CONTROLLERS
@@ -29,11 +47,9 @@ MAX_TRAJECTORY_DURATION_S = 3600.0
 MAX_REASON_CHARS = 500
 MAX_COMMAND_TIMEOUT_S = 3600.0
 
-COMMON_FIELDS = ("timeout_s",)  # admitted by every verb
 Speed = Literal["low", "high"]
 Controller = str  # one of CONTROLLERS (softarmd.control.names)
-SPEEDS = ("low", "high")
-TRAJECTORIES = ("circle", "star", "waypoints")
+SPEEDS: tuple[str, ...] = get_args(Speed)
 
 
 @dataclass(frozen=True)
@@ -89,8 +105,13 @@ class Reply:
 
 @dataclass(frozen=True, kw_only=True)
 class _Command:
-    """Fields every command may carry; not part of a command's identity (equality)."""
+    """Fields every command may carry; not part of a command's identity (equality).
 
+    A subclass names its verb (``class Arm(_Command, verb="arm")``); one without fields of its
+    own needs no decorator: it inherits the frozen dataclass (equality by class and fields).
+    """
+
+    verb: ClassVar[str]
     # The requester's timeout [s], optional wire field "timeout_s": the daemon starts nothing
     # for a command after the requester has given up (docs/zenoh.md, "Timeouts").
     timeout_s: float | None = field(default=None, compare=False)
@@ -98,34 +119,39 @@ class _Command:
     # not start. None: no deadline.
     deadline_ns: int | None = field(default=None, compare=False, repr=False)
 
+    def __init_subclass__(cls, verb: str = "", **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if verb:
+            cls.verb = verb
+
+
+class Arm(_Command, verb="arm"):
+    """IDLE -> ARMED, if mocap and the valve node are healthy (valves stay vented until a run)."""
+
+
+class Disarm(_Command, verb="disarm"):
+    """ARMED -> IDLE."""
+
 
 @dataclass(frozen=True)
-class Arm(_Command):
-    verb: ClassVar[str] = "arm"
+class _Loop(_Command, verb="run"):
+    """A closed path (circle or star) at a named speed."""
 
-
-@dataclass(frozen=True)
-class Disarm(_Command):
-    verb: ClassVar[str] = "disarm"
-
-
-@dataclass(frozen=True)
-class RunCircle(_Command):
-    verb: ClassVar[str] = "run"
     speed: Speed = "low"
 
 
-@dataclass(frozen=True)
-class RunStar(_Command):
-    verb: ClassVar[str] = "run"
-    speed: Speed = "low"
+class RunCircle(_Loop):
+    """The paper's circle."""
+
+
+class RunStar(_Loop):
+    """The paper's five-pointed star."""
 
 
 @dataclass(frozen=True)
-class RunWaypoints(_Command):
+class RunWaypoints(_Command, verb="run"):
     """Tip waypoints in the world frame (m), reached at strictly increasing times (s)."""
 
-    verb: ClassVar[str] = "run"
     points_m: tuple[tuple[float, float, float], ...]
     times_s: tuple[float, ...]
 
@@ -134,38 +160,27 @@ class RunWaypoints(_Command):
         return np.array(self.points_m, dtype=float), np.array(self.times_s, dtype=float)
 
 
-@dataclass(frozen=True)
-class Stop(_Command):
+class Stop(_Command, verb="stop"):
     """Finish the current motion gracefully (hold position); stays armed."""
 
-    verb: ClassVar[str] = "stop"
 
-
-@dataclass(frozen=True)
-class EStop(_Command):
+class EStop(_Command, verb="estop"):
     """Emergency stop: vent to safe pressures and latch ESTOP until ``reset``."""
 
-    verb: ClassVar[str] = "estop"
 
-
-@dataclass(frozen=True)
-class Reset(_Command):
+class Reset(_Command, verb="reset"):
     """Leave FAULT/ESTOP (back to IDLE)."""
 
-    verb: ClassVar[str] = "reset"
-
 
 @dataclass(frozen=True)
-class SelectController(_Command):
-    verb: ClassVar[str] = "select_controller"
+class SelectController(_Command, verb="select_controller"):
     controller: Controller
 
 
 @dataclass(frozen=True)
-class SetGains(_Command):
+class SetGains(_Command, verb="set_gains"):
     """A non-empty set of named gains; names and ranges from :data:`GAIN_SPECS`."""
 
-    verb: ClassVar[str] = "set_gains"
     gains: tuple[tuple[str, float], ...]  # sorted by name, so equal sets compare equal
 
     def as_dict(self) -> dict[str, float]:
@@ -175,185 +190,209 @@ class SetGains(_Command):
         return self.as_dict().get(name, default)
 
 
-@dataclass(frozen=True)
-class ResetAdaptation(_Command):
-    verb: ClassVar[str] = "reset_adaptation"
+class ResetAdaptation(_Command, verb="reset_adaptation"):
+    """Reset the adaptive controller's estimates (a_hat, b_hat)."""
 
 
-@dataclass(frozen=True)
-class Status(_Command):
-    verb: ClassVar[str] = "status"
+class Status(_Command, verb="status"):
+    """Change nothing; the reply data is the status object."""
 
 
-Command = (
-    Arm
-    | Disarm
-    | RunCircle
-    | RunStar
-    | RunWaypoints
-    | Stop
-    | EStop
-    | Reset
-    | SelectController
-    | SetGains
-    | ResetAdaptation
-    | Status
-)
+Command = (Arm | Disarm | RunCircle | RunStar | RunWaypoints | Stop | EStop | Reset
+           | SelectController | SetGains | ResetAdaptation | Status)
 
 
-# --- validation --------------------------------------------------------------------------
+# --- payload schemas ---------------------------------------------------------------------
 
 
-class _Bad(Exception):
-    def __init__(self, field: str, problem: str) -> None:
-        super().__init__(problem)
-        self.field = field
-        self.problem = problem
+def _show(x: Any) -> str:
+    """A JSON value as the client wrote it, short."""
+    return json.dumps(x) if x is None or isinstance(x, bool) else reprlib.repr(x)
 
 
-def _describe(x: Any) -> str:
-    s = repr(x)
-    return s if len(s) <= 40 else s[:37] + "..."
+def _refuse(message: str, at: tuple[str | int, ...] = ()) -> Any:
+    """Refuse a value with `message`; `at` is the offending part's path below the validated one."""
+    raise PydanticCustomError("refused", "{message}", {"message": message, "at": at})
 
 
-def _check_fields(
-    obj: dict[str, Any], required: tuple[str, ...], optional: tuple[str, ...]
-) -> None:
-    allowed = {"v", *COMMON_FIELDS, *required, *optional}
-    unknown = sorted(k for k in obj if k not in allowed)
-    if unknown:
-        raise _Bad(unknown[0], f"unknown field(s) {unknown}; allowed: {sorted(allowed - {'v'})}")
-    for name in required:
-        if name not in obj:
-            raise _Bad(name, "missing required field")
+def _within(bound: Bound, name: str, unit: str = "") -> Any:
+    """A finite number (an integer will do, a boolean will not) that `bound` admits."""
+
+    def check(x: float) -> float:
+        if not bound.admits(x):
+            _refuse(f"must satisfy {bound.interval(name)}{unit}, got {x!r}")
+        return x
+
+    return Annotated[float, Strict(), AfterValidator(check)]
 
 
-def _number(x: Any, name: str) -> float:
-    if type(x) not in (int, float):  # bool is an int subclass: excluded on purpose
-        raise _Bad(name, f"must be a number, got {type(x).__name__} {_describe(x)}")
-    try:
-        f = float(x)
-    except OverflowError:
-        raise _Bad(name, "integer too large") from None
-    if not math.isfinite(f):
-        raise _Bad(name, f"must be finite, got {x!r}")
-    return f
+def _increasing(times: list[float]) -> list[float]:
+    for i in range(1, len(times)):
+        if times[i] <= times[i - 1]:
+            _refuse(f"times must be strictly increasing, got {times[i]!r} after {times[i - 1]!r}",
+                    (i,))
+    return times
 
 
-def _choice(x: Any, name: str, choices: tuple[str, ...]) -> str:
-    if type(x) is not str or x not in choices:
-        raise _Bad(name, f"must be one of {list(choices)}, got {_describe(x)}")
-    return x
+Coordinate = _within(Bound(-MAX_ABS_WAYPOINT_M, MAX_ABS_WAYPOINT_M), "coordinate", " m")
+Point = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]  # [x, y, z] in m
+Time = _within(Bound(0.0, MAX_TRAJECTORY_DURATION_S), "t", " s")
+Timeout = _within(Bound(0.0, MAX_COMMAND_TIMEOUT_S, lo_open=True), "timeout_s", " s")
 
 
-def _no_fields(cls: type) -> Any:
-    def parse(obj: dict[str, Any]) -> Any:
-        _check_fields(obj, (), ())
-        return cls()
-
-    return parse
+class _Schema(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
 
-def _parse_run(obj: dict[str, Any]) -> Command:
-    if "trajectory" not in obj:
-        raise _Bad("trajectory", f"missing required field; one of {list(TRAJECTORIES)}")
-    traj = _choice(obj["trajectory"], "trajectory", TRAJECTORIES)
-    if traj in ("circle", "star"):
-        _check_fields(obj, ("trajectory",), ("speed",))
-        speed = _choice(obj.get("speed", "low"), "speed", SPEEDS)
-        return RunCircle(speed) if traj == "circle" else RunStar(speed)
-    _check_fields(obj, ("trajectory", "points_m", "times_s"), ())
-    points, times = obj["points_m"], obj["times_s"]
-    if type(points) is not list or not points:
-        raise _Bad("points_m", "must be a non-empty list of [x, y, z] points in m")
-    if len(points) > MAX_WAYPOINTS:
-        raise _Bad("points_m", f"has {len(points)} waypoints, limit is {MAX_WAYPOINTS}")
-    if type(times) is not list or len(times) != len(points):
-        n = len(times) if type(times) is list else type(times).__name__
-        raise _Bad(
-            "times_s", f"must be a list of {len(points)} times in s (one per point), got {n}"
-        )
-    pts: list[tuple[float, float, float]] = []
-    for i, p in enumerate(points):
-        fname = f"points_m[{i}]"
-        if type(p) is not list or len(p) != 3:
-            raise _Bad(fname, f"must be [x, y, z] in m, got {_describe(p)}")
-        xyz = tuple(_number(c, f"{fname}[{j}]") for j, c in enumerate(p))
-        if max(abs(c) for c in xyz) > MAX_ABS_WAYPOINT_M:
-            raise _Bad(fname, f"coordinate beyond +-{MAX_ABS_WAYPOINT_M} m: {list(xyz)}")
-        pts.append(xyz)
-    ts: list[float] = []
-    for i, t in enumerate(times):
-        fname = f"times_s[{i}]"
-        t = _number(t, fname)
-        if t < 0 or t > MAX_TRAJECTORY_DURATION_S:
-            raise _Bad(fname, f"must be in [0, {MAX_TRAJECTORY_DURATION_S:g}] s, got {t!r}")
-        if ts and t <= ts[-1]:
-            raise _Bad(fname, f"times must be strictly increasing, got {t!r} after {ts[-1]!r}")
-        ts.append(t)
-    return RunWaypoints(tuple(pts), tuple(ts))
+class _Fields(_Schema):
+    """A verb's payload (without ``"v"``); every verb admits ``timeout_s``."""
+
+    makes: ClassVar[type[_Command]]
+    # Default not validated: absent means no timeout, while null is refused.
+    timeout_s: Timeout = Field(default=None)
+
+    def command(self) -> Command:
+        return self.makes(**self.model_dump())  # type: ignore[return-value]
 
 
-def _parse_select_controller(obj: dict[str, Any]) -> Command:
-    _check_fields(obj, ("controller",), ())
-    return SelectController(_choice(obj["controller"], "controller", CONTROLLERS))
+def _plain(cls: type[_Command]) -> type[_Fields]:
+    """The payload of a verb without fields of its own."""
+    return type(f"_{cls.__name__}Fields", (_Fields,), {"makes": cls, "__module__": __name__})
 
 
-def _parse_set_gains(obj: dict[str, Any]) -> Command:
-    _check_fields(obj, ("gains",), ())
-    gains = obj["gains"]
-    if type(gains) is not dict or not gains:
-        raise _Bad("gains", f"must be a non-empty object of name: value, names {list(GAIN_SPECS)}")
-    out: list[tuple[str, float]] = []
-    for name, raw in gains.items():
-        spec = GAIN_SPECS.get(name)
-        if spec is None:
-            raise _Bad(f"gains.{name}", f"unknown gain; known gains: {list(GAIN_SPECS)}")
-        x = _number(raw, f"gains.{name}")
-        if not spec.admits(x):
-            raise _Bad(f"gains.{name}", f"must satisfy {spec.interval(name)}, got {x!r}")
-        out.append((name, x))
-    return SetGains(tuple(sorted(out)))
+class _LoopFields(_Fields):
+    trajectory: Literal["circle", "star"]
+    speed: Speed = "low"
+
+    def command(self) -> Command:
+        shape = RunCircle if self.trajectory == "circle" else RunStar
+        return shape(self.speed, timeout_s=self.timeout_s)
 
 
-_PARSERS = {
-    "arm": _no_fields(Arm),
-    "disarm": _no_fields(Disarm),
-    "run": _parse_run,
-    "stop": _no_fields(Stop),
-    "estop": _no_fields(EStop),
-    "reset": _no_fields(Reset),
-    "select_controller": _parse_select_controller,
-    "set_gains": _parse_set_gains,
-    "reset_adaptation": _no_fields(ResetAdaptation),
-    "status": _no_fields(Status),
+class _WaypointsFields(_Fields):
+    trajectory: Literal["waypoints"]
+    points_m: Annotated[list[Point], Field(min_length=1, max_length=MAX_WAYPOINTS)]
+    times_s: Annotated[list[Time], AfterValidator(_increasing)]
+
+    @model_validator(mode="after")
+    def _one_time_per_point(self) -> _WaypointsFields:
+        if len(self.times_s) != len(self.points_m):
+            _refuse(f"must be a list of {len(self.points_m)} times in s (one per point), got "
+                    f"{len(self.times_s)}", ("times_s",))
+        return self
+
+    def command(self) -> Command:
+        return RunWaypoints(tuple(tuple(p) for p in self.points_m), tuple(self.times_s),
+                            timeout_s=self.timeout_s)
+
+
+_TRAJECTORIES: dict[str, type[_Fields]] = {"circle": _LoopFields, "star": _LoopFields,
+                                           "waypoints": _WaypointsFields}
+TRAJECTORIES = tuple(_TRAJECTORIES)
+
+
+class _SelectControllerFields(_Fields):
+    makes = SelectController
+    controller: Literal[CONTROLLERS]  # type: ignore[valid-type]
+
+
+def _some_gain(gains: _Schema) -> _Schema:
+    if not gains.model_fields_set:
+        _refuse(f"must name at least one gain of {list(GAIN_SPECS)}")
+    return gains
+
+
+# Every gain optional (a default is not validated, so null is refused), bounds from GAIN_SPECS.
+_Gains = create_model(  # type: ignore[call-overload]
+    "_Gains", __base__=_Schema, __module__=__name__,
+    **{name: (_within(spec.bound, name), None) for name, spec in GAIN_SPECS.items()})
+
+
+class _SetGainsFields(_Fields):
+    gains: Annotated[_Gains, AfterValidator(_some_gain)]  # type: ignore[valid-type]
+
+    def command(self) -> Command:
+        named = self.gains.model_dump(exclude_unset=True)
+        return SetGains(tuple(sorted(named.items())), timeout_s=self.timeout_s)
+
+
+_SCHEMAS: dict[str, Any] = {
+    **{c.verb: _plain(c) for c in (Arm, Disarm, Stop, EStop, Reset, ResetAdaptation, Status)},
+    "run": Annotated[_LoopFields | _WaypointsFields, Field(discriminator="trajectory")],
+    "select_controller": _SelectControllerFields,
+    "set_gains": _SetGainsFields,
 }
-assert tuple(_PARSERS) == VERBS  # keys.VERBS is the source of truth for verb names
+assert set(_SCHEMAS) == set(VERBS)  # keys.VERBS is the source of truth for verb names
+_VALIDATORS = {verb: TypeAdapter(schema) for verb, schema in _SCHEMAS.items()}
+
+
+# --- refusals ----------------------------------------------------------------------------
+
+# pydantic error type -> the problem in the wire's words; {value}: the value as sent.
+_MESSAGES = {
+    "missing": "missing required field", "float_type": "must be a number, got {value}",
+    "finite_number": "must be finite, got {value}", "list_type": "must be a list, got {value}",
+    "literal_error": "must be {expected}, got {value}",
+    "model_type": "must be an object of name: value, got {value}",
+    "too_short": "must have at least {min_length} entries, got {actual_length}",
+    "too_long": "must have at most {max_length} entries, got {actual_length}",
+}
+
+
+def _path(loc: Sequence[str | int]) -> str:
+    """``points_m[0][2]``, ``gains.Lambda``."""
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else part)
+    return out
+
+
+def _refusal(verb: str, e: ValidationError) -> Refusal:
+    """The first problem of `e` as ``"verb.field: what was wrong"`` (a Refusal names one field)."""
+    err = e.errors(include_url=False)[0]
+    kind, loc, ctx, value = err["type"], list(err["loc"]), err.get("ctx") or {}, err["input"]
+    owner = _SCHEMAS[verb]
+    if kind in ("union_tag_not_found", "union_tag_invalid"):  # run's trajectory
+        loc = ["trajectory"]
+        text = (f"must be one of {list(TRAJECTORIES)}, got {_show(value['trajectory'])}"
+                if kind == "union_tag_invalid"
+                else f"missing required field; one of {list(TRAJECTORIES)}")
+    else:
+        if verb == "run":  # the tagged union puts the tag first; it names no field
+            owner = _TRAJECTORIES[str(loc.pop(0))]
+        if kind == "refused":
+            loc += ctx["at"]
+            text = ctx["message"]
+        elif kind == "extra_forbidden":
+            for part in loc[:-1]:  # down to the model that holds the unknown field
+                owner = owner.model_fields[part].annotation
+            text = f"unknown field; allowed: {list(owner.model_fields)}"
+        elif kind == "float_type" and type(value) is int:  # beyond float range
+            text = f"must be a finite number, got {_show(value)}"
+        elif kind in _MESSAGES:
+            text = _MESSAGES[kind].format(**ctx, value=_show(value))
+        else:
+            text = err["msg"][:1].lower() + err["msg"][1:]
+    name = _path(loc)
+    return Refusal(f"{verb}.{name}: {text}"[:MAX_REASON_CHARS], name)
 
 
 def parse_fields(verb: str, obj: Any) -> Command | Refusal:
     """Validate an already-parsed JSON object (including its ``"v"``) for ``verb``."""
-    parser = _PARSERS.get(verb) if isinstance(verb, str) else None
-    if parser is None:
-        return Refusal(f"unknown verb {_describe(verb)}; expected one of {list(VERBS)}", "verb")
+    validator = _VALIDATORS.get(verb) if isinstance(verb, str) else None
+    if validator is None:
+        return Refusal(f"unknown verb {_show(verb)}; expected one of {list(VERBS)}", "verb")
     if type(obj) is not dict:
         return Refusal(f"{verb}: payload must be a JSON object", "")
+    # The version first: the fields of another version are not this schema's to judge.
     if obj.get("v") != 1 or type(obj.get("v")) is not int:
-        return Refusal(
-            f"{verb}.v: unsupported or missing wire version, got {_describe(obj.get('v'))}", "v"
-        )
+        return Refusal(f"{verb}.v: unsupported or missing wire version, got {_show(obj.get('v'))}",
+                       "v")
     try:
-        cmd = parser(obj)
-        if "timeout_s" in obj:
-            t = _number(obj["timeout_s"], "timeout_s")
-            if not 0 < t <= MAX_COMMAND_TIMEOUT_S:
-                raise _Bad("timeout_s", f"must be in (0, {MAX_COMMAND_TIMEOUT_S:g}] s, got {t!r}")
-            cmd = replace(cmd, timeout_s=t)
-        return cmd
-    except _Bad as bad:
-        return Refusal(f"{verb}.{bad.field}: {bad.problem}"[:MAX_REASON_CHARS], bad.field)
-    except RecursionError:
-        return Refusal(f"{verb}: payload nested too deeply", "")
+        payload = validator.validate_python({k: x for k, x in obj.items() if k != "v"})
+    except ValidationError as e:
+        return _refusal(verb, e)
+    return payload.command()  # type: ignore[no-any-return]
 
 
 def parse_command(
@@ -364,7 +403,7 @@ def parse_command(
     An empty or absent payload stands for ``{"v": 1}`` (a verb without fields).
     """
     try:
-        if verb not in _PARSERS:
+        if verb not in _VALIDATORS:
             return parse_fields(verb, {})
         if payload is None or len(payload) == 0:
             return parse_fields(verb, {"v": 1})
@@ -373,6 +412,8 @@ def parse_command(
         except PayloadError as e:
             return Refusal(f"{verb}: {e}"[:MAX_REASON_CHARS], e.field)
         return parse_fields(verb, obj)
+    except RecursionError:
+        return Refusal(f"{verb}: payload nested too deeply", "")
     except Exception as e:  # hostile input must never raise into the server
         return Refusal(f"{verb!r}: invalid command ({type(e).__name__})", "")
 
