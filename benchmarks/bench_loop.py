@@ -180,6 +180,7 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
     k = min(lp.e2e_count, len(lp.e2e_ns))
     return {"wake_ns": cyc["wake_latency_ns"], "work_ns": cyc["work_ns"],
             "overruns": int(lp.overruns), "e2e_ns": lp.e2e_ns[:k].copy(),
+            "rx_to_can_ns": lp.rx_to_can_ns[:k].copy(),
             "cpu_share": lp.cpu_share, "cycles": len(cyc["cycle"]), "faults": faults,
             "plans": plans, "notes": daemon.rt_notes, "flood": flood_counts,
             "tx_frames": counters["tx_ok"], "rx_frames": counters["rx_frames"]}
@@ -272,6 +273,9 @@ def main() -> int:
           f"{(np.median(work) - np.median(transport)) / 1e3:.1f} us)")
     if d["e2e_ns"].size:
         print(f"  end-to-end   mocap publication -> CAN frame: {stats_us(d['e2e_ns'])}")
+        print(f"    of it      Zenoh transit to the companion: "
+              f"{stats_us(d['e2e_ns'] - d['rx_to_can_ns'])}")
+        print(f"    of it      companion receipt -> CAN frame: {stats_us(d['rx_to_can_ns'])}")
     print(f"  core CPU share {100 * d['cpu_share']:.1f} % of one core; {d['cycles']} cycles "
           f"recorded; {d['plans']} plans meanwhile; faults: {d['faults'] or 'none'}")
     if d["flood"] is not None:
