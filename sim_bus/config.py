@@ -1,11 +1,9 @@
 """SimConfig: what the virtual plant emulates, taken from the daemon's config plus sim settings.
 
 The arm, the CAN channel and node id, the Zenoh key prefix and the base pose come from the
-daemon's TOML (`softarmd.daemon.config`), so the plant and the daemon agree on them by
-construction. What only the plant has (true payload, mocap quality, valve dynamics, node
-watchdog, step size, scheduled faults, its own Zenoh endpoints) is in an optional sim TOML
-(docs/sim_bus.md shows one). Its tables are the daemon config's kind: every problem of a file
-is reported in one ConfigError naming the field (``mocap.rate_hz: must be > 0, got 0``).
+daemon's TOML, so the plant and the daemon agree on them by construction. What only the plant
+has (true payload, mocap, valves, node watchdog, step size, scheduled faults, its own Zenoh
+endpoints) is in an optional sim TOML (docs/sim_bus.md), checked like the daemon's.
 """
 
 import dataclasses
@@ -20,27 +18,14 @@ from drivers.protocol import DEFAULT_WATCHDOG_S, PRESSURE_LIMIT_BAR
 from sim_bus.faults import FAULT_TYPES, MAX_PAYLOAD_KG, Status, fault_from_fields
 from sim_bus.plant import PLANT_KINDS
 from sim_bus.plant.mocap import MocapConfig
-from softarmd.daemon.config import (
-    ArmConfig,
-    CanConfig,
-    ConfigError,
-    DaemonConfig,
-    Flag,
-    Integer,
-    Table,
-    ZenohConfig,
-    invalid,
-    number,
-    one_of,
-    read_toml,
-    show,
-    table,
-    validate,
-    zenoh_problems,
-)
+from softarmd.daemon.config import ArmConfig, CanConfig, ConfigError, DaemonConfig, ZenohConfig
+
+# isort: split
+from softarmd.daemon.config import Flag, Table, invalid, number, one_of, read_toml, table, validate
 
 # Daemon listen addresses that mean "every interface": the plant connects over loopback.
 _WILDCARD_HOSTS = {"0.0.0.0": "127.0.0.1", "[::]": "[::1]"}
+_SCHEDULABLE = tuple(t for t in FAULT_TYPES.values() if t is not Status)
 
 
 @table("valves")
@@ -53,8 +38,7 @@ class ValveSettings(Table):
 @table("node")
 class NodeSettings(Table):
     watchdog_s: number(gt=0, le=10) = DEFAULT_WATCHDOG_S
-    # The node's own limit (firmware configuration).
-    limit_bar: number(ge=0, le=PRESSURE_LIMIT_BAR) = PRESSURE_LIMIT_BAR
+    limit_bar: number(ge=0, le=PRESSURE_LIMIT_BAR) = PRESSURE_LIMIT_BAR  # firmware's own limit
 
 
 @table("timing")
@@ -67,32 +51,17 @@ class TimingSettings(Table):
     def _rules(self) -> Iterable[tuple[str, str]]:
         if self.max_catchup_s < self.step_s:
             yield "max_catchup_s", (f"must be >= timing.step_s ({self.step_s:g}), got "
-                                    f"{show(self.max_catchup_s)}")
+                                    f"{self.max_catchup_s!r}")
 
 
 @table("mocap")
-class MocapSettings(MocapConfig, Table):
-    """sim_bus.plant's MocapConfig (its defaults), bounded."""
-
+class MocapSettings(MocapConfig, Table):  # its defaults, bounded
     rate_hz: number(gt=0, le=1000) = MocapConfig.rate_hz
     latency_s: number(ge=0, le=1) = MocapConfig.latency_s
     position_noise_m: number(ge=0, le=0.1) = MocapConfig.position_noise_m
     rotation_noise_rad: number(ge=0, le=0.5) = MocapConfig.rotation_noise_rad
     dropout_prob: number(ge=0, le=1) = MocapConfig.dropout_prob
-    seed: Annotated[Integer, Field(ge=0)] = MocapConfig.seed
-
-
-def _mocap_settings(raw: Any) -> Any:
-    # A plain MocapConfig built in code is checked like a [mocap] table.
-    if isinstance(raw, MocapConfig) and not isinstance(raw, MocapSettings):
-        return dataclasses.asdict(raw)
-    return raw
-
-
-def _fault_command(raw: Any) -> Any:
-    if not isinstance(raw, tuple(FAULT_TYPES.values())) or isinstance(raw, Status):
-        invalid(f"must be a fault command, got {raw!r}")
-    return raw
+    seed: Annotated[int, Field(ge=0, strict=True)] = MocapConfig.seed
 
 
 @table("faults[]")
@@ -100,7 +69,8 @@ class ScheduledFault(Table):
     """A fault applied once the plant has run ``at_s`` seconds."""
 
     at_s: number(ge=0, le=1e6)
-    fault: Annotated[Any, PlainValidator(_fault_command)]
+    fault: Annotated[Any, PlainValidator(lambda raw: raw if isinstance(raw, _SCHEDULABLE) else
+                                         invalid(f"must be a fault command, got {raw!r}"))]
 
     @model_validator(mode="before")
     @classmethod
@@ -112,11 +82,7 @@ class ScheduledFault(Table):
         at_s, name = fault_fields.pop("at_s", None), fault_fields.pop("fault", None)
         if at_s is None or name is None:
             invalid("needs at_s and fault")
-        try:
-            cmd = fault_from_fields(name, fault_fields)
-        except (ValueError, TypeError) as e:
-            invalid(str(e))
-        if isinstance(cmd, Status):
+        if isinstance(cmd := fault_from_fields(name, fault_fields), Status):  # ValueError: why
             invalid("'status' changes nothing; schedule a fault")
         return {"at_s": at_s, "fault": cmd}
 
@@ -131,8 +97,9 @@ class SimConfig(Table):
     payload_kg: number(ge=0, le=MAX_PAYLOAD_KG) | None = None  # true payload; None: arm's
     mismatch: Flag = True
     plant: one_of(PLANT_KINDS) = "pcc"  # arm model
-    mocap: Annotated[MocapSettings, BeforeValidator(_mocap_settings)] = field(
-        default_factory=MocapSettings)
+    mocap: Annotated[MocapSettings, BeforeValidator(  # a MocapConfig built in code is checked too
+        lambda raw: dataclasses.asdict(raw) if type(raw) is MocapConfig else raw)] = field(
+            default_factory=MocapSettings)
     valves: ValveSettings = field(default_factory=ValveSettings)
     node: NodeSettings = field(default_factory=NodeSettings)
     timing: TimingSettings = field(default_factory=TimingSettings)
@@ -142,8 +109,8 @@ class SimConfig(Table):
     def _rules(self) -> Iterable[tuple[str, str]]:
         if self.payload_kg is None and self.arm.payload_kg > MAX_PAYLOAD_KG:
             yield "arm.payload_kg", (f"the plant models at most {MAX_PAYLOAD_KG:g} kg, got "
-                                     f"{show(self.arm.payload_kg)}")
-        yield from zenoh_problems(self.zenoh)
+                                     f"{self.arm.payload_kg!r}")
+        yield from self.zenoh.endpoint_problems()
 
     @property
     def true_payload_kg(self) -> float:
@@ -151,11 +118,9 @@ class SimConfig(Table):
 
     @classmethod
     def from_daemon(cls, daemon: DaemonConfig, **overrides: Any) -> "SimConfig":
-        """The plant for `daemon`: same arm, CAN channel, node id, prefix and base pose.
-
-        Zenoh: a peer connecting to the daemon's connect endpoints (its router) or, if it
-        has none, to the endpoints it listens on (wildcard hosts become loopback).
-        """
+        """The plant for `daemon`: same arm, CAN channel, node id, prefix and base pose; a Zenoh
+        peer connecting to the daemon's connect endpoints (its router) or, if it has none, to
+        those it listens on (wildcard hosts become loopback)."""
         z = daemon.zenoh
         connect = z.connect or tuple(_reachable(ep) for ep in z.listen if not _port_zero(ep))
         zenoh = ZenohConfig(connect=connect, listen=(), prefix=z.prefix, mode="peer")
@@ -163,10 +128,8 @@ class SimConfig(Table):
 
 
 def as_sim_config(config: SimConfig | DaemonConfig) -> SimConfig:
-    if isinstance(config, SimConfig):
-        return config
-    if isinstance(config, DaemonConfig):
-        return SimConfig.from_daemon(config)
+    if isinstance(config, SimConfig | DaemonConfig):
+        return config if isinstance(config, SimConfig) else SimConfig.from_daemon(config)
     raise TypeError(f"config must be a SimConfig or DaemonConfig, got {type(config).__name__}")
 
 
@@ -183,21 +146,17 @@ def _reachable(endpoint: str) -> str:
 def parse_sim(data: Mapping[str, Any], daemon: DaemonConfig) -> SimConfig:
     """SimConfig from a parsed sim TOML table and the daemon's config."""
     if not isinstance(data, Mapping):
-        raise ConfigError(f"sim configuration: expected a table, got {show(data)}")
-    base = SimConfig.from_daemon(daemon)
+        return validate(SimConfig, data, what="sim configuration")  # type: ignore[no-any-return]
+    base, zenoh = SimConfig.from_daemon(daemon), data.get("zenoh", {})
+    given = {*data, *(f"zenoh.{k}" for k in (zenoh if isinstance(zenoh, Mapping) else ()))}
     # What both processes must agree on is the daemon's, never the sim file's.
-    refused = [key for key in ("arm", "can") if key in data]
-    zenoh = data.get("zenoh")
-    if isinstance(zenoh, Mapping) and "prefix" in zenoh:
-        refused.append("zenoh.prefix")
     refused = [f"{key}: comes from the daemon's configuration (both must use the same keys)"
-               for key in refused]
-    merged: dict[str, Any] = {"zenoh": base.zenoh, **data, "arm": base.arm, "can": base.can}
-    if isinstance(zenoh, Mapping):
-        merged["zenoh"] = {**base.zenoh.to_dict(), **{k: v for k, v in zenoh.items()
-                                                      if k != "prefix"}}
+               for key in ("arm", "can", "zenoh.prefix") if key in given]
+    if isinstance(zenoh, Mapping):  # the plant's own endpoints, under the daemon's prefix
+        zenoh = {**base.zenoh.to_dict(), **zenoh, "prefix": base.zenoh.prefix}
     try:
-        cfg: SimConfig = validate(SimConfig, merged, what="sim configuration")
+        cfg: SimConfig = validate(SimConfig, {**data, "arm": base.arm, "can": base.can,
+                                              "zenoh": zenoh}, what="sim configuration")
     except ConfigError as e:
         raise ConfigError([*refused, *e.errors]) from None
     if refused:
@@ -206,10 +165,8 @@ def parse_sim(data: Mapping[str, Any], daemon: DaemonConfig) -> SimConfig:
 
 
 def load_sim_config(daemon: DaemonConfig, path: Path | None = None) -> SimConfig:
-    """SimConfig for `daemon`, with the sim TOML at `path` (if any) applied.
-
-    A relative zenoh.config is relative to the sim file's directory.
-    """
+    """SimConfig for `daemon`, with the sim TOML at `path` (if any) applied; a relative
+    zenoh.config is relative to the sim file's directory."""
     if path is None:
         return SimConfig.from_daemon(daemon)
     path = Path(path)
@@ -218,7 +175,5 @@ def load_sim_config(daemon: DaemonConfig, path: Path | None = None) -> SimConfig
         cfg = parse_sim(data, daemon)
     except ConfigError as e:
         raise ConfigError([f"{path}: {m}" for m in e.errors], str(path)) from None
-    zc = cfg.zenoh.config
-    if zc is not None and not zc.is_absolute():
-        cfg = replace(cfg, zenoh=replace(cfg.zenoh, config=path.parent / zc))
-    return cfg
+    zc = cfg.zenoh.config  # `/` leaves an absolute path as it is
+    return replace(cfg, zenoh=replace(cfg.zenoh, config=zc and path.parent / zc))

@@ -256,7 +256,7 @@ BOUND_CASES = [
     ("arm.payload_kg", -0.1, "must be >= 0"),
     ("arm.base_to_world.quaternion_wxyz", [1, 1, 1, 1], "unit quaternion"),
     ("arm.base_to_world.quaternion_wxyz", [0, 0, 0, 0], "norm 0"),
-    ("arm.base_to_world.quaternion_wxyz", [1, 0, 0], "4 numbers [w, x, y, z], got 3 entries"),
+    ("arm.base_to_world.quaternion_wxyz", [1, 0, 0], "4 numbers ([w, x, y, z]), got 3 entries"),
     ("arm.base_to_world.position", [0, 0], "3 numbers"),
     ("arm.segments", "two", "expected an array, got string 'two'"),
 ]

@@ -1,12 +1,9 @@
 """Daemon configuration: one TOML file, validated at start-up into frozen pydantic dataclasses.
 
-Every field is declared once, below, with its default and bounds; `dataclasses.replace` gives a
-validated copy. Every problem of a file is reported in one `ConfigError`, each by its TOML path
-(``loop.rate_hz: must be > 0, got -3``), unknown keys with a did-you-mean. Rules between fields
-are checked once the fields they read are valid. The controller's and estimator's defaults are
-read from their code at import, so retuning them needs no edit here or in the shipped file.
-
-``python -m softarmd.daemon.config [PATH | --defaults]`` checks a file and prints the result.
+Each field is declared once, with its default and bounds; every problem of a file is reported in
+one `ConfigError` by its TOML path (``loop.rate_hz: must be > 0, got -3``). The controller's and
+estimator's defaults are read from their code. ``python -m softarmd.daemon.config [PATH]`` checks
+a file and prints the effective config, ``--defaults`` the built-in defaults.
 """
 
 import argparse
@@ -21,7 +18,6 @@ import tomllib
 import typing
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import field, fields, replace
-from functools import cache
 from pathlib import Path
 from typing import Annotated, Any, NoReturn, Self
 
@@ -45,14 +41,13 @@ DEFAULT_CONFIG_PATH = Path("/etc/softarm/softarm.toml")
 SHIPPED_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "softarm.toml"
 ARM_PRESETS = {"paper": ArmParams.paper}
 CUSTOM_MODEL = "custom"  # the explicit [[arm.segments]] tables
-ZENOH_MODES = ("peer", "client", "router")
 _IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 ZENOH_PROTOCOLS = (*_IP_PROTOCOLS, "unixsock-stream", "unixpipe", "serial", "vsock")
 _PORT_RE = re.compile(r"[0-9]{1,5}")  # not str.isdigit(): it takes '²', which int() may not
 # Multicast CAN floods every host on the segment; refused by name, so a future one is too.
 _MULTICAST_REFUSAL = ("multicast CAN-over-UDP is not supported; use 'socketcan' (vcan0 for a "
                       "virtual bus across processes) or 'virtual' (in-process)")
-_QUAT_NORM_TOLERANCE = 1e-3  # closer to unit norm is rounding (renormalized), further a typo
+_QUAT_NORM_TOLERANCE = 1e-3  # nearer unit norm is rounding (renormalized), further off a typo
 GAMMA_LIST_REFUSAL = ("per-coefficient lists are not applied by the controller; give a scale "
                       "(a number)")
 # The relative adaptation rates a scalar Gamma multiplies: every gamma_* of AdaptiveGains.
@@ -68,8 +63,7 @@ class ConfigError(ValueError):
         super().__init__("\n".join(self.errors))
 
 
-# ---------------------------------------------------------------------------------------------
-# Messages: pydantic's errors in the file's words, each prefixed with its TOML path.
+# --- Messages: pydantic's errors in the file's words, each prefixed with its TOML path. -------
 
 _repr = reprlib.Repr()
 _repr.maxstring = _repr.maxother = 60
@@ -121,7 +115,8 @@ _MESSAGES = {  # pydantic error type -> message; {got}: type and value, {value}:
     "greater_than_equal": "must be >= {ge}{why}, got {value}",
     "less_than": "must be < {lt}{why}, got {value}",
     "less_than_equal": "must be <= {le}{why}, got {value}",
-    "too_long": "at most {max_length} entries, got {actual_length}",
+    "too_long": "at most {max_length} entries{why}, got {actual_length}",
+    "too_short": "expected an array of {min_length} numbers{why}, got {actual_length} entries",
     "missing": "missing (required)", "invalid_key": "keys must be strings, got {got}",
 }
 
@@ -176,9 +171,7 @@ def report(e: ValidationError, root: type, prefix: str = "", what: str = "config
     return out
 
 
-# ---------------------------------------------------------------------------------------------
-# Tables and value types.
-
+# --- Tables and value types. -----------------------------------------------------------------
 
 def table(path: str = "") -> Callable[[type], Any]:
     """A frozen pydantic dataclass whose constructor (and so `dataclasses.replace`) raises
@@ -254,20 +247,14 @@ def checked(check: Callable[[str], str], what: str = "a string") -> Any:
 
 
 def one_of(options: Sequence[str]) -> Any:
-    """A string among `options`, with a did-you-mean."""
     return checked(lambda s: s if s in options else invalid(
         f"must be one of {', '.join(map(repr, options))}, got {show(s)}"
         + _did_you_mean(s, options)))
 
 
-@cache
-def _can_interfaces() -> tuple[str, ...]:
-    from can.interfaces import VALID_INTERFACES  # with those plugins add (entry points)
-
-    return tuple(sorted(i for i in VALID_INTERFACES if "multicast" not in i))
-
-
 def _can_interface(s: str) -> str:
+    from can.interfaces import VALID_INTERFACES  # with the ones plugins add (entry points)
+
     if s == "udp_multicast":
         # Only where its multicast cannot leave a private network namespace (a test rig's bus
         # on hosts without vcan0; docs/integration.md).
@@ -278,7 +265,7 @@ def _can_interface(s: str) -> str:
                     f"network namespace with lo alone: {problem})")
     elif "multicast" in s:
         invalid(_MULTICAST_REFUSAL)
-    elif s not in (known := _can_interfaces()):
+    elif s not in (known := sorted(i for i in VALID_INTERFACES if "multicast" not in i)):
         invalid(f"unknown python-can interface {show(s)}"
                 + (_did_you_mean(s, known) or f"; known: {', '.join(known)}"))
     return s
@@ -300,12 +287,7 @@ def _file_path(optional: bool) -> Any:
 
 
 def _vector(n: int, what: str) -> Any:
-    def check(v: tuple[float, ...]) -> tuple[float, ...]:
-        if len(v) != n:
-            invalid(f"expected an array of {n} numbers {what}, got {len(v)} entries")
-        return v
-
-    return Annotated[tuple[Number, ...], AfterValidator(check)]
+    return Annotated[tuple[Number, ...], Field(min_length=n, max_length=n, description=what)]
 
 
 def _unit_quaternion(q: tuple[float, ...]) -> tuple[float, ...]:
@@ -313,8 +295,7 @@ def _unit_quaternion(q: tuple[float, ...]) -> tuple[float, ...]:
     if abs(norm - 1.0) > _QUAT_NORM_TOLERANCE:
         invalid(f"must be a unit quaternion [w, x, y, z], got {show(list(q))} "
                 f"with norm {norm:.6g}")
-    # Renormalize rounding (0.7071 for sqrt(1/2)); already-unit values stay bit-identical.
-    return q if abs(norm - 1.0) < 1e-12 else tuple(c / norm for c in q)
+    return q if abs(norm - 1.0) < 1e-12 else tuple(c / norm for c in q)  # unit stays bit-identical
 
 
 def _endpoints(listen: bool) -> Any:
@@ -340,25 +321,12 @@ def _endpoints(listen: bool) -> Any:
     return Annotated[tuple[checked(check, "a string endpoint"), ...], Field(max_length=64)]
 
 
-def _estimator_default(name: str) -> float:
-    default = inspect.signature(ConfigurationEstimator).parameters[name].default
-    if not isinstance(default, int | float):  # a signature change must fail loudly, here
-        raise TypeError(f"ConfigurationEstimator({name}=) has no numeric default: {default!r}")
-    return float(default)
-
-
 # Read once, at import: the config's defaults are whatever the code's defaults are.
 _AC, _ID, _PID = AdaptiveGains(), InverseDynamicsGains(), StaticPidGains()
+_ESTIMATOR = inspect.signature(ConfigurationEstimator).parameters
 
 
-def _ac_gain(key: str) -> Any:
-    """A [controller.ac] gain, bounded by control.gain_bounds like validate() and the wire."""
-    return number(**AC_BOUNDS[AC_GAIN_FIELDS[key]].limits())
-
-
-# ---------------------------------------------------------------------------------------------
-# The schema. TOML keys are the field names; bounds are safety and sanity limits.
-
+# --- The schema. TOML keys are the field names; bounds are safety and sanity limits. ---------
 
 @table("arm.segments[]")
 class SegmentConfig(Table):
@@ -414,7 +382,6 @@ class ArmConfig(Table):
                                "one valve node drives")
 
     def params(self) -> ArmParams:
-        """The physical parameters: the named preset, or the explicit segments."""
         if self.model == CUSTOM_MODEL:
             return ArmParams([s.params() for s in self.segments], payload_mass=self.payload_kg)
         return ARM_PRESETS[self.model](payload_mass=self.payload_kg)
@@ -478,29 +445,26 @@ class ZenohConfig(Table):
     connect: _endpoints(listen=False) = ()
     listen: _endpoints(listen=True) = ("tcp/127.0.0.1:7447",)
     prefix: checked(check_prefix) = "softarm/arm0"
-    mode: one_of(ZENOH_MODES) = "peer"
+    mode: one_of(("peer", "client", "router")) = "peer"
 
-
-def zenoh_problems(z: ZenohConfig) -> Iterable[tuple[str, str]]:
-    """Rules of a Zenoh session's endpoints (the daemon's and the plant's)."""
-    if z.mode == "client" and not z.connect:
-        yield "zenoh.connect", "mode 'client' needs at least one endpoint to connect to"
-    if not (z.connect or z.listen):
-        yield "zenoh.listen", ("zenoh.connect is empty too: with multicast scouting off no "
-                               "node could ever reach this one")
+    def endpoint_problems(self) -> Iterable[tuple[str, str]]:
+        """Rules the config holding this table checks (the daemon's, the plant's): a table
+        alone may be a step in building one."""
+        if self.mode == "client" and not self.connect:
+            yield "zenoh.connect", "mode 'client' needs at least one endpoint to connect to"
+        if not (self.connect or self.listen):
+            yield "zenoh.listen", ("zenoh.connect is empty too: with multicast scouting off no "
+                                   "node could ever reach this one")
 
 
 class _Gains(Table):
-    """A [controller.*] table: the fields of a gain dataclass, whose defaults these are."""
-
-    def gains(self) -> Any:
-        raise NotImplementedError
+    """A [controller.*] table: the fields of a gain dataclass (`gains()`), with its defaults."""
 
     def _rules(self) -> Iterable[tuple[str, str]]:
         # The controller's own checks are the last word: a config that passes must build gains
         # it accepts (the fields' bounds are validate()'s table; this catches any rule beyond).
         try:
-            self.gains().validate()
+            self.gains().validate()  # type: ignore[attr-defined]
         except ValueError as e:
             yield "", f"refused by the controller: {e}"
 
@@ -509,17 +473,17 @@ class _Gains(Table):
 class AdaptiveControllerConfig(_Gains):
     """AdaptiveGains under the paper's names (AC_GAIN_FIELDS maps them to its fields)."""
 
-    Lambda: _ac_gain("Lambda") = float(_AC.Lambda)
-    alpha: _ac_gain("alpha") = float(_AC.alpha)  # sig^alpha exponent
-    K_D: _ac_gain("K_D") = float(_AC.K_D)
+    Lambda: number(**AC_BOUNDS["Lambda"].limits()) = float(_AC.Lambda)
+    alpha: number(**AC_BOUNDS["alpha"].limits()) = float(_AC.alpha)  # sig^alpha exponent
+    K_D: number(**AC_BOUNDS["K_D"].limits()) = float(_AC.K_D)
     # A scale on every relative rate gamma_* of AdaptiveGains. The controller applies no
     # per-coefficient list: one would be validated and ignored, so it is refused.
     Gamma: Annotated[number(**GAMMA_SCALE_BOUND.limits()), BeforeValidator(
         lambda raw: invalid(GAMMA_LIST_REFUSAL) if isinstance(raw, list | tuple) else raw)] = 1.0
-    Psi: _ac_gain("Psi") = float(_AC.Psi)  # adaptation gain of b_hat
-    boundary_layer: _ac_gain("boundary_layer") = float(_AC.boundary)  # Phi [rad/s]
-    b_hat_max: _ac_gain("b_hat_max") = float(_AC.b_max)  # ceiling of b_hat [N m]
-    sig_eps: _ac_gain("sig_eps") = float(_AC.sig_eps)  # smoothing of sig^alpha
+    Psi: number(**AC_BOUNDS["Psi"].limits()) = float(_AC.Psi)  # adaptation gain of b_hat
+    boundary_layer: number(**AC_BOUNDS["boundary"].limits()) = float(_AC.boundary)  # Phi [rad/s]
+    b_hat_max: number(**AC_BOUNDS["b_max"].limits()) = float(_AC.b_max)  # ceiling of b_hat [N m]
+    sig_eps: number(**AC_BOUNDS["sig_eps"].limits()) = float(_AC.sig_eps)  # smoothing of sig^alpha
     payload_columns: Flag = False  # extra regressor columns for an unknown tip payload
 
     def gains(self) -> AdaptiveGains:
@@ -564,9 +528,9 @@ class EstimatorConfig(Table):
     """The constant-velocity Kalman filter of softarmd.estimate on each segment's bending
     vector (u, v) = theta (cos phi, sin phi); defaults are its own."""
 
-    meas_std_rad: number(gt=0) = _estimator_default("meas_std")  # of one mocap sample
+    meas_std_rad: number(gt=0) = float(_ESTIMATOR["meas_std"].default)  # of one mocap sample
     # White-noise acceleration [rad/s^2]: larger follows faster motion, smaller smooths more.
-    accel_std_rad_s2: number(gt=0) = _estimator_default("accel_std")
+    accel_std_rad_s2: number(gt=0) = float(_ESTIMATOR["accel_std"].default)
 
 
 @table("recording")
@@ -589,8 +553,6 @@ class TelemetryConfig(Table):
 
 @table()
 class DaemonConfig(Table):
-    """The whole validated configuration of one daemon."""
-
     arm: ArmConfig = field(default_factory=ArmConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
@@ -610,7 +572,7 @@ class DaemonConfig(Table):
         if self.telemetry.rate_hz > loop.rate_hz:
             yield "telemetry.rate_hz", (f"must be <= loop.rate_hz ({_fmt(loop.rate_hz)}), got "
                                         f"{_fmt(self.telemetry.rate_hz)}")
-        yield from zenoh_problems(self.zenoh)
+        yield from self.zenoh.endpoint_problems()
 
     @classmethod
     def default(cls) -> "DaemonConfig":
@@ -632,9 +594,7 @@ class DaemonConfig(Table):
         return tomli_w.dumps(self.to_dict())
 
 
-# ---------------------------------------------------------------------------------------------
-# Entry points.
-
+# --- Entry points. ---------------------------------------------------------------------------
 
 def parse_config(data: Mapping[str, Any], source: str | None = None) -> DaemonConfig:
     """Validate TOML-shaped data (as from `tomllib`); raise ConfigError listing every problem."""
@@ -675,11 +635,9 @@ def load_config(path: Path | None = None) -> DaemonConfig:
         return DaemonConfig.default()
     path = Path(DEFAULT_CONFIG_PATH if path is None else path)
     cfg = parse_config(read_toml(path), str(path))
-    if (zenoh_cfg := cfg.zenoh.config) is not None and not zenoh_cfg.is_absolute():
-        cfg = replace(cfg, zenoh=replace(cfg.zenoh, config=path.parent / zenoh_cfg))
-    if not (rec := cfg.recording).directory.is_absolute():
-        cfg = replace(cfg, recording=replace(rec, directory=path.parent / rec.directory))
-    return cfg
+    zc, rec = cfg.zenoh.config, cfg.recording  # `/` leaves an absolute path as it is
+    return replace(cfg, zenoh=replace(cfg.zenoh, config=zc and path.parent / zc),
+                   recording=replace(rec, directory=path.parent / rec.directory))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
