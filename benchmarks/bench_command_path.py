@@ -42,7 +42,8 @@ from softarmd.wire.rpc import CommandClient, NoReplyError
 from softarmd.wire.session import open_session
 
 # The plant shares the daemon's interpreter on a shared host: the widest plant-side bounds
-# (as tests/test_daemon_command_path.py), so a fault means the daemon, not the simulator.
+# (live_config; tests/test_daemon_command_path.py starts the same), so a fault means the
+# daemon, not the simulator.
 STALE_S = 1.0
 TRACKING_S = 2.0
 # A client sending status queries at a fixed rate without waiting for replies.
@@ -91,6 +92,28 @@ def maximal_waypoints(cfg: DaemonConfig) -> dict:
             "times_s": np.linspace(0.0, t_end, n).round(4).tolist()}
 
 
+def live_config(port: int, channel: str) -> DaemonConfig:
+    """The default configuration on loopback Zenoh `port` and virtual CAN `channel`, recording
+    off. The in-process plant is what lags on a loaded host (stale mocap, late pressures): the
+    plant-side limits are widened; the loop's own overrun limit keeps its default."""
+    cfg = DaemonConfig.default()
+    return replace(cfg, limits=replace(cfg.limits, mocap_stale_s=STALE_S,
+                                       valve_heartbeat_timeout_s=STALE_S,
+                                       pressure_tracking_time_s=TRACKING_S),
+                   can=replace(cfg.can, interface="virtual", channel=channel),
+                   zenoh=replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{port}",), connect=()),
+                   recording=replace(cfg.recording, enabled=False))
+
+
+def start_live(cfg: DaemonConfig) -> tuple[Daemon, VirtualPlant]:
+    """The daemon of `cfg` and its in-process virtual plant, both started."""
+    daemon = Daemon(cfg)
+    plant = VirtualPlant(SimConfig.from_daemon(cfg, node=NodeSettings(watchdog_s=STALE_S)))
+    daemon.start()
+    plant.start()
+    return daemon, plant
+
+
 def wait_state(daemon: Daemon, state: State, timeout_s: float = 10.0) -> bool:
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
@@ -125,17 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-stops", action="store_true", help="only the flood and the plan")
     args = ap.parse_args(argv)
     port = _port()
-    cfg = DaemonConfig.default()
-    cfg = replace(cfg, limits=replace(cfg.limits, mocap_stale_s=STALE_S,
-                                      valve_heartbeat_timeout_s=STALE_S,
-                                      pressure_tracking_time_s=TRACKING_S),
-                  can=replace(cfg.can, interface="virtual", channel=f"bench-cmd-{port}"),
-                  zenoh=replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{port}",), connect=()),
-                  recording=replace(cfg.recording, enabled=False))
-    daemon = Daemon(cfg)
-    plant = VirtualPlant(SimConfig.from_daemon(cfg, node=NodeSettings(watchdog_s=STALE_S)))
-    daemon.start()
-    plant.start()
+    cfg = live_config(port, f"bench-cmd-{port}")
+    daemon, plant = start_live(cfg)
     ep = [f"tcp/127.0.0.1:{port}"]
     keys = WireKeys(cfg.zenoh.prefix, cfg.arm.params().n)
     s1, s2 = open_session(connect=ep, mode="client"), open_session(connect=ep, mode="client")

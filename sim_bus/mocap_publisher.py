@@ -13,6 +13,7 @@ import zenoh
 
 from softarmd.wire.codec import MIME, SCHEMA_POSE, encode_pose
 from softarmd.wire.keys import WireKeys
+from softarmd.wire.mocap import undeclare_all
 
 
 class MocapPublisher:
@@ -76,11 +77,7 @@ class MocapPublisher:
                 self._seq[i] += 1
 
     def close(self) -> None:
-        for pub in self._pubs:
-            try:
-                pub.undeclare()
-            except Exception:
-                pass  # session already closed
+        undeclare_all(self._pubs)
         self._pubs = []
 
     def __enter__(self) -> MocapPublisher:

@@ -9,16 +9,11 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import replace
 
-import numpy as np
 import pytest
 from support import free_port, wait_until
 
-from benchmarks.bench_command_path import FLOOD
-from sim_bus.config import NodeSettings, SimConfig
-from sim_bus.virtual_plant import VirtualPlant
-from softarmd.daemon.config import DaemonConfig
+from benchmarks.bench_command_path import FLOOD, live_config, maximal_waypoints, start_live
 from softarmd.daemon.daemon import Daemon
 from softarmd.daemon.states import State
 from softarmd.wire.keys import WireKeys
@@ -26,27 +21,15 @@ from softarmd.wire.rpc import STATUS_RATE_PER_SESSION, CommandClient, NoReplyErr
 from softarmd.wire.session import open_session
 
 pytestmark = pytest.mark.slow
-STALE_S = 1.0  # plant and daemon share one interpreter on a shared host: the widest bound
-TRACKING_S = 2.0
 FLOOD_S = 2.0  # of the flood client bench_command_path.FLOOD (one script for both)
 
 
 @pytest.fixture(scope="module")
 def live():
     port = free_port()
-    cfg = DaemonConfig.default()
-    # The in-process plant is what lags on a loaded host (stale mocap, late pressures); the
-    # daemon's own starvation check, max_consecutive_overruns, keeps its default.
-    cfg = replace(cfg, limits=replace(cfg.limits, mocap_stale_s=STALE_S,
-                                      valve_heartbeat_timeout_s=STALE_S,
-                                      pressure_tracking_time_s=TRACKING_S),
-                  can=replace(cfg.can, interface="virtual", channel=f"test-cmd-path-{port}"),
-                  zenoh=replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{port}",), connect=()),
-                  recording=replace(cfg.recording, enabled=False))
-    daemon = Daemon(cfg)
-    plant = VirtualPlant(SimConfig.from_daemon(cfg, node=NodeSettings(watchdog_s=STALE_S)))
-    daemon.start()
-    plant.start()
+    # The bench's set-up (widened plant-side limits), so that both measure the same daemon.
+    cfg = live_config(port, f"test-cmd-path-{port}")
+    daemon, plant = start_live(cfg)
     ep = f"tcp/127.0.0.1:{port}"
     sessions = [open_session(connect=[ep], mode="client") for _ in range(2)]
     keys = WireKeys(cfg.zenoh.prefix, cfg.arm.params().n)
@@ -73,16 +56,6 @@ def _armed(daemon: Daemon, client: CommandClient) -> None:
     assert daemon.state == State.ARMED, daemon.loop.events
 
 
-def maximal_run(daemon: Daemon) -> dict:
-    """As many waypoints as allowed, on a reachable circle, as long as the limit allows."""
-    lim = daemon.cfg.limits
-    ang = np.linspace(0.0, 2 * np.pi, lim.waypoints_max)
-    pts = np.column_stack([0.06 * np.cos(ang), 0.06 * np.sin(ang), np.full(len(ang), -0.255)])
-    times = np.linspace(0.0, lim.trajectory_duration_max_s - 10.0, len(ang))
-    return {"trajectory": "waypoints", "points_m": pts.round(5).tolist(),
-            "times_s": times.round(4).tolist()}
-
-
 @pytest.mark.parametrize(("verb", "state"), [("estop", State.ESTOP), ("disarm", State.IDLE)])
 def test_a_safety_command_is_answered_while_a_maximal_run_plans_and_cancels_it(
         live, verb: str, state: State) -> None:
@@ -92,7 +65,7 @@ def test_a_safety_command_is_answered_while_a_maximal_run_plans_and_cancels_it(
     box: list = []
 
     def run() -> None:
-        box.append(planner_client.call("run", timeout_s=30.0, **maximal_run(daemon)))
+        box.append(planner_client.call("run", timeout_s=30.0, **maximal_waypoints(daemon.cfg)))
         order.append("run")
 
     th = threading.Thread(target=run)

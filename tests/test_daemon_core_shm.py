@@ -11,7 +11,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from softarmd.daemon.core import MOCAP_FIELDS, ShmMocapSource
+from softarmd.daemon.core import MOCAP_FIELDS, CoreShape, ShmMocapSource, build_layout
 from softarmd.daemon.shm import (
     Layout,
     MsgRing,
@@ -20,18 +20,15 @@ from softarmd.daemon.shm import (
     Seqlock,
     add_msg_ring,
     add_record_ring,
-    add_seqlock,
 )
 
 NB = 3
 
 
 def _mocap_segment() -> Segment:
-    lay = Layout()
-    add_seqlock(lay, "mocap", {"pos": ((NB, 3), np.float64), "quat": ((NB, 4), np.float64),
-                               "t_ns": (NB, np.int64), "seq": (NB, np.int64),
-                               "rx": (NB, np.int64)})
-    return Segment(lay)
+    """The core's segment (its mocap seqlock as the core lays it out) for NB bodies."""
+    return Segment(build_layout(CoreShape(n=NB - 1, n_chambers=6, n_coeffs=4, rows_max=2,
+                                          records=2)))
 
 
 def _frame(k: int) -> tuple[np.ndarray, ...]:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 import zenoh
@@ -30,6 +30,15 @@ LOG_INTERVAL_S = 5.0
 # time (plus SEQ_SLACK) means another publisher took the key over with higher numbers.
 SEQ_RATE_MAX_HZ = 2000.0
 SEQ_SLACK = 10
+
+
+def undeclare_all(entities: Iterable[zenoh.Subscriber | zenoh.Publisher]) -> None:
+    """Undeclare each subscriber or publisher (those of a closed session are gone already)."""
+    for e in entities:
+        try:
+            e.undeclare()
+        except Exception:
+            pass  # session already closed
 
 
 class MocapSubscriber:
@@ -178,11 +187,7 @@ class MocapSubscriber:
             return self._received.copy()
 
     def close(self) -> None:
-        for sub in self._subs:
-            try:
-                sub.undeclare()
-            except Exception:
-                pass  # session already closed
+        undeclare_all(self._subs)
         self._subs = []
 
     def __enter__(self) -> MocapSubscriber:
