@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from softarmd.control import LAWS, Controller, saturate_pressures
+from softarmd.control import LAWS, Controller
 from softarmd.control.allocation import allocate
 from softarmd.model import PRESSURE_LIMIT_BAR, ArmModel, ArmParams
 
@@ -43,31 +43,6 @@ def allocator() -> ca.Function:
     lam, p_max, p_off = ca.SX.sym("lam"), ca.SX.sym("p_max"), ca.SX.sym("p_off")
     p, sat = allocate(tau, A, [3, 3], lam, p_max, p_off)
     return ca.Function("alloc", [tau, A, lam, p_max, p_off], [p, sat])
-
-
-# A sum of huge finite values overflows inside saturate_pressures (counted as non-finite on
-# purpose); numpy's overflow warning is expected there.
-@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
-@settings(max_examples=400, deadline=None)
-@given(p=st.integers(1, 12).flatmap(lambda k: vec(k, ANY_FLOAT)), p_max=ANY_FLOAT)
-def test_saturate_pressures_bounds_anything(p: np.ndarray, p_max: float) -> None:
-    out = np.full_like(p, 99.0)
-    finite = saturate_pressures(p, out, p_max)
-    limit = min(max(p_max, 0.0), PRESSURE_LIMIT_BAR) if not math.isnan(p_max) else 0.0
-    assert np.isfinite(out).all()
-    assert (out >= 0.0).all() and (out <= limit).all()
-    if not np.isfinite(p).all():
-        assert finite is False
-    ok = np.isfinite(p)
-    np.testing.assert_array_equal(out[ok], np.clip(p[ok], 0.0, limit))
-    assert (out[np.isnan(p)] == 0.0).all()
-    assert (out[p == math.inf] == limit).all()
-
-
-def test_saturate_pressures_flags_finite_input_and_never_exceeds_the_project_ceiling() -> None:
-    out = np.zeros(3)
-    assert saturate_pressures(np.array([0.2, 5.0, -1.0]), out, p_max_bar=3.0) is True
-    np.testing.assert_array_equal(out, [0.2, PRESSURE_LIMIT_BAR, 0.0])
 
 
 @settings(max_examples=300, deadline=None,

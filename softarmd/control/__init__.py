@@ -10,7 +10,6 @@ from softarmd.lazy import lazy_exports
 # Imported on first use: the wire's command parser reads gain_bounds (stdlib only) and must
 # not load CasADi and the compiled laws with it (softarmctl's start-up would pay for them).
 _EXPORTS = {
-    "saturate_pressures": "softarmd.control.allocation",
     "AdaptiveGains": "softarmd.control.controller",
     "Controller": "softarmd.control.controller",
     "ControllerState": "softarmd.control.controller",
@@ -27,11 +26,9 @@ __all__ = [
     "InverseDynamicsGains",
     "StaticPidGains",
     "StepResult",
-    "saturate_pressures",
 ]
 
 if TYPE_CHECKING:
-    from softarmd.control.allocation import saturate_pressures
     from softarmd.control.controller import (
         AdaptiveGains,
         Controller,

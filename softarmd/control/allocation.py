@@ -9,10 +9,7 @@ total pressure that realizes tau_i.
 
 from __future__ import annotations
 
-import math
-
 import casadi as ca
-import numpy as np
 
 from softarmd.model.params import PRESSURE_LIMIT_BAR
 
@@ -54,20 +51,3 @@ def allocate(tau: ca.SX, A: ca.SX, chambers: list[int], lam: ca.SX, p_max: ca.SX
         col += c
     return ca.vertcat(*out), saturated
 
-
-def saturate_pressures(p_bar: np.ndarray, out: np.ndarray,
-                       p_max_bar: float = PRESSURE_LIMIT_BAR) -> bool:
-    """out = p clipped to [0, min(p_max, 1.2)], NaN and -inf -> 0, +inf -> p_max.
-
-    Returns True when every input was finite. Allocation-free; the compiled law already clips,
-    this is the numpy-side guarantee that holds whatever the compiled code produced.
-    """
-    limit = float(p_max_bar)
-    limit = min(max(limit, 0.0), PRESSURE_LIMIT_BAR) if limit == limit else 0.0  # NaN -> 0
-    # max and min propagate NaN and reach +-inf without arithmetic, hence without warnings.
-    finite = (p_bar.size == 0 or (math.isfinite(float(p_bar.max()))
-                                  and math.isfinite(float(p_bar.min()))))
-    # fmax/fmin return the non-NaN operand: NaN -> 0, -inf -> 0, +inf -> limit.
-    np.fmax(p_bar, 0.0, out=out)
-    np.fmin(out, limit, out=out)
-    return finite
