@@ -1,9 +1,7 @@
 """SimConfig: what the virtual plant emulates, taken from the daemon's config plus sim settings.
 
-The arm, the CAN channel and node id, the Zenoh key prefix and the base pose come from the
-daemon's TOML, so the plant and the daemon agree on them by construction. What only the plant
-has (true payload, mocap, valves, node watchdog, step size, scheduled faults, its own Zenoh
-endpoints) is in an optional sim TOML (docs/sim_bus.md), checked like the daemon's.
+The arm, CAN channel and node id, Zenoh key prefix and base pose are the daemon's, so the two
+agree by construction; what only the plant has is in an optional sim TOML (docs/sim_bus.md).
 """
 
 import dataclasses
@@ -44,9 +42,7 @@ class NodeSettings(Table):
 @table("timing")
 class TimingSettings(Table):
     step_s: number(ge=1e-4, le=0.01) = 0.001  # plant step: valve node + valves + one RK4 step
-    # Later than this behind its deadlines, the plant skips ahead instead of catching up
-    # (a suspended process must not replay seconds of simulation in a burst).
-    max_catchup_s: number(gt=0, le=10) = 0.2
+    max_catchup_s: number(gt=0, le=10) = 0.2  # further behind, it skips ahead (docs/sim_bus.md)
 
     def _rules(self) -> Iterable[tuple[str, str]]:
         if self.max_catchup_s < self.step_s:
@@ -67,7 +63,6 @@ class MocapSettings(MocapConfig, Table):  # its defaults, bounded
 @table("faults[]")
 class ScheduledFault(Table):
     """A fault applied once the plant has run ``at_s`` seconds."""
-
     at_s: number(ge=0, le=1e6)
     fault: Annotated[Any, PlainValidator(lambda raw: raw if isinstance(raw, _SCHEDULABLE) else
                                          invalid(f"must be a fault command, got {raw!r}"))]
@@ -122,7 +117,7 @@ class SimConfig(Table):
         peer connecting to the daemon's connect endpoints (its router) or, if it has none, to
         those it listens on (wildcard hosts become loopback)."""
         z = daemon.zenoh
-        connect = z.connect or tuple(_reachable(ep) for ep in z.listen if not _port_zero(ep))
+        connect = z.connect or tuple(filter(None, map(_reachable, z.listen)))
         zenoh = ZenohConfig(connect=connect, listen=(), prefix=z.prefix, mode="peer")
         return cls(arm=daemon.arm, can=daemon.can, zenoh=zenoh, **overrides)
 
@@ -133,11 +128,10 @@ def as_sim_config(config: SimConfig | DaemonConfig) -> SimConfig:
     raise TypeError(f"config must be a SimConfig or DaemonConfig, got {type(config).__name__}")
 
 
-def _port_zero(endpoint: str) -> bool:
-    return endpoint.split("?")[0].split("#")[0].endswith(":0")
-
-
-def _reachable(endpoint: str) -> str:
+def _reachable(endpoint: str) -> str | None:
+    """Where to connect to a daemon listening on `endpoint`; None for port 0 (the OS picks)."""
+    if endpoint.split("?")[0].split("#")[0].endswith(":0"):
+        return None
     proto, _, address = endpoint.partition("/")
     host, sep, rest = address.rpartition(":")
     return f"{proto}/{_WILDCARD_HOSTS.get(host, host)}{sep}{rest}" if sep else endpoint

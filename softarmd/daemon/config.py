@@ -1,9 +1,10 @@
 """Daemon configuration: one TOML file, validated at start-up into frozen pydantic dataclasses.
 
-Each field is declared once, with its default and bounds; every problem of a file is reported in
-one `ConfigError` by its TOML path (``loop.rate_hz: must be > 0, got -3``). The controller's and
-estimator's defaults are read from their code. ``python -m softarmd.daemon.config [PATH]`` checks
-a file and prints the effective config, ``--defaults`` the built-in defaults.
+Each field is declared once, with its default and bounds (docs/config.md describes them); every
+problem of a file is reported in one `ConfigError` by its TOML path (``loop.rate_hz: must be > 0,
+got -3``), unknown keys with a did-you-mean. The controller's and estimator's defaults are read
+from their code. ``python -m softarmd.daemon.config [PATH]`` checks a file and prints the
+effective config, ``--defaults`` the built-in defaults.
 """
 
 import argparse
@@ -43,7 +44,6 @@ ARM_PRESETS = {"paper": ArmParams.paper}
 CUSTOM_MODEL = "custom"  # the explicit [[arm.segments]] tables
 _IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 ZENOH_PROTOCOLS = (*_IP_PROTOCOLS, "unixsock-stream", "unixpipe", "serial", "vsock")
-_PORT_RE = re.compile(r"[0-9]{1,5}")  # not str.isdigit(): it takes '²', which int() may not
 # Multicast CAN floods every host on the segment; refused by name, so a future one is too.
 _MULTICAST_REFUSAL = ("multicast CAN-over-UDP is not supported; use 'socketcan' (vcan0 for a "
                       "virtual bus across processes) or 'virtual' (in-process)")
@@ -66,9 +66,7 @@ class ConfigError(ValueError):
 # --- Messages: pydantic's errors in the file's words, each prefixed with its TOML path. -------
 
 _repr = reprlib.Repr()
-_repr.maxstring = _repr.maxother = 60
-_repr.maxlist = _repr.maxdict = _repr.maxtuple = 6
-_repr.maxlevel = 3
+vars(_repr).update(maxstring=60, maxother=60, maxlist=6, maxdict=6, maxtuple=6, maxlevel=3)
 _TYPE_NAMES = {bool: "boolean", int: "integer", float: "float", str: "string", list: "array",
                tuple: "array", dict: "table"}
 
@@ -89,9 +87,7 @@ def _describe(value: Any) -> str:
 
 def _fmt(x: Any) -> str:
     """A bound or derived number, without a spurious '.0'."""
-    if isinstance(x, float) and x.is_integer() and abs(x) < 1e15:
-        return str(int(x))
-    return repr(x) if isinstance(x, float) else str(x)
+    return str(int(x)) if isinstance(x, float) and x.is_integer() and abs(x) < 1e15 else show(x)
 
 
 def _did_you_mean(word: str, options: Sequence[str]) -> str:
@@ -103,7 +99,7 @@ def _did_you_mean(word: str, options: Sequence[str]) -> str:
 
 def invalid(message: str) -> NoReturn:
     """Refuse a value with `message` (a validator's way to report in the file's words)."""
-    raise PydanticCustomError("softarm", "{message}", {"message": message})
+    raise ValueError(message)
 
 
 _MESSAGES = {  # pydantic error type -> message; {got}: type and value, {value}: value alone
@@ -122,13 +118,13 @@ _MESSAGES = {  # pydantic error type -> message; {got}: type and value, {value}:
 
 
 def _lookup(root: type, loc: Sequence[str | int]) -> tuple[Any, Any]:
-    """The table class that holds the last key of `loc`, and that key's FieldInfo (or None)."""
+    """The table class that holds the last key of `loc`, and that key's FieldInfo (or None);
+    a table's annotation is T or tuple[T, ...]."""
     owner, info, cls = root, None, root
     for part in (p for p in loc if isinstance(p, str)):
         owner, info = cls, cls.__pydantic_fields__.get(part)  # type: ignore[attr-defined]
         if info is None:
             break
-        # Into a table: the annotation is T or tuple[T, ...].
         ann = info.annotation
         cls = next((t for t in (ann, *typing.get_args(ann)) if dataclasses.is_dataclass(t)), cls)
     return owner, info
@@ -162,10 +158,9 @@ def report(e: ValidationError, root: type, prefix: str = "", what: str = "config
             why = f" ({info.description})" if info is not None and info.description else ""
             text = _MESSAGES[kind].format(got=_describe(raw), value=show(raw), why=why,
                                           **{k: _fmt(v) for k, v in ctx.items()})
-        elif kind == "value_error":  # a validator's ValueError says what was wrong itself
-            text = str(ctx["error"])
-        else:  # our validators' messages (and any pydantic one not worded above)
-            text = err["msg"] if kind == "softarm" else err["msg"][:1].lower() + err["msg"][1:]
+        else:  # a validator's ValueError says what was wrong (pydantic's own, lowercased)
+            msg = err["msg"]
+            text = str(ctx["error"]) if kind == "value_error" else msg[:1].lower() + msg[1:]
         loc = (*loc[:-1], show(loc[-1])) if kind == "invalid_key" else loc
         out.append(f"{_path(prefix, loc) or what}: {text}")
     return out
@@ -176,10 +171,8 @@ def report(e: ValidationError, root: type, prefix: str = "", what: str = "config
 def table(path: str = "") -> Callable[[type], Any]:
     """A frozen pydantic dataclass whose constructor (and so `dataclasses.replace`) raises
     ConfigError naming its fields from `path`, the table's TOML path."""
-
     def make(cls: type) -> Any:
-        cls = pydantic_dataclass(cls, frozen=True, config={"extra": "forbid",
-                                                           "allow_inf_nan": False})
+        cls = pydantic_dataclass(cls, frozen=True, config=dict(extra="forbid", allow_inf_nan=False))
         init, names = cls.__init__, [f.name for f in fields(cls)]
 
         def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
@@ -241,7 +234,7 @@ def _count(lo: int, hi: int | None = None, why: str | None = None) -> Any:
 
 
 def checked(check: Callable[[str], str], what: str = "a string") -> Any:
-    """A string as `check` returns it; it refuses one with `invalid` or a ValueError."""
+    """A string as `check` returns it; it refuses one with a ValueError (`invalid`)."""
     return Annotated[str, PlainValidator(lambda raw: check(raw) if isinstance(raw, str) else
                                          invalid(f"expected {what}, got {_describe(raw)}"))]
 
@@ -254,12 +247,8 @@ def one_of(options: Sequence[str]) -> Any:
 
 def _can_interface(s: str) -> str:
     from can.interfaces import VALID_INTERFACES  # with the ones plugins add (entry points)
-
-    if s == "udp_multicast":
-        # Only where its multicast cannot leave a private network namespace (a test rig's bus
-        # on hosts without vcan0; docs/integration.md).
+    if s == "udp_multicast":  # a test rig's bus on hosts without vcan0 (docs/integration.md)
         from drivers.netns import confinement_problem
-
         if problem := confinement_problem():
             invalid(f"{_MULTICAST_REFUSAL} (udp_multicast is accepted only inside a private "
                     f"network namespace with lo alone: {problem})")
@@ -293,8 +282,7 @@ def _vector(n: int, what: str) -> Any:
 def _unit_quaternion(q: tuple[float, ...]) -> tuple[float, ...]:
     norm = math.sqrt(sum(c * c for c in q))
     if abs(norm - 1.0) > _QUAT_NORM_TOLERANCE:
-        invalid(f"must be a unit quaternion [w, x, y, z], got {show(list(q))} "
-                f"with norm {norm:.6g}")
+        invalid(f"must be a unit quaternion [w, x, y, z], got {show(list(q))} with norm {norm:.6g}")
     return q if abs(norm - 1.0) < 1e-12 else tuple(c / norm for c in q)  # unit stays bit-identical
 
 
@@ -311,10 +299,9 @@ def _endpoints(listen: bool) -> Any:
         hostport = re.split(r"[?#]", address, maxsplit=1)[0]
         if not hostport.isascii():  # '7447²' passes str.isdigit() but names no socket address
             invalid(f"{proto}/HOST:PORT must be ASCII (port digits 0-9), got {show(endpoint)}")
-        host, colon, port = hostport.rpartition(":")
-        if not colon or not host or not _PORT_RE.fullmatch(port) or not 0 <= int(port) <= 65535:
+        if not (m := re.fullmatch(r"(.+):([0-9]{1,5})", hostport)) or int(m[2]) > 65535:
             invalid(f"must be {proto}/HOST:PORT with PORT in 0..65535, got {show(endpoint)}")
-        if int(port) == 0 and not listen:
+        if int(m[2]) == 0 and not listen:
             invalid(f"port 0 only makes sense for listening, got {show(endpoint)}")
         return endpoint
 
@@ -332,7 +319,6 @@ _ESTIMATOR = inspect.signature(ConfigurationEstimator).parameters
 class SegmentConfig(Table):
     """One PCC segment of a custom arm ([[arm.segments]]). Only `chambers` has a default: a
     forgotten physical parameter must be an error, not some other arm's value."""
-
     mass_kg: number(gt=0, le=100)
     length_m: number(gt=0, le=10)
     stiffness_Nm: number(gt=0)  # per rad of bending
@@ -348,7 +334,6 @@ class SegmentConfig(Table):
 class BaseToWorldConfig(Table):
     """Pose of the arm's base frame in the world (mocap) frame. The base frame's z axis points
     DOWN along the hanging arm, world z up: a level base is [w, x, y, z] = [0, 1, 0, 0]."""
-
     position: _vector(3, "[x, y, z]") = BASE_POSITION_M  # m, in world
     quaternion_wxyz: Annotated[_vector(4, "[w, x, y, z]"), AfterValidator(_unit_quaternion)] = (
         BASE_QUATERNION_WXYZ)
@@ -408,13 +393,10 @@ class LimitsConfig(Table):
         f"{_fmt(PRESSURE_LIMIT_BAR)} bar gauge is the hard ceiling of the chambers")) = (
         PRESSURE_LIMIT_BAR)
     mocap_stale_s: number(gt=0, le=1.0) = 0.05
-    # A rigid body faster than this between two of its mocap samples is a jump (another source
-    # or a tracking glitch); 1 cm of slack for noise.
     mocap_speed_max_m_s: number(gt=0, le=100.0) = 3.0
     valve_heartbeat_timeout_s: number(gt=0, le=1.0) = 0.2
     pressure_tracking_tolerance_bar: number(gt=0, le=PRESSURE_LIMIT_BAR) = 0.3
     pressure_tracking_time_s: number(gt=0, le=10.0) = 0.5
-    # References the arm can follow (docs/config.md gives the paper's figures behind them).
     reference_speed_max_m_s: number(gt=0, le=2.0) = 0.2
     reference_accel_max_m_s2: number(gt=0, le=20.0) = 0.5
     trajectory_duration_max_s: number(gt=0, le=MAX_TRAJECTORY_DURATION_S) = 120.0
@@ -472,12 +454,10 @@ class _Gains(Table):
 @table("controller.ac")
 class AdaptiveControllerConfig(_Gains):
     """AdaptiveGains under the paper's names (AC_GAIN_FIELDS maps them to its fields)."""
-
     Lambda: number(**AC_BOUNDS["Lambda"].limits()) = float(_AC.Lambda)
     alpha: number(**AC_BOUNDS["alpha"].limits()) = float(_AC.alpha)  # sig^alpha exponent
     K_D: number(**AC_BOUNDS["K_D"].limits()) = float(_AC.K_D)
-    # A scale on every relative rate gamma_* of AdaptiveGains. The controller applies no
-    # per-coefficient list: one would be validated and ignored, so it is refused.
+    # One scale on every gamma_*: a per-coefficient list would be validated and ignored.
     Gamma: Annotated[number(**GAMMA_SCALE_BOUND.limits()), BeforeValidator(
         lambda raw: invalid(GAMMA_LIST_REFUSAL) if isinstance(raw, list | tuple) else raw)] = 1.0
     Psi: number(**AC_BOUNDS["Psi"].limits()) = float(_AC.Psi)  # adaptation gain of b_hat
@@ -505,7 +485,6 @@ class InverseDynamicsConfig(_Gains):
 @table("controller.pid")
 class StaticPidConfig(_Gains):
     """StaticPidGains (statics feedforward + task-space PID); ik_null keeps its default."""
-
     Kp: number(**PID_BOUNDS["Kp"].limits()) = float(_PID.Kp)  # [N/m]
     Ki: number(**PID_BOUNDS["Ki"].limits()) = float(_PID.Ki)  # [N/(m s)]
     Kd: number(**PID_BOUNDS["Kd"].limits()) = float(_PID.Kd)  # [N s/m]
@@ -525,11 +504,8 @@ class ControllerConfig(Table):
 
 @table("estimator")
 class EstimatorConfig(Table):
-    """The constant-velocity Kalman filter of softarmd.estimate on each segment's bending
-    vector (u, v) = theta (cos phi, sin phi); defaults are its own."""
-
+    """The constant-velocity Kalman filter of softarmd.estimate; the defaults are its own."""
     meas_std_rad: number(gt=0) = float(_ESTIMATOR["meas_std"].default)  # of one mocap sample
-    # White-noise acceleration [rad/s^2]: larger follows faster motion, smaller smooths more.
     accel_std_rad_s2: number(gt=0) = float(_ESTIMATOR["accel_std"].default)
 
 
@@ -626,11 +602,8 @@ def read_toml(path: Path) -> dict[str, Any]:
 
 
 def load_config(path: Path | None = None) -> DaemonConfig:
-    """The file at `path`, or with None DEFAULT_CONFIG_PATH if it exists, else the defaults.
-
-    Relative paths inside the file (zenoh.config, recording.directory) are taken relative to the
-    file's directory, not to the working directory of the process.
-    """
+    """The file at `path` (None: DEFAULT_CONFIG_PATH if it exists, else the defaults); paths in
+    it (zenoh.config, recording.directory) are relative to its directory, not the process's."""
     if path is None and not DEFAULT_CONFIG_PATH.exists():
         return DaemonConfig.default()
     path = Path(DEFAULT_CONFIG_PATH if path is None else path)
@@ -641,15 +614,13 @@ def load_config(path: Path | None = None) -> DaemonConfig:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m softarmd.daemon.config",
-        description="Check a softarm daemon configuration and print the effective values.")
+    parser = argparse.ArgumentParser(prog="python -m softarmd.daemon.config", description=(
+        "Check a softarm daemon configuration and print the effective values."))
     parser.add_argument("path", nargs="?", type=Path,
                         help=f"TOML file (default: {DEFAULT_CONFIG_PATH}, or built-in defaults "
                              "if it does not exist)")
     parser.add_argument("-q", "--quiet", action="store_true", help="only report errors")
-    parser.add_argument("--defaults", action="store_true",
-                        help="print the built-in defaults (no file is read)")
+    parser.add_argument("--defaults", action="store_true", help="print the built-in defaults")
     args = parser.parse_args(argv)
     if args.defaults and args.path is not None:
         parser.error("--defaults reads no file; give either PATH or --defaults")
