@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import reprlib
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Annotated, Any, ClassVar, Literal, get_args
 
 import numpy as np
@@ -200,6 +200,7 @@ class Status(_Command, verb="status"):
 
 Command = (Arm | Disarm | RunCircle | RunStar | RunWaypoints | Stop | EStop | Reset
            | SelectController | SetGains | ResetAdaptation | Status)
+_TRAJECTORY_OF: dict[type, str] = {RunCircle: "circle", RunStar: "star", RunWaypoints: "waypoints"}
 
 
 # --- payload schemas ---------------------------------------------------------------------
@@ -420,26 +421,11 @@ def parse_command(
 
 def command_fields(cmd: Command) -> dict[str, Any]:
     """The JSON fields (without ``"v"``) that :func:`parse_command` turns back into ``cmd``."""
-    fields = _own_fields(cmd)
-    if cmd.timeout_s is not None:
-        fields["timeout_s"] = cmd.timeout_s
-    return fields
-
-
-def _own_fields(cmd: Command) -> dict[str, Any]:
-    if isinstance(cmd, RunCircle | RunStar):
-        return {
-            "trajectory": "circle" if isinstance(cmd, RunCircle) else "star",
-            "speed": cmd.speed,
-        }
-    if isinstance(cmd, RunWaypoints):
-        return {
-            "trajectory": "waypoints",
-            "points_m": [list(p) for p in cmd.points_m],
-            "times_s": list(cmd.times_s),
-        }
-    if isinstance(cmd, SelectController):
-        return {"controller": cmd.controller}
+    out = {f.name: getattr(cmd, f.name) for f in fields(cmd) if f.compare}  # its own fields
     if isinstance(cmd, SetGains):
-        return {"gains": cmd.as_dict()}
-    return {}
+        out["gains"] = cmd.as_dict()
+    if type(cmd) in _TRAJECTORY_OF:
+        out["trajectory"] = _TRAJECTORY_OF[type(cmd)]
+    if cmd.timeout_s is not None:
+        out["timeout_s"] = cmd.timeout_s
+    return out
