@@ -123,20 +123,24 @@ def _init_worker(params: ArmParams, generation, avoid_cpu: int) -> None:
     global _worker_model, _worker_generation
     # The worker inherits the daemon's scheduling (SCHED_FIFO and CPU affinity where the
     # service sets them): a busy real-time planner on the loop's CPU would starve the loop.
-    try:
-        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
-    except (OSError, AttributeError):
-        pass
-    try:
-        os.nice(WORKER_NICE)
-    except OSError:
-        pass
-    try:
-        cpus = os.sched_getaffinity(0)
-        if avoid_cpu in cpus and len(cpus) > 1:
-            os.sched_setaffinity(0, cpus - {avoid_cpu})
-    except (OSError, AttributeError):
-        pass
+    # Every thread, not just this one: numpy's OpenBLAS threads start at import, before this
+    # runs, and Linux applies a policy to one thread only (left at FIFO, they cost the core
+    # overruns at the start and end of every plan: tests/integration/test_netns_handover.py).
+    for tid in (int(t) for t in os.listdir("/proc/self/task")):
+        try:
+            os.sched_setscheduler(tid, os.SCHED_BATCH, os.sched_param(0))
+        except (OSError, AttributeError):
+            pass
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, WORKER_NICE)
+        except (OSError, AttributeError):
+            pass
+        try:
+            cpus = os.sched_getaffinity(tid)
+            if avoid_cpu in cpus and len(cpus) > 1:
+                os.sched_setaffinity(tid, cpus - {avoid_cpu})
+        except (OSError, AttributeError):
+            pass
     # No model crosses a process boundary: this process loads its own from the compiled cache,
     # once; every plan then takes its workspaces from it.
     _worker_model = ArmModel(params)
