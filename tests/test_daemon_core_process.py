@@ -193,8 +193,10 @@ def test_a_hung_companion_makes_the_core_vent_within_two_cycles(tmp_path: Path) 
         # The companion hangs: its service thread (the beat, replies, records) stops.
         link._stop_service.set()
         link._service_thread.join(5.0)
-        assert wait_until(lambda: link.status[c.S_STATE] == State.FAULT,
+        # Its own fault, not one a loaded host may add first (a stale in-process plant).
+        assert wait_until(lambda: link.status[c.S_FAULTS] & int(Fault.COMPANION_LOST),
                           c.COMPANION_TIMEOUT_S + WAIT_S)
+        assert link.status[c.S_STATE] == State.FAULT
         # ... and comes back: it reports the FAULT the core is in.
         link._stop_service.clear()
         link._service_thread = threading.Thread(target=link._service, daemon=True)
@@ -202,7 +204,7 @@ def test_a_hung_companion_makes_the_core_vent_within_two_cycles(tmp_path: Path) 
         assert wait_until(lambda: any(k == "fault" and "companion process has not answered"
                                       in m for _, k, m, _ in list(daemon.loop.events)), WAIT_S)
         status = daemon.handler.status()
-        assert status["state"] == "FAULT" and status["faults"] == ["COMPANION_LOST"], status
+        assert status["state"] == "FAULT" and "COMPANION_LOST" in status["faults"], status
         lost = int(link.status[c.S_LOST_CYCLE])
     finally:
         plant.stop()

@@ -344,22 +344,24 @@ class CoreLoop(ControlLoop):
         st[S_CTRL] = CONTROLLER_CODES[self.controller_name]
         st[S_TRAJ] = self.trajectory is not None
 
-    def publish_status(self, beat_ns: int) -> None:
+    def publish_status(self, beat_ns: int, counters: bool = True) -> None:
+        if counters:  # before the cycle cell: a reader that sees cycle k sees these of k or later
+            cells, values = self.valve_cells, self.valves.counters
+            for i, name in enumerate(COUNTER_NAMES):  # the cells' order; a bus may count fewer
+                cells[i] = values.get(name, 0)
         self._publish_state()
         st = self.status
         st[S_CYCLE] = self.cycle
         st[S_OVERRUNS] = self.overruns
         st[S_E2E] = self.e2e_count
         st[S_TORN] = self.shm_mocap.torn
-        cells, counters = self.valve_cells, self.valves.counters
-        for i, name in enumerate(COUNTER_NAMES):  # the cells' order; a bus may count fewer
-            cells[i] = counters.get(name, 0)
         st[S_BEAT] = beat_ns
 
     def tick(self, now: int, wake: int) -> int:
         end = super().tick(now, wake)
         self._watch_companion(end)
-        self.publish_status(end)
+        # The transport counters (two dozen) at the telemetry rate, from the first cycle on.
+        self.publish_status(end, counters=self.cycle % self.tele_every == 1)
         if self.gc_every and self.cycle % self.gc_every == 0:
             gc.collect(0)
         return end
