@@ -12,6 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from sim_bus.plant import ArmPlant, make_plant, true_params
+from sim_bus.plant.arm import pcc_from_uv
 from sim_bus.plant.rod import RodPlant
 from sim_bus.plant.rod_model import PAYLOAD_FLOOR_KG
 from softarmd.model import chamber_angles
@@ -48,12 +49,6 @@ def pcc_statics_uv(params, p: np.ndarray) -> np.ndarray:
     return uv
 
 
-def uv_to_pcc(uv: np.ndarray) -> np.ndarray:
-    q = np.empty_like(uv)
-    q[0::2], q[1::2] = np.arctan2(uv[1::2], uv[0::2]), np.hypot(uv[0::2], uv[1::2])
-    return q
-
-
 def joint_rotvecs(rod: RodPlant) -> np.ndarray:
     """(joints, 3) rotation vectors of every ball joint, child frame."""
     qpos = rod.data.qpos.reshape(-1, 4)
@@ -78,7 +73,7 @@ def test_uniform_moment_without_gravity_settles_on_arcs_at_the_pcc_statics(p_lis
     run(rod, p, 4.0)
     assert np.abs(rod.data.qvel).max() < 1e-4  # settled (joint rates in rad/s)
     uv = pcc_statics_uv(params, p)
-    pcc.set_pcc(uv_to_pcc(uv))
+    pcc.set_pcc(pcc_from_uv(uv, np.zeros_like(uv))[0])
     # the tip agrees with the PCC statics within 1 mm, and so does each segment's end
     assert np.linalg.norm(rod.tip_base() - pcc.tip_base()) < 1e-3
     assert np.abs(rod.frames_base()[:, :3, 3] - pcc.frames_base()[:, :3, 3]).max() < 1e-3
