@@ -171,6 +171,7 @@ def report(e: ValidationError, root: type, prefix: str = "", what: str = "config
 def table(path: str = "") -> Callable[[type], Any]:
     """A frozen pydantic dataclass whose constructor (and so `dataclasses.replace`) raises
     ConfigError naming its fields from `path`, the table's TOML path."""
+
     def make(cls: type) -> Any:
         cls = pydantic_dataclass(cls, frozen=True, config=dict(extra="forbid", allow_inf_nan=False))
         init, names = cls.__init__, [f.name for f in fields(cls)]
