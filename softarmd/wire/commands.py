@@ -299,7 +299,7 @@ class _SelectControllerFields(_Fields):
 
 def _some_gain(gains: _Schema) -> _Schema:
     if not gains.model_fields_set:
-        _refuse(f"must name at least one gain of {list(GAIN_SPECS)}")
+        _refuse(f"at least one gain, got none (expected some of: {', '.join(GAIN_SPECS)})")
     return gains
 
 
@@ -329,14 +329,16 @@ _VALIDATORS = {verb: TypeAdapter(schema) for verb, schema in _SCHEMAS.items()}
 
 # --- refusals ----------------------------------------------------------------------------
 
-# pydantic error type -> the problem in the wire's words; {value}: the value as sent.
+# pydantic error type -> the problem, worded as the config file's errors are (JSON's names for
+# types); {value}: the value as sent, {expected}: the choices.
 _MESSAGES = {
-    "missing": "missing required field", "float_type": "must be a number, got {value}",
-    "finite_number": "must be finite, got {value}", "list_type": "must be a list, got {value}",
-    "literal_error": "must be {expected}, got {value}",
-    "model_type": "must be an object of name: value, got {value}",
-    "too_short": "must have at least {min_length} entries, got {actual_length}",
-    "too_long": "must have at most {max_length} entries, got {actual_length}",
+    "missing": "missing (required)", "float_type": "expected a number, got {value}",
+    "finite_number": "must be a finite number, got {value}",
+    "list_type": "expected an array, got {value}",
+    "model_type": "expected an object of name: number, got {value}",
+    "literal_error": "must be one of {expected}, got {value}",
+    "too_short": "{actual_length} entries, fewer than {min_length}",
+    "too_long": "at most {max_length} entries, got {actual_length}",
 }
 
 
@@ -355,9 +357,9 @@ def _refusal(verb: str, e: ValidationError) -> Refusal:
     owner = _SCHEMAS[verb]
     if kind in ("union_tag_not_found", "union_tag_invalid"):  # run's trajectory
         loc = ["trajectory"]
-        text = (f"must be one of {list(TRAJECTORIES)}, got {_show(value['trajectory'])}"
-                if kind == "union_tag_invalid"
-                else f"missing required field; one of {list(TRAJECTORIES)}")
+        choices = ", ".join(map(repr, TRAJECTORIES))
+        text = (f"must be one of {choices}, got {_show(value['trajectory'])}"
+                if kind == "union_tag_invalid" else f"missing (required; one of {choices})")
     else:
         if verb == "run":  # the tagged union puts the tag first; it names no field
             owner = _TRAJECTORIES[str(loc.pop(0))]
@@ -367,11 +369,12 @@ def _refusal(verb: str, e: ValidationError) -> Refusal:
         elif kind == "extra_forbidden":
             for part in loc[:-1]:  # down to the model that holds the unknown field
                 owner = owner.model_fields[part].annotation
-            text = f"unknown field; allowed: {list(owner.model_fields)}"
+            text = f"unknown field (expected one of: {', '.join(owner.model_fields)})"
         elif kind == "float_type" and type(value) is int:  # beyond float range
             text = f"must be a finite number, got {_show(value)}"
         elif kind in _MESSAGES:
-            text = _MESSAGES[kind].format(**ctx, value=_show(value))
+            expected = ctx.get("expected", "").replace(" or ", ", ")  # 'a', 'b' or 'c'
+            text = _MESSAGES[kind].format(**{**ctx, "expected": expected}, value=_show(value))
         else:
             text = err["msg"][:1].lower() + err["msg"][1:]
     name = _path(loc)
