@@ -26,6 +26,7 @@ from drivers import protocol
 from drivers.valve_driver import ValveBusConfig, ValveDriver
 from sim_bus.valve_node import ValveNode
 from softarmd.control import Controller
+from softarmd.daemon import ops
 from softarmd.daemon.commands import CommandHandler
 from softarmd.daemon.config import DaemonConfig
 from softarmd.daemon.faults import fault_names
@@ -224,12 +225,7 @@ def start_trajectory(traj: Trajectory, name: str = "hold"):
     """A loop request that starts `traj` the way the run command's loop side does."""
 
     def apply(lp: ControlLoop, now: int) -> wc.Reply:
-        if lp.state != State.ARMED:
-            return wc.Reply(False, f"run needs state ARMED, the daemon is {lp.state.name}")
-        lp.trajectory, lp.trajectory_name, lp.t0_ns = traj, name, now
-        lp.tracking_bad = 0
-        lp.transition(State.RUNNING, f"running {name}")
-        return wc.Reply(True)
+        return ops.run(lp, now, traj, name, {})
 
     return apply
 

@@ -178,10 +178,18 @@ def _reach(rig: Rig, state: State) -> None:
     assert rig.loop.state == state
 
 
+def _queue_one(rig: Rig, then: wc.Command) -> wc.Command:
+    _reach(rig, State.RUNNING)
+    reply = rig.call(wc.RunCircle("low"))
+    assert reply.ok and reply.data["queued_after"] == "hold", reply
+    return then
+
+
 def _snapshot(rig: Rig) -> tuple:
     lp = rig.loop
     return (lp.state, int(lp.faults), lp.trajectory_name if lp.trajectory else None,
-            lp.controller_name, lp.controller.law, lp.controller.gains, len(lp.events))
+            lp.queued_name, lp.controller_name, lp.controller.law, lp.controller.gains,
+            len(lp.events))
 
 
 def _stale_arm(rig: Rig) -> wc.Command:
@@ -206,7 +214,7 @@ REFUSALS: list[tuple[str, Callable[[Rig], wc.Command], str]] = [
     ("arm-mocap-stale", _stale_arm, "mocap"),
     ("arm-no-heartbeat", _deaf_arm, "valve node"),
     ("run-idle", lambda r: (_reach(r, State.IDLE), wc.RunCircle("low"))[1], "needs state ARMED"),
-    ("run-running", lambda r: (_reach(r, State.RUNNING), wc.RunStar("low"))[1], "RUNNING"),
+    ("run-queued-twice", lambda r: _queue_one(r, wc.RunStar("low")), "already queued"),
     ("run-fault", lambda r: (_reach(r, State.FAULT), wc.RunCircle("low"))[1], "FAULT"),
     ("run-unreachable", lambda r: (_reach(r, State.ARMED),
                                    wc.RunWaypoints(((1.0, 0.0, -0.25),), (1.0,)))[1],

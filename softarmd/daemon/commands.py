@@ -148,8 +148,8 @@ class CommandHandler:
         lp = self.loop
         # What a command changes is part of the key: a status asked right after a command's
         # reply must show its effect, never the snapshot from before it.
-        key = (lp.state, int(lp.faults), id(self._pending), id(lp.trajectory), lp.controller_name,
-               id(lp.controller.gains), id(lp.controller.id_gains))
+        key = (lp.state, int(lp.faults), id(self._pending), id(lp.trajectory), lp.queued_name,
+               lp.controller_name, id(lp.controller.gains), id(lp.controller.id_gains))
         cached = self._status_cache
         if cached is not None and now - cached[0] < STATUS_SNAPSHOT_S and cached[1] == key:
             return cached[2]
@@ -161,6 +161,7 @@ class CommandHandler:
             "state": state.name, "controller": lp.controller_name,
             "armed": state in (State.ARMED, State.RUNNING),
             "trajectory": lp.trajectory_name if lp.trajectory is not None else None,
+            "queued": lp.queued_name,
             "planning": pending.name if pending is not None else None,
             "faults": fault_names(int(lp.faults)),
             "uptime_s": (time.monotonic_ns() - lp.started_ns) * 1e-9,
@@ -196,11 +197,12 @@ class CommandHandler:
         return reply
 
     # -- run: planned off the command path, applied between cycles ----------------------------
-    def _plan_request(self, cmd) -> PlanRequest:
+    def _plan_request(self, cmd, start_w=None) -> PlanRequest:
         lp = self.loop
         # The measured tip of the last cycle (a torn read mixes two cycles' coordinates,
-        # sub-millimetre apart): the approach starts from where the arm is.
-        x = lp.x_w.tolist()
+        # sub-millimetre apart): the approach starts from where the arm is; a queued run's
+        # from where the running trajectory ends (at rest).
+        x = (lp.x_w if start_w is None else start_w).tolist()  # (3,) world
         rest = tuple(x) if all(math.isfinite(v) for v in x) else None
         common = {"rest_m": rest, "base_rotation": tuple(map(tuple, lp.R_wb.tolist())),
                   "base_position": tuple(lp.p_wb.tolist()), "limits": self.limits}
@@ -211,9 +213,18 @@ class CommandHandler:
 
     def _run(self, cmd) -> wc.Reply | Future:
         lp = self.loop
-        if lp.state != State.ARMED:
-            return wc.Reply(False, f"run needs state ARMED, the daemon is {lp.state.name}")
-        req = self._plan_request(cmd)
+        start_w = None
+        if lp.state == State.RUNNING:  # queued: planned now, started when the running one ends
+            if (queued := lp.queued_name) is not None:
+                return wc.Reply(False, f"a run ({queued}) is already queued after "
+                                       f"{lp.trajectory_name}: wait for it to start, or stop")
+            start_w = lp.trajectory_end_w
+            if start_w is None:  # it ended just now
+                return wc.Reply(False, "the running trajectory is ending; send the run again")
+        elif lp.state != State.ARMED:
+            return wc.Reply(False, f"run needs state ARMED or RUNNING, the daemon is "
+                                   f"{lp.state.name}")
+        req = self._plan_request(cmd, start_w)
         try:
             check_request(req)  # exact and cheap: refuse before any planning
         except ValueError as e:

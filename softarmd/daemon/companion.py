@@ -352,8 +352,9 @@ class CoreProxy:
         self.p_wb = np.asarray(b2w.position, float)
         self.tele_lock = threading.Lock()  # the telemetry thread's habit; the block is a seqlock
         self._traj_token: object | None = None
-        self._traj_name: str | None = None
         self._runs_seen = -1
+        # Accepted runs by the core's run counter while they run: (name, end point, world).
+        self._runs: dict[int, tuple[str, np.ndarray]] = {}
 
     # -- state, as the status cells say it ----------------------------------------------------
     @property
@@ -393,9 +394,26 @@ class CoreProxy:
             self._runs_seen, self._traj_token = runs, object()
         return self._traj_token
 
+    def _run(self, index: int) -> tuple[str, np.ndarray] | None:
+        return self._runs.get(index)
+
     @property
     def trajectory_name(self) -> str | None:
-        return self._traj_name if self.trajectory is not None else None
+        run = self._run(int(self.link.status[c.S_RUNS]))
+        return run[0] if run is not None and self.trajectory is not None else None
+
+    @property
+    def queued_name(self) -> str | None:
+        if self.link.core_dead or not self.link.status[c.S_QUEUED]:
+            return None
+        run = self._run(int(self.link.status[c.S_RUNS]) + 1)
+        return run[0] if run is not None else None
+
+    @property
+    def trajectory_end_w(self) -> np.ndarray | None:
+        """Where the running trajectory ends (world frame): a queued run starts there."""
+        run = self._run(int(self.link.status[c.S_RUNS]))
+        return run[1] if run is not None and self.trajectory is not None else None
 
     @property
     def x_w(self) -> np.ndarray:
@@ -421,7 +439,7 @@ class CoreProxy:
             "wake_latency_us": float(sc[c.T_WAKE_US]), "work_time_us": float(sc[c.T_WORK_US]),
             "window_cycles": int(sc[c.T_WINDOW]), "overruns": int(sc[c.T_OVERRUNS]),
             "faults": fault_names(int(sc[c.T_FAULTS])), "cycle": int(sc[c.T_CYCLE]),
-            "trajectory": self._traj_name if active else None,
+            "trajectory": self.trajectory_name if active else None,
             "trajectory_t": traj_t if active else None,
         }
 
@@ -452,8 +470,12 @@ class CoreProxy:
             return
         if op[0] == "set_gains":
             self.controller.gains, self.controller.id_gains = op[1], op[2]
-        else:
-            self._traj_name = op[2]
+            return
+        index = reply.data.pop(c.RUN_INDEX)
+        traj = op[1]
+        self._runs[index] = (op[2], self.R_wb @ traj.x[-1] + self.p_wb)
+        for old in [k for k in self._runs if k < index - 2]:
+            del self._runs[old]
 
     # -- liveness, for the systemd watchdog and the bench ---------------------------------------
     def watchdog_ok(self) -> bool:

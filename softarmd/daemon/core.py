@@ -69,8 +69,9 @@ START_TIMEOUT_S = 300.0  # the first start compiles the model (systemd's Timeout
 
 # Status cells (written by the core only).
 (S_PID, S_STATE, S_FAULTS, S_CYCLE, S_OVERRUNS, S_CTRL, S_TRAJ, S_BEAT, S_STARTED, S_E2E,
- S_CPU_PPM, S_SLOT, S_DONE, S_LOST_CYCLE, S_TORN, S_RUNS) = range(16)
-N_STATUS = 16
+ S_CPU_PPM, S_SLOT, S_DONE, S_LOST_CYCLE, S_TORN, S_RUNS, S_QUEUED) = range(17)
+N_STATUS = 17
+RUN_INDEX = "run_index"  # in a run's reply: the S_RUNS value while it runs (companion only)
 # Companion cells (written by the companion only).
 C_BEAT, C_STOP = 0, 1
 N_COMPANION = 4
@@ -237,6 +238,7 @@ class CoreLoop(ControlLoop):
         self.exiting = False
         self._exit_at = -1
         self.gc_every = 0
+        self._queued_slot = -1
         self._stage_record(blank)
         self.status[S_PID] = os.getpid()
         self.status[S_STARTED] = self.started_ns
@@ -304,8 +306,14 @@ class CoreLoop(ControlLoop):
                     env, slot = self._table(env)
                 reply = apply_envelope(self, now_ns, env)
                 if slot >= 0 and reply.ok:
-                    self.status[S_SLOT] = slot
-                    self.status[S_RUNS] += 1
+                    if self.queued is not None and "queued_after" in reply.data:
+                        self._queued_slot = slot  # in use from now on, running at the swap
+                        index = int(self.status[S_RUNS]) + 1
+                    else:
+                        self.status[S_SLOT] = slot
+                        self.status[S_RUNS] += 1
+                        index = int(self.status[S_RUNS])
+                    reply.data[RUN_INDEX] = index  # the companion names the run by it
             except Exception as e:  # a bad message must not take the loop down
                 reply = Reply(False, f"internal error: {type(e).__name__}: {e}")
             # The status a client asks for right after this reply must show its effect.
@@ -343,6 +351,13 @@ class CoreLoop(ControlLoop):
         st[S_FAULTS] = int(self.faults)
         st[S_CTRL] = CONTROLLER_CODES[self.controller_name]
         st[S_TRAJ] = self.trajectory is not None
+        st[S_QUEUED] = self.queued is not None
+
+    def _handed_over(self) -> None:
+        st = self.status
+        st[S_SLOT] = self._queued_slot
+        st[S_RUNS] += 1
+        self._publish_state()
 
     def publish_status(self, beat_ns: int, counters: bool = True) -> None:
         if counters:  # before the cycle cell: a reader that sees cycle k sees these of k or later

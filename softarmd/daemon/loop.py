@@ -99,6 +99,9 @@ class ControlLoop:
         controller.select(LAW_OF[self.controller_name])
         self.trajectory: Trajectory | None = None  # base frame
         self.trajectory_name: str | None = None
+        # A run accepted while RUNNING: it starts in the cycle the running one ends.
+        self.queued: Trajectory | None = None
+        self.queued_name: str | None = None
         self.t0_ns = 0
         self.cycle = 0
         self.overruns = 0
@@ -127,6 +130,9 @@ class ControlLoop:
         self.state_since_cycle = self.cycle
         if dst in (State.FAULT, State.ESTOP, State.IDLE, State.ARMED):
             self.trajectory = None
+            if self.queued is not None:
+                self._event("info", f"queued run {self.queued_name} dropped ({why})", {})
+                self.queued = self.queued_name = None
         self._event("state", f"{src.name} -> {dst.name}: {why}",
                     {"from": src.name, "to": dst.name, "why": why,
                      "faults": fault_names(int(self.faults))})
@@ -211,9 +217,11 @@ class ControlLoop:
             return self.zero
         t = (now_ns - self.t0_ns) * 1e-9
         if t > self.trajectory.duration_s:
-            self._event("info", f"trajectory {self.trajectory_name} finished", {})
-            self.transition(State.ARMED, "trajectory finished")
-            return self.zero
+            if self.queued is None:
+                self._event("info", f"trajectory {self.trajectory_name} finished", {})
+                self.transition(State.ARMED, "trajectory finished")
+                return self.zero
+            t = self._start_queued(t)
         self.trajectory.sample_into(t, self.ref)
         res = self.controller.step(self.q, self.dq, self.ref, self.tip)
         if not (res.finite and np.isfinite(res.p_bar).all()):
@@ -223,6 +231,29 @@ class ControlLoop:
         self._tip_world()
         self._check_tracking()
         return self.p_cmd
+
+    @property
+    def trajectory_end_w(self) -> np.ndarray | None:
+        """Where the running trajectory ends (world frame): a queued run starts there."""
+        if self.trajectory is None:
+            return None
+        return self.R_wb @ self.trajectory.x[-1] + self.p_wb
+
+    def _start_queued(self, t: float) -> float:
+        """The queued run takes over where the running one ended (both at rest there): its
+        clock starts at the old one's end, so no cycle is lost or repeated. Returns its t."""
+        ended, ended_s = self.trajectory_name, self.trajectory.duration_s
+        self.trajectory, self.trajectory_name = self.queued, self.queued_name
+        self.queued = self.queued_name = None
+        self.t0_ns += round(ended_s * 1e9)
+        self.tracking_bad = 0
+        self._handed_over()
+        self._event("info", f"trajectory {ended} finished; running {self.trajectory_name}",
+                    {"from": ended, "to": self.trajectory_name})
+        return t - ended_s
+
+    def _handed_over(self) -> None:
+        """A queued trajectory became the running one (the core publishes which)."""
 
     def _tip_world(self) -> None:
         """Measured tip (the mocap's last body) and, while RUNNING, the desired tip (world)."""

@@ -111,9 +111,18 @@ def set_gains(lp, now: int, ac, idg, echo: dict) -> Reply:
 
 
 def run(lp, now: int, traj: Trajectory, name: str, data: dict) -> Reply:
-    """Swap a finished base-frame table in (a view: nothing is copied here)."""
+    """Swap a finished base-frame table in (a view: nothing is copied here); while RUNNING,
+    queue it to start when the running one ends (one deep)."""
+    if lp.state == State.RUNNING:
+        if lp.queued is not None:
+            return Reply(False, f"a run ({lp.queued_name}) is already queued after "
+                                f"{lp.trajectory_name}: wait for it to start, or stop")
+        lp.queued, lp.queued_name = traj, name
+        left = lp.trajectory.duration_s - (now - lp.t0_ns) * 1e-9
+        return Reply(True, "", {**data, "queued_after": lp.trajectory_name,
+                                "starts_in_s": round(max(0.0, left), 3)})
     if lp.state != State.ARMED:
-        return Reply(False, f"run needs state ARMED, the daemon is {lp.state.name}")
+        return Reply(False, f"run needs state ARMED or RUNNING, the daemon is {lp.state.name}")
     lp.trajectory, lp.trajectory_name = traj, name
     lp.t0_ns = now
     lp.tracking_bad = 0

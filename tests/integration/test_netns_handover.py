@@ -1,21 +1,23 @@
-"""A `run` planned and handed over while the loop is live never delays a cycle: measured in the
+"""A `run` planned and handed over with the loop live never delays a cycle: measured in the
 daemon's MCAP log on the netns rig at 500 Hz (docs/realtime.md; docs/zenoh.md, "Running a path").
 
-Each round: ARMED, a maximal `run` (star-low, the longest paper path: each of its ~69 k table
-rows is checked by inverse kinematics in the planner worker, seconds of CPU on the two shared
-cores), swapped in between two cycles (RUNNING); while it runs, more maximal `run`s; `stop`.
-A `run` needs state ARMED (docs/zenoh.md, step 1), so one sent while RUNNING is refused up
-front, in the command callback and without planning, and the running path goes on.
+Each round, three hand-overs between two cycles:
 
-The hand-over is the first cycle recorded RUNNING after the send: the core swaps the table in
-at the start of that cycle and the path's clock starts there (the companion records the core's
-"ARMED -> RUNNING" event when it next drains the core's message ring, a few ms later). Over the
-cycles from each send to HANDOVER_AFTER_S after its hand-over, and from the first send while
-RUNNING to HANDOVER_AFTER_S after the last reply:
+1. from ARMED: a short hold (`run_hold`) starts;
+2. queued: a second hold sent while the first is RUNNING is planned from where the first ends
+   and takes over in the cycle the first ends (RUNNING throughout); a third `run` while one is
+   queued is refused up front;
+3. a maximal `run` (star-low, the longest paper path: each of its ~69 k table rows is checked
+   by inverse kinematics in the planner worker, seconds of CPU on the two shared cores) sent
+   while the second hold is RUNNING: planned while the loop runs; queued or, when the hold has
+   ended first, started from ARMED; then `stop`.
+
+Over the cycles of each window (from the send to HANDOVER_AFTER_S after the hand-over, or after
+the reply):
 
 - no cycle missing: the counter +1 each and no step of t_mono_ns above 2 periods + GAP_TOL_NS;
-- no overrun added, no fault; ARMED up to the hand-over, RUNNING from it on (and throughout
-  the sends while RUNNING);
+- no overrun added, no fault; the states the hand-over implies (ARMED up to the first, RUNNING
+  across the queued one);
 - the hand-over cycle's work within max(HANDOVER_WORK_FACTOR x, + HANDOVER_WORK_SLACK_NS) of
   the run's median.
 
@@ -34,7 +36,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -42,13 +44,13 @@ import pytest
 from softarmd.wire.commands import Reply
 
 from .netns_bus import RT_PRIORITY
-from .procs import Rig, contiguous, read_until
+from .procs import HOLD_POINT_M, PLAN_TIMEOUT_S, Rig, contiguous, read_until
 from .test_netns_tracking import netns_bus, require_pace, rig  # noqa: F401 (this module's rig)
 
 pytestmark = pytest.mark.netns
 
 ROUNDS = 3
-SENDS_WHILE_RUNNING = 3
+HOLD_S = 2.0  # each hold's duration after its approach
 TRAJECTORY, SPEED = "star", "low"  # the longest paper path: the planner's longest job
 HANDOVER_AFTER_S = 0.1  # each window goes on this long after the hand-over (or last reply)
 # Without an overrun every step between cycles is under 2 periods (each cycle ends before the
@@ -62,7 +64,7 @@ GAP_TOL_NS = 1_000_000
 HANDOVER_WORK_FACTOR = 5.0
 HANDOVER_WORK_SLACK_NS = 1_500_000
 REFUSAL_S = 1.0  # a refusal up front is answered at once: no planning behind it
-REFUSAL = "run needs state ARMED"
+REFUSAL = "already queued"
 SENTINEL_PERIOD_NS = 1_000_000
 SENTINEL_LATE_NS = 1_000_000  # a wake-up this late is a stall of the host
 SENTINEL_PRIORITY = RT_PRIORITY + 10  # above every process of the rig
@@ -129,15 +131,14 @@ class Sentinel:
 
 
 @dataclass
-class Round:
-    """One round's instants (CLOCK_MONOTONIC ns, the core's clock too) and replies."""
+class Window:
+    """A hand-over's instants (CLOCK_MONOTONIC ns, the core's clock too) and reply."""
 
-    t_send: int  # the maximal run sent from ARMED
-    t_started: int  # its reply: planned, swapped in, RUNNING
+    name: str
+    t_send: int
+    t_reply: int
     data: dict
-    t_running_sends: int = 0  # the first run sent while RUNNING
-    t_refused: int = 0  # the last one's reply
-    refusals: list[tuple[float, Reply]] = field(default_factory=list)  # (seconds, reply)
+    refused: tuple[float, Reply] | None = None  # (seconds, reply) of a run while queued
 
 
 def _window(c: dict, t0_ns: int, t1_ns: int) -> slice:
@@ -172,38 +173,53 @@ def _describe(h: dict) -> str:
             f"overruns +{h['overruns']}{excused}")
 
 
+def _hold() -> dict:
+    p = [float(c) for c in HOLD_POINT_M]
+    return {"trajectory": "waypoints", "points_m": [p, p], "times_s": [0.0, HOLD_S]}
+
+
+def _send(r: Rig, name: str, **fields) -> Window:
+    t = time.monotonic_ns()
+    reply = r.command("run", timeout_s=max(r.io_timeout_s, PLAN_TIMEOUT_S), **fields)
+    assert reply.ok, f"{name}: {reply.reason}\n{r.tails()}"
+    return Window(name, t, time.monotonic_ns(), reply.data)
+
+
 def test_a_run_planned_and_handed_over_with_the_loop_live_delays_no_cycle(
         rig: Rig) -> None:  # noqa: F811
     require_pace(rig)
     rig.recover()
     rig.arm()
-    rounds: list[Round] = []
+    windows: list[list[Window]] = []
     host = Sentinel()
     try:
         for _ in range(ROUNDS):
             st = rig.wait_state("ARMED")
             assert st["faults"] == [], st
-            t_send = time.monotonic_ns()
-            data = rig.run(TRAJECTORY, speed=SPEED)
-            r = Round(t_send, time.monotonic_ns(), data)
-            rounds.append(r)
+            first = _send(rig, "from ARMED", **_hold())
             time.sleep(2 * HANDOVER_AFTER_S)
-            r.t_running_sends = time.monotonic_ns()
-            for _ in range(SENDS_WHILE_RUNNING):
-                t = time.monotonic()
-                reply = rig.command("run", trajectory=TRAJECTORY, speed=SPEED)
-                r.refusals.append((time.monotonic() - t, reply))
-            r.t_refused = time.monotonic_ns()
+            queued = _send(rig, "queued", **_hold())
+            assert queued.data.get("queued_after") == "waypoints", queued.data
+            t = time.monotonic()
+            reply = rig.command("run", trajectory=TRAJECTORY, speed=SPEED)
+            queued.refused = (time.monotonic() - t, reply)
+            # The queued hold takes over at the first one's end; then the maximal plan.
+            end_ns = first.t_reply + int((first.data["duration_s"] + 2 * HANDOVER_AFTER_S) * 1e9)
+            time.sleep(max(0.0, (end_ns - time.monotonic_ns()) * 1e-9))
+            st = rig.status()
+            assert st["state"] == "RUNNING" and st["queued"] is None, st
+            maximal = _send(rig, "maximal while RUNNING", trajectory=TRAJECTORY, speed=SPEED)
             time.sleep(2 * HANDOVER_AFTER_S)
             st = rig.status()
             assert st["state"] == "RUNNING" and st["faults"] == [], st
             assert rig.command("stop").ok
+            windows.append([first, queued, maximal])
         st = rig.wait_state("ARMED")
         assert st["faults"] == [], st
     finally:
         host.stop(rig.io_timeout_s)
-    log = read_until(rig.record_dir, rounds[-1].t_refused + int(2 * HANDOVER_AFTER_S * 1e9),
-                     rig.io_timeout_s)
+    last = windows[-1][-1].t_reply + int(2 * HANDOVER_AFTER_S * 1e9)
+    log = read_until(rig.record_dir, last, rig.io_timeout_s)
     rig.recover()
 
     c = log.cycles
@@ -213,50 +229,53 @@ def test_a_run_planned_and_handed_over_with_the_loop_live_delays_no_cycle(
     after_ns = int(HANDOVER_AFTER_S * 1e9)
     t_all = c["t_mono_ns"].astype(np.int64)
     work = c["work_ns"].astype(np.int64)
-    # The run's work: every cycle of the rounds (planning, hand-overs, paths) included.
-    run_rows = _window(c, rounds[0].t_send, rounds[-1].t_refused)
+    run_rows = _window(c, windows[0][0].t_send, last)
     run_work = work[run_rows]
     median_ns = float(np.median(run_work))
     bound_ns = max(HANDOVER_WORK_FACTOR * median_ns, median_ns + HANDOVER_WORK_SLACK_NS)
-    starts = [e for e in log.events if e["kind"] == "state"
-              and e["data"].get("to") == "RUNNING"]
+    swaps = [e for e in log.events if e["kind"] == "info" and "; running " in e["message"]]
     report, failures = [], []
-    for k, r in enumerate(rounds):
-        after = np.flatnonzero((t_all >= r.t_send) & (c["state"] == running))
-        assert after.size, f"round {k}: no RUNNING cycle recorded after the send"
-        i = int(after[0])  # the hand-over cycle
-        t_hand = int(t_all[i])
-        hand = _window(c, r.t_send, t_hand + after_ns)
-        h = _health(c, hand, period_ns, host)
-        rows = np.arange(hand.start, hand.stop)
-        sent = rows[t_all[rows] >= r.t_send]
-        pre, post = c["state"][sent[sent < i]], c["state"][sent[sent >= i]]
-        during = _window(c, r.t_running_sends, r.t_refused + after_ns)
-        d = _health(c, during, period_ns, host)
-        event = [e for e in starts if r.t_send <= e["t_mono_ns"] <= r.t_started]
-        lag = f"{(event[0]['t_mono_ns'] - t_hand) / 1e6:.1f} ms after it" if event else "none"
-        # From the plan's end (the worker's plan_s after the send) to the swap: the table's
-        # way through the companion into the shared slot, and the run envelope.
-        delivery_ms = (t_hand - r.t_send) / 1e6 - r.data["plan_s"] * 1e3
+    for k, (first, queued, maximal) in enumerate(windows):
+        # 1. from ARMED: the first RUNNING cycle after the send
+        i = int(np.flatnonzero((t_all >= first.t_send) & (c["state"] == running))[0])
+        t_first = int(t_all[i])
+        w1 = _window(c, first.t_send, t_first + after_ns)
+        h1 = _health(c, w1, period_ns, host)
+        rows = np.arange(w1.start, w1.stop)
+        sent = rows[t_all[rows] >= first.t_send]
+        pre = c["state"][sent[sent < i]]
+        # 2. queued: the first cycle past the first hold's end, RUNNING from the send on
+        j = int(np.flatnonzero(t_all - t_first > first.data["duration_s"] * 1e9)[0])
+        # its planning (send to reply), then the swap itself (the end +- HANDOVER_AFTER_S)
+        h2p = _health(c, _window(c, queued.t_send, queued.t_reply + after_ns), period_ns, host)
+        w2 = _window(c, int(t_all[j]) - after_ns, int(t_all[j]) + after_ns)
+        h2 = _health(c, w2, period_ns, host)
+        swap = [e for e in swaps if queued.t_send <= e["t_mono_ns"] <= int(t_all[j]) + after_ns]
+        # 3. the maximal plan, from its send to its reply
+        w3 = _window(c, maximal.t_send, maximal.t_reply + after_ns)
+        h3 = _health(c, w3, period_ns, host)
+        refused_s, refusal = queued.refused
         report.append(
-            f"round {k}: {r.data['trajectory']} planned in {r.data['plan_s']:.2f} s, handed "
-            f"over {delivery_ms:.0f} ms after the plan's end; from the "
-            f"send to {HANDOVER_AFTER_S * 1e3:.0f} ms after the hand-over (cycle "
-            f"{int(c['cycle'][i])}, work {work[i] / 1e3:.0f} us, bound {bound_ns / 1e3:.0f} "
-            f"us; state event {lag}): {_describe(h)}; {len(r.refusals)} runs while RUNNING "
-            f"answered within {max(s for s, _ in r.refusals) * 1e3:.0f} ms: {_describe(d)}")
+            f"round {k}: from ARMED (cycle work {work[i] / 1e3:.0f} us): {_describe(h1)}; "
+            f"queued (planned while RUNNING: {_describe(h2p)}), swapped in "
+            f"{(int(t_all[j]) - t_first) / 1e9 - first.data['duration_s']:.4f} s after the first"
+            f" one's end (work {work[j] / 1e3:.0f} us): {_describe(h2)}; "
+            f"{TRAJECTORY}-{SPEED} planned in {maximal.data['plan_s']:.2f} s while RUNNING "
+            f"({'queued' if 'queued_after' in maximal.data else 'started from ARMED'}): "
+            f"{_describe(h3)}; a run while queued refused in {refused_s * 1e3:.0f} ms; "
+            f"hand-over work bound {bound_ns / 1e3:.0f} us")
         checks = {
-            "cycle counter not contiguous": h["contiguous"] and d["contiguous"],
-            "a step above 2 periods + tolerance": h["late"] == 0 and d["late"] == 0,
-            "overruns added": h["overruns"] == 0 and d["overruns"] == 0,
-            "a fault recorded": h["faults"] == 0 and d["faults"] == 0,
-            "not ARMED up to the hand-over": bool(pre.size) and bool(np.all(pre == armed)),
-            "left RUNNING after the hand-over": bool(np.all(post == running))
-            and bool(np.all(c["state"][during] == running)),
-            "hand-over work above the bound": work[i] <= bound_ns,
-            "not one ARMED -> RUNNING event in the log": len(event) == 1,
-            "a run while RUNNING not refused up front": all(
-                not rp.ok and REFUSAL in rp.reason and s <= REFUSAL_S for s, rp in r.refusals),
+            "cycle counter not contiguous": all(h["contiguous"] for h in (h1, h2p, h2, h3)),
+            "a step above 2 periods + tolerance": all(h["late"] == 0 for h in (h1, h2p, h2, h3)),
+            "overruns added": all(h["overruns"] == 0 for h in (h1, h2p, h2, h3)),
+            "a fault recorded": all(h["faults"] == 0 for h in (h1, h2p, h2, h3)),
+            "not ARMED up to the first hand-over": bool(pre.size)
+            and bool(np.all(pre == armed)),
+            "left RUNNING across the queued hand-over": bool(np.all(c["state"][w2] == running)),
+            "not one swap event": len(swap) == 1,
+            "hand-over work above the bound": work[i] <= bound_ns and work[j] <= bound_ns,
+            "a run while queued not refused up front": not refusal.ok
+            and REFUSAL in refusal.reason and refused_s <= REFUSAL_S,
         }
         failures += [f"round {k}: {what}" for what, ok in checks.items() if not ok]
     sentinel = (f"{len(host.stalls)} host stalls over {host.wakes} wake-ups of the sentinel "
