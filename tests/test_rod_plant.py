@@ -70,8 +70,10 @@ def test_uniform_moment_without_gravity_settles_on_arcs_at_the_pcc_statics(p_lis
     pcc = cached("nog_pcc", lambda: ArmPlant(params))
     p = np.array(p_list)
     rod.set_pcc(np.zeros(4))
-    run(rod, p, 4.0)
-    assert np.abs(rod.data.qvel).max() < 1e-4  # settled (joint rates in rad/s)
+    # 6 s: after 4 s the slowest case (one chamber of segment 1) still moved at 2e-5 rad/s,
+    # 1e-5 rad from its statics; after 6 s it is at 1e-7 rad/s, 2e-8 rad.
+    run(rod, p, 6.0)
+    assert np.abs(rod.data.qvel).max() < 1e-6  # settled (joint rates in rad/s)
     uv = pcc_statics_uv(params, p)
     pcc.set_pcc(pcc_from_uv(uv, np.zeros_like(uv))[0])
     # the tip agrees with the PCC statics within 1 mm, and so does each segment's end
