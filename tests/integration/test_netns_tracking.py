@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import re
+import select
 import subprocess
 import time
 
@@ -113,7 +114,10 @@ def test_can_flood_keeps_the_loop_rate(rig: Rig, netns_bus: NetnsBus) -> None:
         netns_bus.wrap(flood_argv(FLOOD_ERROR_HZ, FLOOD_UNKNOWN_HZ, FLOOD_WINDOW_S + 3.0)),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(1.5)  # python-can imported and sending
+        # Measured once it sends: a loaded host can take seconds to import python-can.
+        ready, _, _ = select.select([flood.stdout], [], [], rig.io_timeout_s)
+        assert ready and flood.stdout.readline().strip() == "flood ready", flood.poll()
+        time.sleep(0.5)
         during, n_during = rig.cycle_rate_hz(FLOOD_WINDOW_S)
         out, err = flood.communicate(timeout=rig.io_timeout_s)
     finally:
