@@ -42,6 +42,7 @@ from drivers import protocol
 from drivers.crc8 import frame_crc
 from drivers.protocol import COUNTER_MASK, VENT_FLAG, NodeState, VentReason
 from softarmd.daemon.config import DaemonConfig
+from softarmd.daemon.core import START_TIMEOUT_S
 from softarmd.wire.commands import Reply
 from softarmd.wire.keys import WireKeys
 from softarmd.wire.rpc import CommandClient, NoReplyError
@@ -619,7 +620,10 @@ class Rig:
     def _await_daemon(self) -> None:
         """Waits for the daemon's 'running at' log line, then opens the test's session."""
         d = self.daemon
-        if d.wait_line(lambda ln: "running at" in ln, self.io_timeout_s) is None:
+        # The core's first start may compile and, in the emulated guest beside other work,
+        # took over 120 s to import: the daemon's own start-up limit (core.START_TIMEOUT_S).
+        if d.wait_line(lambda ln: "running at" in ln,
+                       max(self.io_timeout_s, START_TIMEOUT_S)) is None:
             raise RigError("the daemon did not start\n" + d.tail())
         self._open_views()
 

@@ -53,6 +53,10 @@ SLACK_S = 0.05
 # The node's feedback frames, which carry its Vented flag, come this often (the DBC's period).
 FEEDBACK_PERIOD_S = protocol.layout().feedback_period_s
 FLOOD_WINDOW_S = 5.0
+# Injections per fault case in the guest: its 1 s limits (the configuration maxima) also
+# measure CPU starvation, and beside a one-core hog a stall of another cause came first in 3
+# tries in a row once (MOCAP_STALE, VALVE_FEEDBACK, MOCAP_STALE before MOCAP_FROZEN).
+ATTEMPTS = 6
 # The loop never stops: its cycle counter does not stand still for this long (telemetry
 # receive time; a starved guest stands still for up to ~3 s, docs/integration.md).
 STANDSTILL_MAX_S = 5.0
@@ -112,9 +116,9 @@ def _inject(rig: Rig, name: str, code: Fault, **fields) -> tuple[str, float, flo
     started from and the wall and monotonic times of the injection.
 
     In the guest the timing limits also measure CPU starvation: a fault of another cause that
-    came first is reset and the injection retried (3 attempts). On a real-time rig it fails.
+    came first is reset and the injection retried (ATTEMPTS). On a real-time rig it fails.
     """
-    for _ in range(3):
+    for _ in range(ATTEMPTS):
         state = go_active(rig)
         t_mono, t_inject = time.monotonic(), time.time()
         reply = rig.fault(name, **fields)
@@ -125,7 +129,7 @@ def _inject(rig: Rig, name: str, code: Fault, **fields) -> tuple[str, float, flo
             return state, t_inject, t_mono
         print(f"{name}: {faults} tripped first (a starved guest); retrying")
         rig.recover()
-    raise AssertionError(f"{name}: never tripped {code.name} first in 3 attempts")
+    raise AssertionError(f"{name}: never tripped {code.name} first in {ATTEMPTS} attempts")
 
 
 def _check_safe_state(rig: Rig, code: Fault, t_inject: float, state_before: str) -> dict:
