@@ -22,16 +22,16 @@ from softarmd.wire import commands as wc
 HOLD_S = 0.2
 
 
-def _queue(rig: Rig, target_world, name: str = "second", duration_s: float = HOLD_S):
-    traj = hold_trajectory(rig.loop, target_world, duration_s)
-    return rig.submit(lambda lp, now: ops.run(lp, now, traj, name, {}))
+def _queue(r: Rig, target_world, name: str = "second", duration_s: float = HOLD_S):
+    traj = hold_trajectory(r.loop, target_world, duration_s)
+    return r.submit(lambda lp, now: ops.run(lp, now, traj, name, {}))
 
 
-def _tip(rig: Rig) -> np.ndarray:
-    return rig.loop.R_wb @ rig.loop.trajectory.x[-1] + rig.loop.p_wb
+def _tip(r: Rig) -> np.ndarray:
+    return r.loop.R_wb @ r.loop.trajectory.x[-1] + r.loop.p_wb
 
 
-def test_a_queued_run_takes_over_in_the_cycle_the_running_one_ends(rig: Rig) -> None:
+def test_a_queued_run_takes_over_in_the_cycle_the_running_one_ends(rig: Rig) -> None:  # noqa: F811
     rig.to_running(hold_trajectory(rig.loop, duration_s=HOLD_S), settle_cycles=0)
     first_end = _tip(rig)
     target = first_end + np.array([0.01, 0.0, 0.0])
@@ -51,7 +51,7 @@ def test_a_queued_run_takes_over_in_the_cycle_the_running_one_ends(rig: Rig) -> 
     assert lp.state == State.ARMED and lp.trajectory is None
 
 
-def test_a_second_queued_run_is_refused_and_the_first_kept(rig: Rig) -> None:
+def test_a_second_queued_run_is_refused_and_the_first_kept(rig: Rig) -> None:  # noqa: F811
     rig.to_running(hold_trajectory(rig.loop, duration_s=HOLD_S), settle_cycles=0)
     assert _queue(rig, _tip(rig)).ok
     reply = _queue(rig, _tip(rig), name="third")
@@ -59,7 +59,7 @@ def test_a_second_queued_run_is_refused_and_the_first_kept(rig: Rig) -> None:
     assert rig.loop.queued_name == "second"
 
 
-def test_stop_and_estop_drop_the_queued_run(rig: Rig) -> None:
+def test_stop_and_estop_drop_the_queued_run(rig: Rig) -> None:  # noqa: F811
     for cmd, after in ((wc.Stop(), State.ARMED), (wc.EStop(), State.ESTOP)):
         rig.to_running(hold_trajectory(rig.loop, duration_s=HOLD_S), settle_cycles=0)
         assert _queue(rig, _tip(rig)).ok
@@ -74,7 +74,7 @@ def test_stop_and_estop_drop_the_queued_run(rig: Rig) -> None:
 
 
 def test_a_run_command_while_running_is_planned_from_where_the_running_one_ends(
-        rig: Rig) -> None:
+        rig: Rig) -> None:  # noqa: F811
     rig.to_running(hold_trajectory(rig.loop, duration_s=30.0), settle_cycles=0)
     end = _tip(rig)
     reply = rig.call(wc.RunCircle("low"))
