@@ -13,6 +13,7 @@ Every figure asserted comes from the core's own cycle counters and records, not 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -57,7 +58,8 @@ def _cfg(tag: str, **rec) -> DaemonConfig:
                    recording=replace(cfg.recording, **(rec or {"enabled": False})))
 
 
-def test_a_dead_core_is_reported_and_refuses_commands() -> None:
+def test_a_dead_core_is_reported_and_refuses_commands(caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="softarmd")
     daemon = Daemon(_cfg("dead"), core_in_thread=False)
     try:
         daemon.start()
@@ -67,9 +69,11 @@ def test_a_dead_core_is_reported_and_refuses_commands() -> None:
         assert wait_until(lambda: daemon.state == State.FAULT, WAIT_S)
         status = daemon.handler.status()
         assert status["state"] == "FAULT" and "CORE_DEAD" in status["faults"], status
-        events = list(daemon.loop.events)
-        assert any(k == "fault" and "real-time core died" in m and "signal 9" in m
-                   for _, k, m, _ in events), events
+        # The telemetry thread takes events off the queue to log and publish them: look in
+        # the log (the queue's copy may already be gone).
+        assert wait_until(lambda: any(
+            r.levelno == logging.WARNING and "fault: the real-time core died" in r.getMessage()
+            and "signal 9" in r.getMessage() for r in caplog.records), WAIT_S), caplog.text
         reply = daemon.handler(wc.Reset())
         assert not reply.ok and reply.reason == NOT_RUNNING
         assert not daemon.loop.watchdog_ok()  # systemd's watchdog restarts the service
@@ -180,7 +184,9 @@ def _armed_and_running(daemon: Daemon, client) -> None:
     raise AssertionError(f"not RUNNING: {reply}, {list(daemon.loop.events)}")
 
 
-def test_a_hung_companion_makes_the_core_vent_within_two_cycles(tmp_path: Path) -> None:
+def test_a_hung_companion_makes_the_core_vent_within_two_cycles(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="softarmd")
     cfg = _cfg("hang", enabled=True, directory=tmp_path)
     daemon = Daemon(cfg)  # the core in a thread: the plant shares the in-process bus
     plant = VirtualPlant(SimConfig.from_daemon(cfg, node=NodeSettings(watchdog_s=STALE_S)))
@@ -201,8 +207,9 @@ def test_a_hung_companion_makes_the_core_vent_within_two_cycles(tmp_path: Path) 
         link._stop_service.clear()
         link._service_thread = threading.Thread(target=link._service, daemon=True)
         link._service_thread.start()
-        assert wait_until(lambda: any(k == "fault" and "companion process has not answered"
-                                      in m for _, k, m, _ in list(daemon.loop.events)), WAIT_S)
+        assert wait_until(lambda: any(  # logged by the telemetry thread, off the event queue
+            "fault: the companion process has not answered" in r.getMessage()
+            for r in caplog.records), WAIT_S), caplog.text
         status = daemon.handler.status()
         assert status["state"] == "FAULT" and "COMPANION_LOST" in status["faults"], status
         lost = int(link.status[c.S_LOST_CYCLE])

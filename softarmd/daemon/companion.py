@@ -259,7 +259,6 @@ class CoreLink:
         self.records.drain(sink)
 
     def _core_died(self) -> None:
-        self.core_dead = True
         self.exit_description = self._describe_exit()
         why = (f"the real-time core died ({self.exit_description}); the valve node vents on "
                "its own watchdog")
@@ -270,6 +269,7 @@ class CoreLink:
         if st != State.FAULT:
             self._event(now, "state", f"{st.name} -> FAULT: {why}",
                         {"from": st.name, "to": "FAULT", "why": why, "faults": faults})
+        self.core_dead = True  # after the events: whoever sees FAULT also finds why
         for rid in list(self._futures):
             fut = self._futures.pop(rid, None)
             if fut is not None and not fut.done():
