@@ -71,3 +71,16 @@ class MocapSource(Protocol):
         """Copy the latest pose of every body into caller-owned arrays: positions (nb, 3) m,
         quaternions (nb, 4) w, x, y, z, source CLOCK_REALTIME stamps (nb,) ns, sequence numbers
         (nb,) (-1: nothing yet), optionally the CLOCK_MONOTONIC receive instants (nb,) ns."""
+
+
+def copy_pose(latest: tuple[np.ndarray, ...], out_pos: np.ndarray, out_quat: np.ndarray,
+              out_t_ns: np.ndarray, out_seq: np.ndarray,
+              out_rx_mono_ns: np.ndarray | None = None) -> None:
+    """`MocapSource.read_into` for an implementation that keeps its latest pose as the arrays
+    (pos, quat, t_ns, seq, rx_mono_ns): copied into the caller's, nothing allocated."""
+    np.copyto(out_pos, latest[0])
+    np.copyto(out_quat, latest[1])
+    np.copyto(out_t_ns, latest[2])
+    np.copyto(out_seq, latest[3])
+    if out_rx_mono_ns is not None:
+        np.copyto(out_rx_mono_ns, latest[4])

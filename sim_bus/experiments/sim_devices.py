@@ -18,6 +18,7 @@ import math
 import numpy as np
 
 from drivers import protocol
+from drivers.interfaces import copy_pose
 from drivers.protocol import RECOVERY_FRAMES, VentReason
 from drivers.setpoint_encoder import SetpointEncoder
 from sim_bus.plant import MocapModel, ValveBank
@@ -139,6 +140,7 @@ class SimMocap:
         self._t_ns = np.zeros(n_bodies, dtype=np.int64)
         self._seq = np.full(n_bodies, -1, dtype=np.int64)
         self._rx_mono_ns = np.zeros(n_bodies, dtype=np.int64)
+        self._latest = (self._pos, self._quat, self._t_ns, self._seq, self._rx_mono_ns)
         self.frames = 0
         self.last_frame = None  # the latest delivered MocapFrame
 
@@ -160,11 +162,6 @@ class SimMocap:
     def read_into(self, out_pos: np.ndarray, out_quat: np.ndarray, out_t_ns: np.ndarray,
                   out_seq: np.ndarray, *, out_rx_mono_ns: np.ndarray | None = None,
                   out_latency_ns: np.ndarray | None = None) -> None:
-        np.copyto(out_pos, self._pos)
-        np.copyto(out_quat, self._quat)
-        np.copyto(out_t_ns, self._t_ns)
-        np.copyto(out_seq, self._seq)
-        if out_rx_mono_ns is not None:
-            np.copyto(out_rx_mono_ns, self._rx_mono_ns)
+        copy_pose(self._latest, out_pos, out_quat, out_t_ns, out_seq, out_rx_mono_ns)
         if out_latency_ns is not None:
             out_latency_ns[:] = self._rx_mono_ns + self.wall_offset_ns - self._t_ns

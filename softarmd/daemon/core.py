@@ -33,7 +33,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from drivers.interfaces import ValveBus
+from drivers.interfaces import ValveBus, copy_pose
 from drivers.valve_driver import COUNTER_NAMES, ValveBusConfig, ValveDriver
 from softarmd.control import Controller
 from softarmd.daemon.config import DaemonConfig
@@ -174,13 +174,7 @@ class ShmMocapSource:
                 np.copyto(g, s)
         else:
             self.torn += 1
-        g = self._good
-        np.copyto(out_pos, g[0])
-        np.copyto(out_quat, g[1])
-        np.copyto(out_t_ns, g[2])
-        np.copyto(out_seq, g[3])
-        if out_rx_mono_ns is not None:
-            np.copyto(out_rx_mono_ns, g[4])
+        copy_pose(self._good, out_pos, out_quat, out_t_ns, out_seq, out_rx_mono_ns)
 
 
 class CoreRecorder:

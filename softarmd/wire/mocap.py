@@ -21,6 +21,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 import zenoh
 
+from drivers.interfaces import copy_pose
 from softarmd.wire.codec import PoseDecoder
 from softarmd.wire.keys import WireKeys
 
@@ -78,6 +79,7 @@ class MocapSubscriber:
         self._t_ns = np.zeros(nb, dtype=np.int64)
         self._seq = np.full(nb, -1, dtype=np.int64)
         self._rx_mono_ns = np.zeros(nb, dtype=np.int64)
+        self._latest = (self._pos, self._quat, self._t_ns, self._seq, self._rx_mono_ns)
         self._latency_ns = np.zeros(nb, dtype=np.int64)
         self._received = np.zeros(nb, dtype=np.int64)
         self._lock = threading.Lock()  # guards the arrays: held only for copies
@@ -172,12 +174,7 @@ class MocapSubscriber:
         One consistent snapshot; no allocation.
         """
         with self._lock:
-            np.copyto(out_pos, self._pos)
-            np.copyto(out_quat, self._quat)
-            np.copyto(out_t_ns, self._t_ns)
-            np.copyto(out_seq, self._seq)
-            if out_rx_mono_ns is not None:
-                np.copyto(out_rx_mono_ns, self._rx_mono_ns)
+            copy_pose(self._latest, out_pos, out_quat, out_t_ns, out_seq, out_rx_mono_ns)
             if out_latency_ns is not None:
                 np.copyto(out_latency_ns, self._latency_ns)
 
