@@ -48,6 +48,7 @@ STATUS_FIELDS: dict[str, tuple[str, str]] = {
     "controller": ("str", "AC or ID"),
     "armed": ("bool", "valves enabled"),
     "trajectory": ("str|null", "running trajectory (circle, star, waypoints) or null"),
+    "queued": ("str|null", "the run queued to start when the running one ends, or null"),
     "planning": ("str|null", "the run being planned, or null"),
     "faults": ("list[str]", "active fault codes"),
     "uptime_s": ("float", "s since daemon start"),
