@@ -26,12 +26,6 @@ THETA_SOFT = 0.02
 _S_SMALL = 1e-9  # below this |(R02, R12)|, theta / sin(theta) is its series
 
 
-def third_column(q: ca.SX) -> ca.SX:
-    """Third column of the rotation of a (w, x, y, z) quaternion (normalized here)."""
-    w, x, y, z = ca.vertsplit(q / ca.norm_2(q))
-    return ca.vertcat(2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
-
-
 def rotation(q: ca.SX) -> ca.SX:
     w, x, y, z = ca.vertsplit(q / ca.norm_2(q))
     return ca.vertcat(
@@ -42,7 +36,7 @@ def rotation(q: ca.SX) -> ca.SX:
 
 def bending(q_prev: ca.SX, q_next: ca.SX) -> tuple[ca.SX, ca.SX]:
     """(u, v) of the segment between two measured orientations."""
-    col = rotation(q_prev).T @ third_column(q_next)  # third column of R_prev^T R_next
+    col = rotation(q_prev).T @ rotation(q_next)[:, 2]  # third column of R_prev^T R_next
     sx, sy, c = col[0], col[1], col[2]
     s = ca.sqrt(sx * sx + sy * sy)
     theta = ca.atan2(s, c)

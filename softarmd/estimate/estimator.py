@@ -15,13 +15,9 @@ fuses the first one on its own.
 
 from __future__ import annotations
 
-import hashlib
-from pathlib import Path
-
 import casadi as ca
 import numpy as np
 
-from softarmd.estimate import configuration, filter
 from softarmd.estimate.configuration import bending, pcc
 from softarmd.estimate.filter import FUSE, KEEP, MAX_GAP_S, RESTART, STATE_ROWS, cv_predict, cv_step
 from softarmd.model.codegen import CompiledLibrary, FastCall
@@ -73,14 +69,6 @@ def build(n: int) -> ca.Function:
                        ["state_next", "q", "dq", "tip", "uv", "duv"])
 
 
-def _source_digest() -> str:
-    h = hashlib.sha256()
-    for mod in (configuration, filter):
-        h.update(Path(mod.__file__).read_bytes())
-    h.update(Path(__file__).read_bytes())
-    return h.hexdigest()[:16]
-
-
 def _mode(t_ns: int, last_ns: int | None) -> tuple[float, float]:
     """What the filter does with a sample at t_ns after the one fused at last_ns, and dt."""
     if last_ns is None:
@@ -101,7 +89,7 @@ class ConfigurationEstimator:
                  tip_meas_std: float = TIP_MEAS_STD_M, tip_accel_std: float = TIP_ACCEL_STD
                  ) -> None:
         self.n = n = n_segments
-        self.library = lib = CompiledLibrary(f"estimator{n}", f"estimator|{n}|{_source_digest()}",
+        self.library = lib = CompiledLibrary(f"estimator{n}", f"estimator|{n}",
                                              lambda: [build(n)])
         self._quat, self._tip_w = np.zeros(4 * (n + 1)), np.zeros(3)
         self._base, self._ctl = np.zeros(12), np.zeros(7)

@@ -24,7 +24,8 @@ import casadi as ca
 _SOURCE_ROOT = Path(__file__).resolve().parents[1]  # softarmd/
 # Files whose text shapes the generated code.
 _DERIVATION_SOURCES = ("model/pcc.py", "model/dynamics.py", "model/params.py", "model/codegen.py",
-                       "control/laws.py", "control/allocation.py")
+                       "control/laws.py", "control/allocation.py", "estimate/configuration.py",
+                       "estimate/filter.py", "estimate/estimator.py")
 CFLAGS = ("-O2", "-fPIC", "-shared", "-fno-math-errno")
 
 
