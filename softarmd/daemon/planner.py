@@ -18,7 +18,6 @@ that drive a loop on a fake clock, where a second interpreter is not wanted.
 from __future__ import annotations
 
 import multiprocessing
-import os
 import threading
 import time
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
@@ -26,6 +25,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from softarmd.daemon.rt import process_background
 from softarmd.model import ArmModel
 from softarmd.model.params import ArmParams
 from softarmd.trajectory import (
@@ -126,21 +126,7 @@ def _init_worker(params: ArmParams, generation, avoid_cpu: int) -> None:
     # Every thread, not just this one: numpy's OpenBLAS threads start at import, before this
     # runs, and Linux applies a policy to one thread only (left at FIFO, they cost the core
     # overruns at the start and end of every plan: tests/integration/test_netns_handover.py).
-    for tid in (int(t) for t in os.listdir("/proc/self/task")):
-        try:
-            os.sched_setscheduler(tid, os.SCHED_BATCH, os.sched_param(0))
-        except (OSError, AttributeError):
-            pass
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, WORKER_NICE)
-        except (OSError, AttributeError):
-            pass
-        try:
-            cpus = os.sched_getaffinity(tid)
-            if avoid_cpu in cpus and len(cpus) > 1:
-                os.sched_setaffinity(tid, cpus - {avoid_cpu})
-        except (OSError, AttributeError):
-            pass
+    process_background(WORKER_NICE, avoid_cpu)
     # No model crosses a process boundary: this process loads its own from the compiled cache,
     # once; every plan then takes its workspaces from it.
     _worker_model = ArmModel(params)

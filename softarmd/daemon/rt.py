@@ -76,10 +76,35 @@ def apply_realtime(*, sched_fifo: bool, priority: int, cpu: int, mlockall: bool)
     return notes
 
 
+def _threads() -> list[int]:
+    """This process's thread ids: Linux applies a scheduling policy to one thread only."""
+    return [int(t) for t in os.listdir("/proc/self/task")]
+
+
+def process_background(nice: int, avoid_cpu: int) -> None:
+    """Every thread of this process SCHED_BATCH at `nice`, off `avoid_cpu` (the loop's) where
+    it has others; what is not permitted is left as it was."""
+    for tid in _threads():
+        try:
+            os.sched_setscheduler(tid, os.SCHED_BATCH, os.sched_param(0))
+        except (OSError, AttributeError):
+            pass
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        except (OSError, AttributeError):
+            pass
+        try:
+            cpus = os.sched_getaffinity(tid)
+            if avoid_cpu in cpus and len(cpus) > 1:
+                os.sched_setaffinity(tid, cpus - {avoid_cpu})
+        except (OSError, AttributeError):
+            pass
+
+
 def process_fifo(priority: int) -> str:
     """SCHED_FIFO at `priority` for every thread of this process (Zenoh's included; threads
     started later inherit it from their creator); returns a note."""
-    tids = [int(t) for t in os.listdir("/proc/self/task")]
+    tids = _threads()
     try:
         for tid in tids:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
