@@ -215,9 +215,8 @@ class CommandHandler:
         lp = self.loop
         start_w = None
         if lp.state == State.RUNNING:  # queued: planned now, started when the running one ends
-            if (queued := lp.queued_name) is not None:
-                return wc.Reply(False, f"a run ({queued}) is already queued after "
-                                       f"{lp.trajectory_name}: wait for it to start, or stop")
+            if (full := ops.queue_full(lp)) is not None:
+                return wc.Reply(False, full)
             start_w = lp.trajectory_end_w
             if start_w is None:  # it ended just now
                 return wc.Reply(False, "the running trajectory is ending; send the run again")

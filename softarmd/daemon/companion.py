@@ -394,25 +394,22 @@ class CoreProxy:
             self._runs_seen, self._traj_token = runs, object()
         return self._traj_token
 
-    def _run(self, index: int) -> tuple[str, np.ndarray] | None:
-        return self._runs.get(index)
-
     @property
     def trajectory_name(self) -> str | None:
-        run = self._run(int(self.link.status[c.S_RUNS]))
+        run = self._runs.get(int(self.link.status[c.S_RUNS]))
         return run[0] if run is not None and self.trajectory is not None else None
 
     @property
     def queued_name(self) -> str | None:
         if self.link.core_dead or not self.link.status[c.S_QUEUED]:
             return None
-        run = self._run(int(self.link.status[c.S_RUNS]) + 1)
+        run = self._runs.get(int(self.link.status[c.S_RUNS]) + 1)
         return run[0] if run is not None else None
 
     @property
     def trajectory_end_w(self) -> np.ndarray | None:
         """Where the running trajectory ends (world frame): a queued run starts there."""
-        run = self._run(int(self.link.status[c.S_RUNS]))
+        run = self._runs.get(int(self.link.status[c.S_RUNS]))
         return run[1] if run is not None and self.trajectory is not None else None
 
     @property

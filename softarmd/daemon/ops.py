@@ -110,13 +110,21 @@ def set_gains(lp, now: int, ac, idg, echo: dict) -> Reply:
     return Reply(True, "", {"gains": echo})
 
 
+def queue_full(lp) -> str | None:
+    """Why a run cannot be queued now (one is, already), or None; for the companion's early
+    refusal too (its table must not overwrite the queued one's slot)."""
+    if lp.queued_name is None:
+        return None
+    return (f"a run ({lp.queued_name}) is already queued after {lp.trajectory_name}: wait for "
+            "it to start, or stop")
+
+
 def run(lp, now: int, traj: Trajectory, name: str, data: dict) -> Reply:
     """Swap a finished base-frame table in (a view: nothing is copied here); while RUNNING,
     queue it to start when the running one ends (one deep)."""
     if lp.state == State.RUNNING:
-        if lp.queued is not None:
-            return Reply(False, f"a run ({lp.queued_name}) is already queued after "
-                                f"{lp.trajectory_name}: wait for it to start, or stop")
+        if (full := queue_full(lp)) is not None:
+            return Reply(False, full)
         lp.queued, lp.queued_name = traj, name
         left = lp.trajectory.duration_s - (now - lp.t0_ns) * 1e-9
         return Reply(True, "", {**data, "queued_after": lp.trajectory_name,
