@@ -224,6 +224,7 @@ class VirtualPlant:
         self._snap_q, self._snap_dq = np.zeros(nq), np.zeros(nq)
         self._snap_p, self._snap_sp = np.zeros(self.n_chambers), np.zeros(self.n_chambers)
         self._snap_frames = self._plant.frames_base()
+        self._frames = self._snap_frames.copy()  # the arm at the next tick's instant
         self._snap_t_s = 0.0
 
         self._apply_lock = threading.Lock()
@@ -484,18 +485,21 @@ class VirtualPlant:
             self._sched_i += 1
         if self._error_hz or self._unknown_hz:
             self._emit_noise()
+        # Mocap first: a capture at t_ns sees the arm as it is at t_ns (where the last step
+        # left it) and a frame goes out as soon as its latency has passed, not after this
+        # tick's step, which integrates the interval that follows.
+        mocap = self._mocap
+        if mocap.due(t_ns):
+            self._captures += 1
+            mocap.capture(t_ns, self._frames)
+        for frame in mocap.deliver(t_ns):
+            self._publish(frame)
         node = self._node
         node.step(t_ns)
         p = self._valves.step(node.setpoints_bar)
         self._plant.step(p, self.step_s)
-        frames = self._plant.frames_base()
+        frames = self._frames = self._plant.frames_base()
         node.send_feedback(p, t_ns)
-        mocap = self._mocap
-        if mocap.due(t_ns):
-            self._captures += 1
-            mocap.capture(t_ns, frames)
-        for frame in mocap.deliver(t_ns):
-            self._publish(frame)
         self._ticks += 1
         rx = node.counters["rx_frames"]
         if rx != self._last_rx:
