@@ -16,7 +16,9 @@ node's watchdog).
 The bare loop is the same DeadlineSleeper at the same rate doing nothing, in a process of its
 own, measured right before the daemon. `--load` keeps one core busy with an unrelated process
 (a Python busy loop) during both; `--fifo` runs both loops (and the plant, below them) as
-SCHED_FIFO where permitted.
+SCHED_FIFO where permitted. `--cpu N` gives CPU N to the core (`loop.cpu`) and to the bare
+loop, and keeps the plant, the companion (the daemon does, for `loop.cpu`) and the load off it:
+a lab host's isolated CPU (isolcpus), on a host this small.
 
 Targets (issue 9): wake-up p99 <= 1.5x the bare loop's; overruns <= 2x the bare loop's missed
 + 10; cycle work median <= 50 us, p99 <= 200 us; mocap publication -> CAN frame p99 <= one
@@ -67,7 +69,7 @@ import numpy as np
 sys.path.insert(0, sys.argv[4])
 from softarmd.daemon.rt import DeadlineSleeper, apply_realtime
 dur, rate, fifo = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3] == "1"
-notes = apply_realtime(sched_fifo=fifo, priority=80, cpu=-1, mlockall=fifo)
+notes = apply_realtime(sched_fifo=fifo, priority=80, cpu=int(sys.argv[6]), mlockall=fifo)
 period = int(1e9 / rate)
 n = int(dur * rate)
 wake = np.zeros(n, dtype=np.int64)
@@ -88,10 +90,10 @@ print(json.dumps({"missed": int(missed), "notes": notes}))
 """
 
 
-def bare_loop(duration_s: float, rate_hz: float, fifo: bool, tmp: Path) -> dict:
+def bare_loop(duration_s: float, rate_hz: float, fifo: bool, tmp: Path, cpu: int) -> dict:
     out = tmp / "bare.npy"
     proc = subprocess.run([sys.executable, "-c", BARE, str(duration_s), str(rate_hz),
-                           "1" if fifo else "0", str(ROOT), str(out)],
+                           "1" if fifo else "0", str(ROOT), str(out), str(cpu)],
                           capture_output=True, text=True, check=True)
     info = json.loads(proc.stdout.strip().splitlines()[-1])
     return {"wake_ns": np.load(out), "missed": info["missed"], "notes": info["notes"]}
@@ -102,8 +104,16 @@ def _sim_toml() -> str:
             "[mocap]\nlatency_s = 0.0\nseed = 1\n")
 
 
+def _off_cpu(cpu: int):
+    """preexec_fn keeping a child off the loop's CPU (what isolcpus does for a lab's host)."""
+    if cpu < 0:
+        return None
+    others = set(range(os.cpu_count() or 1)) - {cpu}
+    return lambda: os.sched_setaffinity(0, others)
+
+
 def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_every_s: float,
-               tmp: Path, flood_hz: float = 0.0) -> dict:
+               tmp: Path, flood_hz: float = 0.0, cpu: int = -1) -> dict:
     from softarmd.daemon.config import DaemonConfig
     from softarmd.daemon.daemon import Daemon
     from softarmd.daemon.faults import fault_names
@@ -113,7 +123,8 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
 
     rec = tmp / "recording"
     cfg = DaemonConfig.default()
-    cfg = replace(cfg, loop=replace(cfg.loop, rate_hz=rate_hz, sched_fifo=fifo, mlockall=fifo),
+    cfg = replace(cfg, loop=replace(cfg.loop, rate_hz=rate_hz, sched_fifo=fifo, mlockall=fifo,
+                                    cpu=cpu),
                   can=replace(cfg.can, interface="udp_multicast", channel=GROUP),
                   zenoh=replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{port}",), connect=()),
                   recording=replace(cfg.recording, directory=rec))
@@ -127,6 +138,7 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
         plant_argv = ["chrt", "-f", str(PLANT_FIFO_PRIORITY), *plant_argv]
     daemon = Daemon(cfg)
     plant = subprocess.Popen(plant_argv, cwd=ROOT, stdin=subprocess.DEVNULL,
+                             preexec_fn=_off_cpu(cpu),
                              stdout=subprocess.DEVNULL, stderr=(tmp / "plant.err").open("w"))
     h = daemon.handler
 
@@ -145,7 +157,8 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
             from bench_command_path import FLOOD  # this script's directory is on sys.path
             flood = subprocess.Popen([sys.executable, "-c", FLOOD, f"tcp/127.0.0.1:{port}",
                                       cfg.zenoh.prefix, str(flood_hz), str(duration_s)],
-                                     cwd=ROOT, stdout=subprocess.PIPE, text=True)
+                                     cwd=ROOT, stdout=subprocess.PIPE, text=True,
+                                     preexec_fn=_off_cpu(cpu))
         t_stop = time.monotonic() + duration_s
         next_plan = time.monotonic() + plan_every_s
         while time.monotonic() < t_stop:
@@ -238,22 +251,30 @@ def main() -> int:
                     help="a client floods status queries at this rate during the daemon's run")
     ap.add_argument("--plan-every-s", type=float, default=3.0,
                     help="plan a star in the daemon's planner worker this often (0: never)")
+    ap.add_argument("--cpu", type=int, default=-1,
+                    help="the core's CPU (loop.cpu; the bare loop's too), with the plant, the "
+                         "companion and the --load process kept off it, as isolcpus keeps a "
+                         "lab host's other work off the loop's CPU (-1: no pinning)")
     a = ap.parse_args()
     if not _in_private_netns():
         return _reexec_in_netns()
     period_us = 1e6 / a.rate_hz
     tmp = Path(tempfile.mkdtemp(prefix="softarm-bench-"))
-    hog = subprocess.Popen([sys.executable, "-c", HOG]) if a.load else None
+    hog = subprocess.Popen([sys.executable, "-c", HOG], preexec_fn=_off_cpu(a.cpu)) \
+        if a.load else None
     try:
         load = "one core kept busy" if a.load else "no added load"
         print(f"loop timing at {a.rate_hz:.0f} Hz, daemon {a.duration_s:.0f} s, bare loop "
               f"{a.bare_duration_s or a.duration_s:.0f} s, {load}, "
               f"{'SCHED_FIFO' if a.fifo else 'SCHED_OTHER'}; load average "
               f"{os.getloadavg()[0]:.2f}")
-        bare = bare_loop(a.bare_duration_s or a.duration_s, a.rate_hz, a.fifo, tmp)
+        if a.cpu >= 0:
+            print(f"  the core and the bare loop on CPU {a.cpu}; the plant, the companion and "
+                  "the load kept off it")
+        bare = bare_loop(a.bare_duration_s or a.duration_s, a.rate_hz, a.fifo, tmp, a.cpu)
         print(f"  bare loop    wake-up {stats_us(bare['wake_ns'])}, missed {bare['missed']}")
         d = daemon_run(a.duration_s, a.rate_hz, a.port, a.fifo, a.plan_every_s, tmp,
-                       a.status_flood_hz)
+                       a.status_flood_hz, a.cpu)
     finally:
         if hog is not None:
             hog.kill()

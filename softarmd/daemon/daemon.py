@@ -19,7 +19,7 @@ from softarmd.daemon.companion import CoreLink, CoreProxy, SharedMocapSubscriber
 from softarmd.daemon.config import DaemonConfig
 from softarmd.daemon.notify import Notifier
 from softarmd.daemon.planner import ProcessPlanner
-from softarmd.daemon.rt import process_fifo
+from softarmd.daemon.rt import process_avoid_cpu, process_fifo
 from softarmd.daemon.states import State
 from softarmd.daemon.telemetry_thread import TelemetryThread
 from softarmd.recording import Recorder
@@ -115,6 +115,8 @@ class Daemon:
         lc = self.cfg.loop
         if lc.sched_fifo and not self.core.in_thread and lc.priority > COMPANION_FIFO_PRIORITY:
             self.rt_notes.append(process_fifo(COMPANION_FIFO_PRIORITY))
+        if lc.cpu >= 0 and not self.core.in_thread:  # the core's CPU is the core's alone
+            self.rt_notes.append(process_avoid_cpu(lc.cpu))
         for note in self.rt_notes:
             log.info("real time: %s", note)
         self.notifier.ready()

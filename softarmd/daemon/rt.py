@@ -93,12 +93,29 @@ def process_background(nice: int, avoid_cpu: int) -> None:
             os.setpriority(os.PRIO_PROCESS, tid, nice)
         except (OSError, AttributeError):
             pass
-        try:
-            cpus = os.sched_getaffinity(tid)
-            if avoid_cpu in cpus and len(cpus) > 1:
-                os.sched_setaffinity(tid, cpus - {avoid_cpu})
-        except (OSError, AttributeError):
-            pass
+        _avoid(tid, avoid_cpu)
+
+
+def _avoid(tid: int, cpu: int) -> bool:
+    """Thread `tid` off `cpu` where it may run elsewhere; whether it now avoids it."""
+    try:
+        cpus = os.sched_getaffinity(tid)
+        if cpu in cpus and len(cpus) > 1:
+            os.sched_setaffinity(tid, cpus - {cpu})
+        return cpu not in os.sched_getaffinity(tid)
+    except (OSError, AttributeError):
+        return False
+
+
+def process_avoid_cpu(cpu: int) -> str:
+    """Every thread of this process off `cpu` (the loop's: its caches and its run queue stay
+    the core's); threads started later inherit it from their creator. Returns a note."""
+    tids = _threads()
+    moved = sum(_avoid(tid, cpu) for tid in tids)
+    if moved < len(tids):
+        return (f"companion kept off CPU {cpu} for {moved} of {len(tids)} threads (no other "
+                "CPU is allowed for the rest)")
+    return f"companion kept off CPU {cpu} ({len(tids)} threads)"
 
 
 def process_fifo(priority: int) -> str:
