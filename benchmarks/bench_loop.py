@@ -6,8 +6,11 @@ The daemon is measured as a lab runs it: its real-time core in its own process, 
 plant as a separate process (`python -m sim_bus.main`), CAN between them on python-can's
 `udp_multicast` inside a private network namespace this benchmark makes for itself
 (`unshare -n`, or `-rn` without root: loopback up, multicast on `lo` only; it re-executes
-itself there), Zenoh on loopback. The plant's mocap has no latency, so the time from a frame's
-source stamp to the CAN frame that answers it is the daemon's end-to-end latency. The daemon
+itself there), Zenoh on loopback. The plant's mocap has no modelled latency; it logs when it
+hands each frame to its publisher (`--publication-log`), and the end-to-end latency is counted from
+there to the CAN frame that answers it (joined on the frame's source stamp, which the core
+keeps per answered frame). The time from the capture stamp is printed too: it adds the
+plant's own wake-up and capture. The daemon
 is armed and tracks the high-speed circle for the whole duration, re-run whenever it ends,
 while the planner worker plans a new star trajectory every --plan-every-s (what a `run`
 command costs the daemon). The daemon keeps the lab's 50 ms limits (mocap staleness, the
@@ -131,9 +134,11 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
     cfg_path, sim_path = tmp / "softarm.toml", tmp / "sim.toml"
     cfg_path.write_text(cfg.to_toml())
     sim_path.write_text(_sim_toml())
+    pub_log = tmp / "publications.npy"
     plant_argv = [sys.executable, "-m", "sim_bus.main", "--config", str(cfg_path),
                   "--sim-config", str(sim_path), "--can", f"udp_multicast:{GROUP}",
-                  "--connect", f"tcp/127.0.0.1:{port}", "--payload-g", "25"]
+                  "--connect", f"tcp/127.0.0.1:{port}", "--payload-g", "25",
+                  "--publication-log", str(pub_log)]
     if fifo and shutil.which("chrt") and os.geteuid() == 0:
         plant_argv = ["chrt", "-f", str(PLANT_FIFO_PRIORITY), *plant_argv]
     daemon = Daemon(cfg)
@@ -191,12 +196,27 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
     lp = daemon.loop
     counters = lp.interface_counters()["valve_counters"]
     k = min(lp.e2e_count, len(lp.e2e_ns))
+    e2e, rx_to_can = lp.e2e_ns[:k].copy(), lp.rx_to_can_ns[:k].copy()
+    found, delay = publication_delay(lp.e2e_src_ns[:k], np.load(pub_log))
     return {"wake_ns": cyc["wake_latency_ns"], "work_ns": cyc["work_ns"],
-            "overruns": int(lp.overruns), "e2e_ns": lp.e2e_ns[:k].copy(),
-            "rx_to_can_ns": lp.rx_to_can_ns[:k].copy(),
+            "overruns": int(lp.overruns), "e2e_ns": e2e, "rx_to_can_ns": rx_to_can,
+            "e2e_pub_ns": e2e[found] - delay,
+            "transit_pub_ns": e2e[found] - delay - rx_to_can[found],
             "cpu_share": lp.cpu_share, "cycles": len(cyc["cycle"]), "faults": faults,
             "plans": plans, "notes": daemon.rt_notes, "flood": flood_counts,
             "tx_frames": counters["tx_ok"], "rx_frames": counters["rx_frames"]}
+
+
+def publication_delay(src_ns: np.ndarray, log: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per answered frame, whether the plant's log (source stamp, publication instant) has it,
+    and how long after its capture stamp it was published (ns, for the frames it has)."""
+    if log.size == 0:
+        return np.zeros(src_ns.shape, bool), np.zeros(0, np.int64)
+    order = np.argsort(log[:, 0], kind="stable")
+    stamps, published = log[order, 0], log[order, 1]
+    i = np.minimum(np.searchsorted(stamps, src_ns), len(stamps) - 1)
+    found = stamps[i] == src_ns
+    return found, published[i[found]] - src_ns[found]
 
 
 def transport_cost(tx_per_cycle: float, rx_per_cycle: float, cycles: int = 3000) -> np.ndarray:
@@ -293,10 +313,15 @@ def main() -> int:
     print(f"  (the daemon's work less the median transport cost: median "
           f"{(np.median(work) - np.median(transport)) / 1e3:.1f} us)")
     if d["e2e_ns"].size:
-        print(f"  end-to-end   mocap publication -> CAN frame: {stats_us(d['e2e_ns'])}")
-        print(f"    of it      Zenoh transit to the companion: "
-              f"{stats_us(d['e2e_ns'] - d['rx_to_can_ns'])}")
-        print(f"    of it      companion receipt -> CAN frame: {stats_us(d['rx_to_can_ns'])}")
+        pub = d["e2e_pub_ns"]
+        print(f"  end-to-end   mocap publication -> CAN frame: {stats_us(pub)} "
+              f"({pub.size} of {d['e2e_ns'].size} frames in the plant's log)")
+        print(f"    of it      publication -> the companion (Zenoh):  "
+              f"{stats_us(d['transit_pub_ns'])}")
+        print(f"    of it      companion receipt -> CAN frame:        "
+              f"{stats_us(d['rx_to_can_ns'])}")
+        print(f"    (from the capture stamp, adding the plant's wake-up and capture: "
+              f"{stats_us(d['e2e_ns'])})")
     print(f"  core CPU share {100 * d['cpu_share']:.1f} % of one core; {d['cycles']} cycles "
           f"recorded; {d['plans']} plans meanwhile; faults: {d['faults'] or 'none'}")
     if d["flood"] is not None:
@@ -306,7 +331,8 @@ def main() -> int:
         print(f"  (bare loop {bare_s:.0f} s: its missed count scaled to the daemon's duration "
               f"is {bare['missed'] * a.duration_s / bare_s:.0f})")
     p99_ratio = np.percentile(d["wake_ns"], 99) / max(1.0, np.percentile(bare["wake_ns"], 99))
-    e2e_p99 = np.percentile(d["e2e_ns"], 99) / 1e3 if d["e2e_ns"].size else float("nan")
+    e2e_p99 = np.percentile(d["e2e_pub_ns"], 99) / 1e3 if d["e2e_pub_ns"].size \
+        else float("nan")
     print(f"  p99 ratio daemon/bare {p99_ratio:.2f} (target <= 1.5); overruns "
           f"{d['overruns']} vs bare missed {bare['missed']} (target <= 2x + 10); work median "
           f"{np.median(work) / 1e3:.1f} / p99 {np.percentile(work, 99) / 1e3:.1f} us (targets "

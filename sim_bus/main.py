@@ -3,7 +3,7 @@
     softarm-sim --config /etc/softarm/softarm.toml [--sim-config sim.toml]
                 [--can socketcan:vcan0] [--connect tcp/127.0.0.1:7447] [--listen EP]
                 [--payload-g 25] [--plant pcc|rod] [--mocap-rate-hz 120] [--duration S]
-                [--status-every S]
+                [--status-every S] [--publication-log FILE]
     softarm-sim fault NAME ['{"on": true}'] [--config FILE] [--connect EP] [--prefix P]
 
 The first form runs until SIGTERM/SIGINT (or --duration), then vents the valves, closes the
@@ -99,6 +99,9 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="exit 0 after S seconds")
     p.add_argument("--status-every", type=float, metavar="S",
                    help="print a JSON status line every S seconds")
+    p.add_argument("--publication-log", type=Path, metavar="FILE",
+                   help="on exit, save each published mocap frame's source stamp and "
+                        "publication instant (wall clock ns, an (n, 2) .npy) to FILE")
     return p
 
 
@@ -214,6 +217,14 @@ def run_main(argv: Sequence[str]) -> int:
                          EXIT_FAILED)
     finally:
         plant.close()  # vents, then closes the bus and the session
+        if args.publication_log is not None:
+            import numpy as np
+
+            try:
+                np.save(args.publication_log, plant.publication_log())
+            except OSError as e:
+                code = _fail(f"--publication-log: cannot write {args.publication_log}: {e}",
+                             EXIT_FAILED)
     _print_json({"event": "exit", "signal": received[0] if received else None,
                  **plant.stats()})
     return code

@@ -58,6 +58,7 @@ from softarmd.wire.session import open_session
 
 _FAULT_TYPES = (MocapDropout, MocapFreeze, NodeSilence, CanNoise, Payload, Clear, Status)
 _MAX_DISCARD = 4096  # frames thrown away per step by a silenced node (bounds the step)
+PUBLICATIONS_KEPT = 1 << 17  # frames (18 min at 120 Hz)
 _INJECT_QUEUE = 1024  # noise frames queued for the node's own receive path
 _APPLY_TIMEOUT_S = 2.0
 _CPU_EVERY = 100  # steps between CPU-time samples of the loop thread
@@ -204,6 +205,9 @@ class VirtualPlant:
         self._max_late_ns = 0
         self._captures = 0
         self._published = 0
+        # Per published frame: its source stamp and the wall clock it was handed to the
+        # publisher at (the daemon's end-to-end latency counts from there): the last ones.
+        self.publications = np.zeros((PUBLICATIONS_KEPT, 2), dtype=np.int64)
         self._suppressed = 0
         self._publish_errors = 0
         self._noise_sent = 0
@@ -528,6 +532,8 @@ class VirtualPlant:
             return
         # The capture instant on the wall clock: now, minus how long ago (monotonic) it was.
         t_wall_ns = time.time_ns() - (time.monotonic_ns() - frame.t_capture_ns)
+        row = self.publications[self._published % PUBLICATIONS_KEPT]
+        row[0], row[1] = t_wall_ns, time.time_ns()
         try:
             self._publisher.publish(frame.positions, frame.quats_wxyz, t_wall_ns,
                                     None if mask.all() else mask)
@@ -609,6 +615,15 @@ class VirtualPlant:
     def node_transitions(self) -> list[tuple[float, NodeState, VentReason]]:
         """(t_s, new state, vent reason) of each node state change (last 256), oldest first."""
         return list(self._transitions)
+
+    def publication_log(self) -> np.ndarray:
+        """(k, 2) int64, oldest first: each published frame's source stamp and the wall
+        clock (ns) at which it was handed to the publisher."""
+        n = self._published
+        if n <= PUBLICATIONS_KEPT:
+            return self.publications[:n].copy()
+        k = n % PUBLICATIONS_KEPT
+        return np.concatenate((self.publications[k:], self.publications[:k]))
 
     def stats(self) -> dict[str, Any]:
         """Timing and traffic figures (JSON-ready)."""

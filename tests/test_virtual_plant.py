@@ -364,6 +364,16 @@ def test_mocap_poses_arrive_at_120_hz_stamped_at_capture_and_decode(make_rig) ->
         period_ms = float(d.mean())
         assert 1000 / 120 - 0.15 < period_ms < 1000 / 120 + 0.15, period_ms
         assert abs(t[-1] - time.time_ns()) < 10e9  # CLOCK_REALTIME, not CLOCK_MONOTONIC
+    # The publication log has every frame received, by its source stamp, handed to the
+    # publisher once its latency had passed and before it arrived.
+    log = r.plant.publication_log()
+    assert np.all(np.diff(log[:, 0]) > 0), log[:5]
+    published_at = dict(log.tolist())
+    for rx, payload in r.poses.raw("seg2"):
+        t_ns = json.loads(payload)["t_ns"]
+        assert t_ns in published_at, t_ns
+        assert latency_ns - 0.5e6 <= published_at[t_ns] - t_ns <= rx - t_ns, \
+            (published_at[t_ns] - t_ns, rx - t_ns)
 
 
 def test_mocap_model_drops_frames_at_its_dropout_rate(make_rig) -> None:
@@ -766,7 +776,8 @@ def test_process_publishes_answers_faults_and_exits_0_on_signal(tmp_path: Path, 
     log = PoseLog(router, keys)
     proc = subprocess.Popen(
         [sys.executable, "-m", "sim_bus.main", "--config", str(daemon_toml), "--connect", ep,
-         "--payload-g", "25", "--duration", "60", "--plant", plant],
+         "--payload-g", "25", "--duration", "60", "--plant", plant,
+         "--publication-log", str(tmp_path / "publications.npy")],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         lines = _lines(proc)
@@ -792,6 +803,9 @@ def test_process_publishes_answers_faults_and_exits_0_on_signal(tmp_path: Path, 
         assert proc.wait(timeout=15) == 0, proc.stderr.read()
         out = _next_json(lines, "exit")
         assert out["signal"] == sig and out["ticks"] > 0 and out["mocap_frames_published"] > 0
+        pubs = np.load(tmp_path / "publications.npy")
+        assert pubs.shape == (out["mocap_frames_published"], 2), pubs.shape
+        assert np.all(pubs[:, 1] >= pubs[:, 0])
     finally:
         if proc.poll() is None:
             proc.kill()

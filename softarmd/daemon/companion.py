@@ -131,7 +131,7 @@ class CoreLink:
         v = self.seg.v
         self.status, self.companion = v["status"], v["companion"]
         self.valve_cells, self.tables, self.e2e = v["valve"], v["traj"], v["e2e"]
-        self.rx_to_can = v["rx_to_can"]
+        self.rx_to_can, self.e2e_src = v["rx_to_can"], v["e2e_src"]
         self.cmd, self.out = MsgRing(v, "cmd"), MsgRing(v, "out")
         self.records = RecordRing(v, "rec")
         self.tele = Seqlock(v, "tele", c.TELE_FIELDS)
@@ -491,6 +491,10 @@ class CoreProxy:
     @property
     def rx_to_can_ns(self) -> np.ndarray:
         return self.link.rx_to_can
+
+    @property
+    def e2e_src_ns(self) -> np.ndarray:
+        return self.link.e2e_src
 
     @property
     def cpu_share(self) -> float:

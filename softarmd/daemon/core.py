@@ -119,6 +119,7 @@ def build_layout(s: CoreShape) -> Layout:
     add_record_ring(lay, "rec", s.records, record_dtype(s.cycle_layout()))
     lay.add("e2e", E2E_RING, np.int64)
     lay.add("rx_to_can", E2E_RING, np.int64)
+    lay.add("e2e_src", E2E_RING, np.int64)
     lay.add("traj", (2, s.rows_max, 9), np.float64)
     return lay
 
@@ -223,6 +224,7 @@ class CoreLoop(ControlLoop):
         self.valve_cells = views["valve"]
         self.tables = views["traj"]
         self.e2e_ns, self.rx_to_can_ns = views["e2e"], views["rx_to_can"]
+        self.e2e_src_ns = views["e2e_src"]
         self.tele_shm = Seqlock(views, "tele", TELE_FIELDS)
         self._scal = np.zeros(N_TELE)
         self.ppid = ppid

@@ -87,9 +87,11 @@ class ControlLoop:
         self.x_w, self.xd_w = np.full(3, np.nan), np.full(3, np.nan)
         # Per answered mocap frame: its source stamp -> the CAN frame that answers it (wall
         # clock), and the mocap input's receipt of it -> that frame (monotonic): the difference
-        # is the mocap's transit, the rest the daemon's own part.
+        # is the mocap's transit, the rest the daemon's own part. The stamp itself too, so a
+        # source that logs when it published a frame can be joined with it.
         self.e2e_ns = np.zeros(E2E_RING, dtype=np.int64)
         self.rx_to_can_ns = np.zeros(E2E_RING, dtype=np.int64)
+        self.e2e_src_ns = np.zeros(E2E_RING, dtype=np.int64)
         self.e2e_count = 0
         self._fresh = False
         # State.
@@ -189,8 +191,10 @@ class ControlLoop:
         self.valves.write(p)  # write: one transmission per cycle
         if self._fresh:  # the frame that answers this mocap sample just went out
             k = self.e2e_count & (E2E_RING - 1)
-            self.e2e_ns[k] = self.wall_clock() - self.mocap.last_frame_t_ns
+            src = self.mocap.last_frame_t_ns
+            self.e2e_ns[k] = self.wall_clock() - src
             self.rx_to_can_ns[k] = self.clock() - self.mocap.last_frame_rx_mono_ns
+            self.e2e_src_ns[k] = src
             self.e2e_count += 1
 
     def _read_update(self, now_ns: int) -> np.ndarray:
