@@ -93,9 +93,12 @@ def test_a_write_after_a_dead_writer_is_read_whole() -> None:
         steps = lock.write_steps(_frame(1))
         next(steps), next(steps)  # the writer dies after half of the positions
         bufs = tuple(np.zeros_like(a) for a in lock.arrays)
+        frame, fields = lock.local()
         assert lock.read_into(bufs) == -1  # odd sequence: never taken
+        assert lock.read_frame(frame) == -1
         lock.write(_frame(2))
         assert lock.read_into(bufs) > 0 and _which(bufs) == 2
+        assert lock.read_frame(frame) > 0 and _which(fields) == 2  # one copy, same frame
     finally:
         seg.close()
 

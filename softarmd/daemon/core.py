@@ -152,12 +152,15 @@ class ShmMocapSource:
 
     def __init__(self, views: dict, n_bodies: int) -> None:
         self.lock = Seqlock(views, "mocap", MOCAP_FIELDS)
-        nb = n_bodies
-        self._scratch = (np.zeros((nb, 3)), np.zeros((nb, 4)), np.zeros(nb, np.int64),
-                         np.zeros(nb, np.int64), np.zeros(nb, np.int64))
-        self._good = (np.zeros((nb, 3)), np.zeros((nb, 4)), np.zeros(nb, np.int64),
-                      np.full(nb, -1, np.int64), np.zeros(nb, np.int64))
+        if self.lock.arrays[0].shape != (n_bodies, 3):
+            raise ValueError(f"the mocap seqlock holds {self.lock.arrays[0].shape[0]} bodies, "
+                             f"not {n_bodies}")
+        # A new frame costs two copies: the segment's bytes into scratch (kept only if
+        # consistent), scratch into good.
+        self._scratch, _ = self.lock.local()
+        self._good_buf, self._good = self.lock.local()
         self._good[1][:, 0] = 1.0
+        self._good[3][:] = -1
         self.torn = 0
         self._last_seq = -2
 
@@ -168,11 +171,10 @@ class ShmMocapSource:
         s = int(self.lock.seq[0])
         if s == self._last_seq:
             return
-        got = self.lock.read_into(self._scratch)
+        got = self.lock.read_frame(self._scratch)
         if got >= 0:
             self._last_seq = got
-            for g, s in zip(self._good, self._scratch, strict=True):
-                np.copyto(g, s)
+            np.copyto(self._good_buf, self._scratch)
         else:
             self.torn += 1
         copy_pose(self._good, out_pos, out_quat, out_t_ns, out_seq, out_rx_mono_ns)

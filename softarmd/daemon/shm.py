@@ -37,6 +37,7 @@ class Layout:
     """Named arrays in one buffer: `add` reserves, `views(buf)` maps them."""
 
     parts: dict[str, tuple[int, tuple[int, ...], np.dtype]] = field(default_factory=dict)
+    spans: dict[str, tuple[str, str]] = field(default_factory=dict)
     size: int = 0
 
     def add(self, name: str, shape: tuple[int, ...] | int, dtype) -> None:
@@ -46,11 +47,19 @@ class Layout:
         self.parts[name] = (self.size, shape, dt)
         self.size += (n + ALIGN - 1) // ALIGN * ALIGN
 
+    def span(self, name: str, first: str, last: str) -> None:
+        """`name`: the bytes from part `first` to the end of part `last` (one copy for all)."""
+        self.spans[name] = (first, last)
+
     def views(self, buf) -> dict[str, np.ndarray]:
         out = {}
         for name, (off, shape, dt) in self.parts.items():
             count = int(np.prod(shape, dtype=np.int64))
             out[name] = np.frombuffer(buf, dt, count, off).reshape(shape)
+        for name, (first, last) in self.spans.items():
+            start = self.parts[first][0]
+            end = self.parts[last][0] + out[last].nbytes
+            out[name] = np.frombuffer(buf, np.uint8, end - start, start)
         return out
 
 
@@ -104,6 +113,8 @@ def add_seqlock(layout: Layout, name: str, fields: dict[str, tuple[tuple[int, ..
     layout.add(f"{name}:sequence", 1, np.int64)  # ":" never in a field
     for f, (shape, dt) in fields.items():
         layout.add(f"{name}.{f}", shape, dt)
+    names = list(fields)
+    layout.span(f"{name}:frame", f"{name}.{names[0]}", f"{name}.{names[-1]}")
 
 
 class Seqlock:
@@ -113,8 +124,17 @@ class Seqlock:
                  retries: int = 4) -> None:
         self.seq = views[f"{name}:sequence"]
         self.arrays = tuple(views[f"{name}.{f}"] for f in fields)
+        self.frame = views[f"{name}:frame"]  # every field's bytes, padding included
         self.fields = fields
         self.retries = retries
+
+    def local(self) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+        """A private buffer laid out like the frame, and its field views: what `read_frame`
+        fills with one copy."""
+        buf = np.zeros_like(self.frame)
+        base = self.frame.ctypes.data
+        return buf, tuple(np.ndarray(a.shape, a.dtype, buf, a.ctypes.data - base)
+                          for a in self.arrays)
 
     def write_steps(self, values: tuple[np.ndarray, ...]) -> Iterator[None]:
         """The write as a model, one store at a time (each array in two halves of its bytes),
@@ -154,6 +174,18 @@ class Seqlock:
                 continue
             for dst, src in zip(out, self.arrays, strict=True):
                 np.copyto(dst, src)
+            if int(seq[0]) == s1:
+                return s1
+        return -1
+
+    def read_frame(self, into: np.ndarray) -> int:
+        """`read_into` with one copy: `into` is a buffer from `local()`."""
+        seq = self.seq
+        for _ in range(self.retries):
+            s1 = int(seq[0])
+            if s1 & 1:
+                continue
+            np.copyto(into, self.frame)
             if int(seq[0]) == s1:
                 return s1
         return -1
