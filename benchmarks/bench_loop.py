@@ -219,35 +219,73 @@ def publication_delay(src_ns: np.ndarray, log: np.ndarray) -> tuple[np.ndarray, 
     return found, published[i[found]] - src_ns[found]
 
 
-def transport_cost(tx_per_cycle: float, rx_per_cycle: float, cycles: int = 3000) -> np.ndarray:
-    """What python-can's udp_multicast alone costs the core per cycle, in this namespace: the
-    driver's sends and a drain of everything it receives (its own frames come back on loopback,
-    and the node's), on two fresh buses, with nothing else running. ns per cycle."""
-    import can
+NODE = r"""
+import sys, time
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+import can
+from sim_bus.valve_node import ValveNode
+bus = can.Bus(interface="udp_multicast", channel=sys.argv[2])
+node = ValveNode(bus, n_chambers=int(sys.argv[3]))
+p = np.full(node.n_chambers, 0.3)
+t_end = time.monotonic() + float(sys.argv[4])
+print("ready", flush=True)
+while time.monotonic() < t_end:  # the plant's node without its arm: 1 kHz steps
+    now = time.monotonic_ns()
+    node.step(now)
+    node.send_feedback(p, now)
+    time.sleep(0.001)
+bus.shutdown()
+"""
 
-    daemon_bus = can.Bus(interface="udp_multicast", channel=GROUP)
-    node_bus = can.Bus(interface="udp_multicast", channel=GROUP)
+DRIVER = r"""
+import json, sys, time
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from drivers.valve_driver import ValveBusConfig, ValveDriver
+from softarmd.daemon.rt import DeadlineSleeper, apply_realtime
+group, n, rate, cycles = sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5])
+cpu, fifo, out = int(sys.argv[6]), sys.argv[7] == "1", sys.argv[8]
+drv = ValveDriver(ValveBusConfig(interface="udp_multicast", channel=group, n_chambers=n))
+apply_realtime(sched_fifo=fifo, priority=80, cpu=cpu, mlockall=fifo)
+p = np.full(n, 0.3)
+cost = np.zeros(cycles, dtype=np.int64)
+period = int(1e9 / rate)
+s = DeadlineSleeper()
+deadline = time.monotonic_ns() + period
+for i in range(cycles):
+    s.sleep_until(deadline)
+    now = time.monotonic_ns()
+    t0 = time.perf_counter_ns()
+    drv.poll(now)
+    drv.write(p)
+    cost[i] = time.perf_counter_ns() - t0
+    deadline += period
+np.save(out, cost)
+c = drv.counters
+print(json.dumps({"tx": c["tx_ok"] / cycles, "rx": c["rx_frames"] / cycles}))
+drv.close()
+"""
+
+
+def transport_cost(rate_hz: float, cpu: int, fifo: bool, tmp: Path, n_chambers: int = 6,
+                   cycles: int = 5000) -> tuple[np.ndarray, dict]:
+    """What the core's CAN I/O alone costs per cycle: the ValveDriver's poll and write over
+    python-can's udp_multicast in this namespace, at the loop's rate, CPU and scheduling, with
+    a valve node (no arm) in a process of its own. ns per cycle, and frames per cycle."""
+    out = tmp / "transport.npy"
+    node = subprocess.Popen([sys.executable, "-c", NODE, str(ROOT), GROUP, str(n_chambers),
+                             str(cycles / rate_hz + 30)], stdout=subprocess.PIPE, text=True,
+                            preexec_fn=_off_cpu(cpu))
     try:
-        msg = can.Message(arbitration_id=0x101, data=bytearray(8), is_extended_id=False)
-        own = round(tx_per_cycle)
-        node = round(rx_per_cycle - tx_per_cycle)
-        cost = np.zeros(cycles, dtype=np.int64)
-        for i in range(cycles):
-            for _ in range(node):
-                node_bus.send(msg, timeout=0.0)
-            t0 = time.perf_counter_ns()
-            for _ in range(own):
-                daemon_bus.send(msg, timeout=0.0)
-            for _ in range(256):  # as ValveDriver.poll: until the bus has nothing more
-                if daemon_bus.recv(0.0) is None:
-                    break
-            cost[i] = time.perf_counter_ns() - t0
-            while node_bus.recv(0.0) is not None:  # keep the node's socket from filling up
-                pass
-        return cost
+        node.stdout.readline()  # "ready": its bus is open
+        proc = subprocess.run([sys.executable, "-c", DRIVER, str(ROOT), GROUP, str(n_chambers),
+                               str(rate_hz), str(cycles), str(cpu), "1" if fifo else "0",
+                               str(out)], capture_output=True, text=True, check=True)
     finally:
-        daemon_bus.shutdown()
-        node_bus.shutdown()
+        node.kill()
+        node.wait()
+    return np.load(out), json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def stats_us(ns: np.ndarray) -> str:
@@ -295,6 +333,7 @@ def main() -> int:
         print(f"  bare loop    wake-up {stats_us(bare['wake_ns'])}, missed {bare['missed']}")
         d = daemon_run(a.duration_s, a.rate_hz, a.port, a.fifo, a.plan_every_s, tmp,
                        a.status_flood_hz, a.cpu)
+        transport, frames = transport_cost(a.rate_hz, a.cpu, a.fifo, tmp)  # same load
     finally:
         if hog is not None:
             hog.kill()
@@ -307,10 +346,10 @@ def main() -> int:
           f"({100 * np.median(work) / 1e3 / period_us:.1f} % of the period median, "
           f"{100 * np.percentile(work, 99) / 1e3 / period_us:.1f} % p99)")
     tx, rx = d["tx_frames"] / d["cycles"], d["rx_frames"] / d["cycles"]
-    transport = transport_cost(tx, rx)
-    print(f"  transport    python-can udp_multicast alone, {tx:.1f} sends + {rx:.1f} receives "
-          f"per cycle: {stats_us(transport)}")
-    print(f"  (the daemon's work less the median transport cost: median "
+    print(f"  CAN I/O      the daemon's {tx:.1f} sends + {rx:.1f} receives per cycle; "
+          f"ValveDriver poll + write alone ({frames['tx']:.1f} + {frames['rx']:.1f}, "
+          f"udp_multicast, same rate and CPU): {stats_us(transport)}")
+    print(f"  (the daemon's work less the CAN I/O's median: "
           f"{(np.median(work) - np.median(transport)) / 1e3:.1f} us)")
     if d["e2e_ns"].size:
         pub = d["e2e_pub_ns"]
