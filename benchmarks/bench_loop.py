@@ -16,12 +16,13 @@ while the planner worker plans a new star trajectory every --plan-every-s (what 
 command costs the daemon). The daemon keeps the lab's 50 ms limits (mocap staleness, the
 node's watchdog).
 
-The bare loop is the same DeadlineSleeper at the same rate doing nothing, in a process of its
+The bare loop is the same wait (loop.idle's) at the same rate doing nothing, in a process of its
 own, measured right before the daemon. `--load` keeps one core busy with an unrelated process
 (a Python busy loop) during both; `--fifo` runs both loops (and the plant, below them) as
 SCHED_FIFO where permitted. `--cpu N` gives CPU N to the core (`loop.cpu`) and to the bare
 loop, and keeps the plant, the companion (the daemon does, for `loop.cpu`) and the load off it:
-a lab host's isolated CPU (isolcpus), on a host this small.
+a lab host's isolated CPU (isolcpus), on a host this small. `--idle poll` (with `--cpu`) sets
+`loop.idle = "poll"` and makes the bare loop and the CAN I/O replay wait the same way.
 
 Targets (issue 9): wake-up p99 <= 1.5x the bare loop's; overruns <= 2x the bare loop's missed
 + 10; cycle work median <= 50 us, p99 <= 200 us; mocap publication -> CAN frame p99 <= one
@@ -70,14 +71,14 @@ BARE = r"""
 import json, os, sys, time
 import numpy as np
 sys.path.insert(0, sys.argv[4])
-from softarmd.daemon.rt import DeadlineSleeper, apply_realtime
+from softarmd.daemon.rt import apply_realtime, make_sleeper
 dur, rate, fifo = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3] == "1"
 notes = apply_realtime(sched_fifo=fifo, priority=80, cpu=int(sys.argv[6]), mlockall=fifo)
 period = int(1e9 / rate)
 n = int(dur * rate)
 wake = np.zeros(n, dtype=np.int64)
 missed = 0
-s = DeadlineSleeper()
+s = make_sleeper(sys.argv[7], period)
 deadline = time.monotonic_ns() + period
 for i in range(n):
     s.sleep_until(deadline)
@@ -93,10 +94,11 @@ print(json.dumps({"missed": int(missed), "notes": notes}))
 """
 
 
-def bare_loop(duration_s: float, rate_hz: float, fifo: bool, tmp: Path, cpu: int) -> dict:
+def bare_loop(duration_s: float, rate_hz: float, fifo: bool, tmp: Path, cpu: int,
+              idle: str) -> dict:
     out = tmp / "bare.npy"
     proc = subprocess.run([sys.executable, "-c", BARE, str(duration_s), str(rate_hz),
-                           "1" if fifo else "0", str(ROOT), str(out), str(cpu)],
+                           "1" if fifo else "0", str(ROOT), str(out), str(cpu), idle],
                           capture_output=True, text=True, check=True)
     info = json.loads(proc.stdout.strip().splitlines()[-1])
     return {"wake_ns": np.load(out), "missed": info["missed"], "notes": info["notes"]}
@@ -116,7 +118,7 @@ def _off_cpu(cpu: int):
 
 
 def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_every_s: float,
-               tmp: Path, flood_hz: float = 0.0, cpu: int = -1) -> dict:
+               tmp: Path, flood_hz: float = 0.0, cpu: int = -1, idle: str = "sleep") -> dict:
     from softarmd.daemon.config import DaemonConfig
     from softarmd.daemon.daemon import Daemon
     from softarmd.daemon.faults import fault_names
@@ -127,7 +129,7 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
     rec = tmp / "recording"
     cfg = DaemonConfig.default()
     cfg = replace(cfg, loop=replace(cfg.loop, rate_hz=rate_hz, sched_fifo=fifo, mlockall=fifo,
-                                    cpu=cpu),
+                                    cpu=cpu, idle=idle),
                   can=replace(cfg.can, interface="udp_multicast", channel=GROUP),
                   zenoh=replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{port}",), connect=()),
                   recording=replace(cfg.recording, directory=rec))
@@ -243,15 +245,15 @@ import json, sys, time
 import numpy as np
 sys.path.insert(0, sys.argv[1])
 from drivers.valve_driver import ValveBusConfig, ValveDriver
-from softarmd.daemon.rt import DeadlineSleeper, apply_realtime
+from softarmd.daemon.rt import apply_realtime, make_sleeper
 group, n, rate, cycles = sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5])
-cpu, fifo, out = int(sys.argv[6]), sys.argv[7] == "1", sys.argv[8]
+cpu, fifo, out, idle = int(sys.argv[6]), sys.argv[7] == "1", sys.argv[8], sys.argv[9]
 drv = ValveDriver(ValveBusConfig(interface="udp_multicast", channel=group, n_chambers=n))
 apply_realtime(sched_fifo=fifo, priority=80, cpu=cpu, mlockall=fifo)
 p = np.full(n, 0.3)
 cost = np.zeros(cycles, dtype=np.int64)
 period = int(1e9 / rate)
-s = DeadlineSleeper()
+s = make_sleeper(idle, period)
 deadline = time.monotonic_ns() + period
 for i in range(cycles):
     s.sleep_until(deadline)
@@ -268,8 +270,8 @@ drv.close()
 """
 
 
-def transport_cost(rate_hz: float, cpu: int, fifo: bool, tmp: Path, n_chambers: int = 6,
-                   cycles: int = 5000) -> tuple[np.ndarray, dict]:
+def transport_cost(rate_hz: float, cpu: int, fifo: bool, idle: str, tmp: Path,
+                   n_chambers: int = 6, cycles: int = 5000) -> tuple[np.ndarray, dict]:
     """What the core's CAN I/O alone costs per cycle: the ValveDriver's poll and write over
     python-can's udp_multicast in this namespace, at the loop's rate, CPU and scheduling, with
     a valve node (no arm) in a process of its own. ns per cycle, and frames per cycle."""
@@ -281,7 +283,7 @@ def transport_cost(rate_hz: float, cpu: int, fifo: bool, tmp: Path, n_chambers: 
         node.stdout.readline()  # "ready": its bus is open
         proc = subprocess.run([sys.executable, "-c", DRIVER, str(ROOT), GROUP, str(n_chambers),
                                str(rate_hz), str(cycles), str(cpu), "1" if fifo else "0",
-                               str(out)], capture_output=True, text=True, check=True)
+                               str(out), idle], capture_output=True, text=True, check=True)
     finally:
         node.kill()
         node.wait()
@@ -313,7 +315,11 @@ def main() -> int:
                     help="the core's CPU (loop.cpu; the bare loop's too), with the plant, the "
                          "companion and the --load process kept off it, as isolcpus keeps a "
                          "lab host's other work off the loop's CPU (-1: no pinning)")
+    ap.add_argument("--idle", choices=("sleep", "poll"), default="sleep",
+                    help="loop.idle for the core, and the bare loop's wait (poll needs --cpu)")
     a = ap.parse_args()
+    if a.idle == "poll" and a.cpu < 0:
+        ap.error("--idle poll needs --cpu (the core polls up to 3/4 of its CPU)")
     if not _in_private_netns():
         return _reexec_in_netns()
     period_us = 1e6 / a.rate_hz
@@ -329,11 +335,12 @@ def main() -> int:
         if a.cpu >= 0:
             print(f"  the core and the bare loop on CPU {a.cpu}; the plant, the companion and "
                   "the load kept off it")
-        bare = bare_loop(a.bare_duration_s or a.duration_s, a.rate_hz, a.fifo, tmp, a.cpu)
+        bare = bare_loop(a.bare_duration_s or a.duration_s, a.rate_hz, a.fifo, tmp, a.cpu,
+                         a.idle)
         print(f"  bare loop    wake-up {stats_us(bare['wake_ns'])}, missed {bare['missed']}")
         d = daemon_run(a.duration_s, a.rate_hz, a.port, a.fifo, a.plan_every_s, tmp,
-                       a.status_flood_hz, a.cpu)
-        transport, frames = transport_cost(a.rate_hz, a.cpu, a.fifo, tmp)  # same load
+                       a.status_flood_hz, a.cpu, a.idle)
+        transport, frames = transport_cost(a.rate_hz, a.cpu, a.fifo, a.idle, tmp)  # same load
     finally:
         if hog is not None:
             hog.kill()

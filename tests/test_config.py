@@ -316,6 +316,9 @@ def test_segment_errors_name_the_segment(segments: list[Any], expected: str) -> 
      "limits.pressure_tracking_tolerance_bar: must be < limits.pressure_max_bar (0.3)"),
     ({"zenoh": {"mode": "client"}}, "zenoh.connect: mode 'client' needs at least one endpoint"),
     ({"zenoh": {"listen": []}}, "zenoh.listen: zenoh.connect is empty too"),
+    ({"loop": {"idle": "poll"}, "can": {"interface": "socketcan"}},
+     "loop.idle: 'poll' needs loop.cpu"),
+    ({"loop": {"idle": "poll", "cpu": 1}}, "loop.idle: 'poll' needs the core in a process"),
 ])
 def test_cross_field_rules(data: dict[str, Any], expected: str) -> None:
     errors = errors_of(data)
@@ -763,3 +766,10 @@ def test_arbitrary_toml_text_parses_or_raises_config_error(text: str) -> None:
         parse_toml(text)
     except ConfigError as e:
         assert e.errors
+
+
+def test_poll_idle_is_accepted_with_a_cpu_and_a_core_process() -> None:
+    cfg = parse_config({"loop": {"idle": "poll", "cpu": 1}, "can": {"interface": "socketcan"}})
+    assert cfg.loop.idle == "poll" and cfg.loop.cpu == 1
+    assert errors_of({"loop": {"idle": "spin"}}) == (
+        "loop.idle: must be one of 'sleep', 'poll', got 'spin'",)

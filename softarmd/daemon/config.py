@@ -379,6 +379,7 @@ class LoopConfig(Table):
     sched_fifo: Flag = False
     priority: _count(1, 99, "SCHED_FIFO priorities are 1..99") = 80
     cpu: _count(-1, 4095, "-1 means no pinning") = -1
+    idle: one_of(("sleep", "poll")) = "sleep"
     mlockall: Flag = False
     freeze_gc: Flag = True
     max_consecutive_overruns: _count(1, 1_000_000) = 10
@@ -549,6 +550,14 @@ class DaemonConfig(Table):
         if self.telemetry.rate_hz > loop.rate_hz:
             yield "telemetry.rate_hz", (f"must be <= loop.rate_hz ({_fmt(loop.rate_hz)}), got "
                                         f"{_fmt(self.telemetry.rate_hz)}")
+        if loop.idle == "poll":
+            if loop.cpu < 0:
+                yield "loop.idle", ("'poll' needs loop.cpu: the core polls up to 3/4 of its CPU, "
+                                    "which must be one of its own")
+            if self.can.interface == "virtual":
+                yield "loop.idle", ("'poll' needs the core in a process of its own; with "
+                                    "can.interface 'virtual' it is a thread of the daemon and "
+                                    "would hold the daemon's interpreter")
         yield from self.zenoh.endpoint_problems()
 
     @classmethod

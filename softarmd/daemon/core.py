@@ -40,7 +40,7 @@ from softarmd.daemon.config import DaemonConfig
 from softarmd.daemon.faults import Fault
 from softarmd.daemon.loop import CONTROLLER_CODES, E2E_RING, ControlLoop
 from softarmd.daemon.ops import Envelope, apply_envelope
-from softarmd.daemon.rt import apply_realtime
+from softarmd.daemon.rt import apply_realtime, make_sleeper
 from softarmd.daemon.shm import (
     Layout,
     MsgRing,
@@ -466,7 +466,7 @@ def core_main(cfg: DaemonConfig, conn, in_thread: bool = False, can_bus=None) ->
             if not in_thread:  # in a thread, the companion's telemetry thread collects
                 loop.gc_every = max(1, int(GC_EVERY_S * lc.rate_hz))
         try:
-            loop.run(stop)
+            loop.run(stop, make_sleeper(lc.idle, loop.period_ns))
         finally:
             if lc.freeze_gc:
                 gc.enable()

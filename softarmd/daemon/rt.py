@@ -50,6 +50,34 @@ class DeadlineSleeper:
             pass
 
 
+POLL_SLEEP_FRACTION = 4  # a polling core sleeps the last 1/4 of each period
+
+
+class PollingSleeper(DeadlineSleeper):
+    """`loop.idle = "poll"`: polls the clock until a quarter period before the deadline, then
+    sleeps to it. The CPU never goes idle for long between cycles, so the core's code and data
+    stay in its caches (a cycle after a whole period's sleep costs about twice the work on the
+    virtual machines measured, docs/realtime.md). Its SCHED_FIFO time stays at 3/4 of the CPU
+    at most, below the kernel's real-time throttle (sched_rt_runtime_us, 95 %), which would
+    otherwise stop it for 50 ms. For a CPU of the core's own only (loop.cpu)."""
+
+    def __init__(self, period_ns: int) -> None:
+        super().__init__()
+        self.margin_ns = period_ns // POLL_SLEEP_FRACTION
+
+    def sleep_until(self, deadline_ns: int) -> None:
+        end = deadline_ns - self.margin_ns
+        clock = time.monotonic_ns
+        while clock() < end:
+            pass
+        super().sleep_until(deadline_ns)
+
+
+def make_sleeper(idle: str, period_ns: int) -> DeadlineSleeper:
+    """The loop's wait between cycles for `loop.idle` ("sleep" or "poll")."""
+    return PollingSleeper(period_ns) if idle == "poll" else DeadlineSleeper()
+
+
 def apply_realtime(*, sched_fifo: bool, priority: int, cpu: int, mlockall: bool) -> list[str]:
     """Apply the configured real-time settings to the calling thread; returns notes."""
     notes = []
