@@ -489,21 +489,22 @@ class VirtualPlant:
             self._sched_i += 1
         if self._error_hz or self._unknown_hz:
             self._emit_noise()
-        # Mocap first: a capture at t_ns sees the arm as it is at t_ns (where the last step
-        # left it) and a frame goes out as soon as its latency has passed, not after this
-        # tick's step, which integrates the interval that follows.
+        # A capture at t_ns sees the arm as it is at t_ns, where the last step left it (not
+        # after this tick's step, which integrates the interval that follows).
         mocap = self._mocap
         if mocap.due(t_ns):
             self._captures += 1
             mocap.capture(t_ns, self._frames)
-        for frame in mocap.deliver(t_ns):
-            self._publish(frame)
         node = self._node
         node.step(t_ns)
         p = self._valves.step(node.setpoints_bar)
         self._plant.step(p, self.step_s)
         frames = self._frames = self._plant.frames_base()
         node.send_feedback(p, t_ns)
+        # Published last, right before this thread sleeps: its Zenoh and CAN threads run at
+        # its priority and send only once it does (the publication log has the instant).
+        for frame in mocap.deliver(t_ns):
+            self._publish(frame)
         self._ticks += 1
         rx = node.counters["rx_frames"]
         if rx != self._last_rx:
