@@ -207,7 +207,7 @@ class VirtualPlant:
         self._published = 0
         # Per published frame: its source stamp and the wall clock it was handed to the
         # publisher at (the daemon's end-to-end latency counts from there): the last ones.
-        self.publications = np.zeros((PUBLICATIONS_KEPT, 2), dtype=np.int64)
+        self._publications = np.zeros((PUBLICATIONS_KEPT, 2), dtype=np.int64)
         self._suppressed = 0
         self._publish_errors = 0
         self._noise_sent = 0
@@ -533,7 +533,7 @@ class VirtualPlant:
             return
         # The capture instant on the wall clock: now, minus how long ago (monotonic) it was.
         t_wall_ns = time.time_ns() - (time.monotonic_ns() - frame.t_capture_ns)
-        row = self.publications[self._published % PUBLICATIONS_KEPT]
+        row = self._publications[self._published % PUBLICATIONS_KEPT]
         row[0], row[1] = t_wall_ns, time.time_ns()
         try:
             self._publisher.publish(frame.positions, frame.quats_wxyz, t_wall_ns,
@@ -622,9 +622,9 @@ class VirtualPlant:
         clock (ns) at which it was handed to the publisher."""
         n = self._published
         if n <= PUBLICATIONS_KEPT:
-            return self.publications[:n].copy()
+            return self._publications[:n].copy()
         k = n % PUBLICATIONS_KEPT
-        return np.concatenate((self.publications[k:], self.publications[:k]))
+        return np.concatenate((self._publications[k:], self._publications[:k]))
 
     def stats(self) -> dict[str, Any]:
         """Timing and traffic figures (JSON-ready)."""

@@ -376,6 +376,21 @@ def test_mocap_poses_arrive_at_120_hz_stamped_at_capture_and_decode(make_rig) ->
             (published_at[t_ns] - t_ns, rx - t_ns)
 
 
+def test_the_publication_log_keeps_the_newest_frames_in_order(make_rig, monkeypatch) -> None:
+    import sim_bus.virtual_plant as vp
+
+    monkeypatch.setattr(vp, "PUBLICATIONS_KEPT", 8)  # read when the plant is built
+    r = make_rig(mocap=MocapConfig(dropout_prob=0.0))
+    assert wait_until(lambda: r.plant.stats()["mocap_frames_published"] >= 20)
+    r.plant.stop()
+    log = r.plant.publication_log()
+    assert log.shape == (8, 2)
+    assert np.all(np.diff(log[:, 0]) > 0) and np.all(log[:, 1] >= log[:, 0])
+    newest = max(json.loads(p)["t_ns"] for _, p in r.poses.raw("seg2"))
+    assert wait_until(lambda: max(json.loads(p)["t_ns"] for _, p in r.poses.raw("seg2"))
+                      == log[-1, 0]), (newest, log[-1, 0])
+
+
 def test_mocap_model_drops_frames_at_its_dropout_rate(make_rig) -> None:
     r = make_rig(mocap=MocapConfig(dropout_prob=0.5, seed=7))
     assert wait_until(lambda: r.poses.count("seg2") >= 40)
