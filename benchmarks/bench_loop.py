@@ -67,41 +67,73 @@ def _reexec_in_netns() -> int:
     return subprocess.call(argv)
 
 
-BARE = r"""
-import json, os, sys, time
+LOOP = r"""
+import json, sys, time
 import numpy as np
-sys.path.insert(0, sys.argv[4])
+sys.path.insert(0, sys.argv[1])
 from softarmd.daemon.rt import apply_realtime, make_sleeper
-dur, rate, fifo = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3] == "1"
-notes = apply_realtime(sched_fifo=fifo, priority=80, cpu=int(sys.argv[6]), mlockall=fifo)
+dur, rate, fifo = float(sys.argv[2]), float(sys.argv[3]), sys.argv[4] == "1"
+cpu, idle, out = int(sys.argv[5]), sys.argv[6], sys.argv[7]
+drv = None
+if len(sys.argv) > 8:  # the CAN I/O replay: the driver's poll and write are each cycle's work
+    from drivers.valve_driver import ValveBusConfig, ValveDriver
+    n = int(sys.argv[9])
+    drv = ValveDriver(ValveBusConfig(interface="udp_multicast", channel=sys.argv[8],
+                                     n_chambers=n))
+    p = np.full(n, 0.3)
+notes = apply_realtime(sched_fifo=fifo, priority=80, cpu=cpu, mlockall=fifo)
 period = int(1e9 / rate)
-n = int(dur * rate)
-wake = np.zeros(n, dtype=np.int64)
+n_cycles = int(dur * rate)
+wake = np.zeros(n_cycles, dtype=np.int64)
+work = np.zeros(n_cycles, dtype=np.int64)
 missed = 0
-s = make_sleeper(sys.argv[7], period)
+s = make_sleeper(idle, period)
 deadline = time.monotonic_ns() + period
-for i in range(n):
+for i in range(n_cycles):
     s.sleep_until(deadline)
     now = time.monotonic_ns()
     wake[i] = now - deadline
+    if drv is not None:
+        t0 = time.perf_counter_ns()
+        drv.poll(now)
+        drv.write(p)
+        work[i] = time.perf_counter_ns() - t0
     deadline += period
-    if now > deadline:
-        lost = (now - deadline) // period + 1
+    end = time.monotonic_ns()
+    if end > deadline:
+        lost = (end - deadline) // period + 1
         missed += lost
         deadline += (lost - 1) * period
-np.save(sys.argv[5], wake)
-print(json.dumps({"missed": int(missed), "notes": notes}))
+np.savez(out, wake=wake, work=work)
+info = {"missed": int(missed), "notes": notes}
+if drv is not None:
+    c = drv.counters
+    info.update(tx=c["tx_ok"] / n_cycles, rx=c["rx_frames"] / n_cycles)
+    drv.close()
+print(json.dumps(info))
 """
+
+
+def deadline_loop(duration_s: float, rate_hz: float, fifo: bool, cpu: int, idle: str,
+                  tmp: Path, can: tuple[str, int] | None = None) -> tuple[dict, dict]:
+    """The bare absolute-deadline loop in a process of its own (the daemon's wait, SCHED_FIFO
+    80, CPU `cpu`); with `can` (group, chambers) each cycle's work is the ValveDriver's poll
+    and write. Returns its arrays (wake, work: ns per cycle) and its info (missed, notes, and
+    frames per cycle with `can`)."""
+    out = tmp / "loop.npz"
+    extra = [can[0], str(can[1])] if can is not None else []
+    proc = subprocess.run([sys.executable, "-c", LOOP, str(ROOT), str(duration_s), str(rate_hz),
+                           "1" if fifo else "0", str(cpu), idle, str(out), *extra],
+                          capture_output=True, text=True, check=True)
+    with np.load(out) as z:
+        arrays = {k: z[k] for k in z.files}
+    return arrays, json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def bare_loop(duration_s: float, rate_hz: float, fifo: bool, tmp: Path, cpu: int,
               idle: str) -> dict:
-    out = tmp / "bare.npy"
-    proc = subprocess.run([sys.executable, "-c", BARE, str(duration_s), str(rate_hz),
-                           "1" if fifo else "0", str(ROOT), str(out), str(cpu), idle],
-                          capture_output=True, text=True, check=True)
-    info = json.loads(proc.stdout.strip().splitlines()[-1])
-    return {"wake_ns": np.load(out), "missed": info["missed"], "notes": info["notes"]}
+    arrays, info = deadline_loop(duration_s, rate_hz, fifo, cpu, idle, tmp)
+    return {"wake_ns": arrays["wake"], "missed": info["missed"], "notes": info["notes"]}
 
 
 def _sim_toml() -> str:
@@ -240,54 +272,22 @@ while time.monotonic() < t_end:  # the plant's node without its arm: 1 kHz steps
 bus.shutdown()
 """
 
-DRIVER = r"""
-import json, sys, time
-import numpy as np
-sys.path.insert(0, sys.argv[1])
-from drivers.valve_driver import ValveBusConfig, ValveDriver
-from softarmd.daemon.rt import apply_realtime, make_sleeper
-group, n, rate, cycles = sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5])
-cpu, fifo, out, idle = int(sys.argv[6]), sys.argv[7] == "1", sys.argv[8], sys.argv[9]
-drv = ValveDriver(ValveBusConfig(interface="udp_multicast", channel=group, n_chambers=n))
-apply_realtime(sched_fifo=fifo, priority=80, cpu=cpu, mlockall=fifo)
-p = np.full(n, 0.3)
-cost = np.zeros(cycles, dtype=np.int64)
-period = int(1e9 / rate)
-s = make_sleeper(idle, period)
-deadline = time.monotonic_ns() + period
-for i in range(cycles):
-    s.sleep_until(deadline)
-    now = time.monotonic_ns()
-    t0 = time.perf_counter_ns()
-    drv.poll(now)
-    drv.write(p)
-    cost[i] = time.perf_counter_ns() - t0
-    deadline += period
-np.save(out, cost)
-c = drv.counters
-print(json.dumps({"tx": c["tx_ok"] / cycles, "rx": c["rx_frames"] / cycles}))
-drv.close()
-"""
-
-
 def transport_cost(rate_hz: float, cpu: int, fifo: bool, idle: str, tmp: Path,
                    n_chambers: int = 6, cycles: int = 5000) -> tuple[np.ndarray, dict]:
     """What the core's CAN I/O alone costs per cycle: the ValveDriver's poll and write over
     python-can's udp_multicast in this namespace, at the loop's rate, CPU and scheduling, with
     a valve node (no arm) in a process of its own. ns per cycle, and frames per cycle."""
-    out = tmp / "transport.npy"
     node = subprocess.Popen([sys.executable, "-c", NODE, str(ROOT), GROUP, str(n_chambers),
                              str(cycles / rate_hz + 30)], stdout=subprocess.PIPE, text=True,
                             preexec_fn=_off_cpu(cpu))
     try:
         node.stdout.readline()  # "ready": its bus is open
-        proc = subprocess.run([sys.executable, "-c", DRIVER, str(ROOT), GROUP, str(n_chambers),
-                               str(rate_hz), str(cycles), str(cpu), "1" if fifo else "0",
-                               str(out), idle], capture_output=True, text=True, check=True)
+        arrays, info = deadline_loop(cycles / rate_hz, rate_hz, fifo, cpu, idle, tmp,
+                                     can=(GROUP, n_chambers))
     finally:
         node.kill()
         node.wait()
-    return np.load(out), json.loads(proc.stdout.strip().splitlines()[-1])
+    return arrays["work"], info
 
 
 def stats_us(ns: np.ndarray) -> str:
