@@ -167,28 +167,28 @@ class Seqlock:
     def read_into(self, out: tuple[np.ndarray, ...]) -> int:
         """Copy a consistent frame into `out`; returns its (even) sequence, or -1 when every
         attempt overlapped a write (`out` then holds garbage: the caller must not use it)."""
+        return self._consistent(_copy_fields, out, self.arrays)
+
+    def read_frame(self, into: np.ndarray) -> int:
+        """`read_into` with one copy: `into` is a buffer from `local()`."""
+        return self._consistent(np.copyto, into, self.frame)
+
+    def _consistent(self, copy, dst, src) -> int:
+        """`copy(dst, src)` until it saw the same even sequence before and after."""
         seq = self.seq
         for _ in range(self.retries):
             s1 = int(seq[0])
             if s1 & 1:
                 continue
-            for dst, src in zip(out, self.arrays, strict=True):
-                np.copyto(dst, src)
+            copy(dst, src)
             if int(seq[0]) == s1:
                 return s1
         return -1
 
-    def read_frame(self, into: np.ndarray) -> int:
-        """`read_into` with one copy: `into` is a buffer from `local()`."""
-        seq = self.seq
-        for _ in range(self.retries):
-            s1 = int(seq[0])
-            if s1 & 1:
-                continue
-            np.copyto(into, self.frame)
-            if int(seq[0]) == s1:
-                return s1
-        return -1
+
+def _copy_fields(dst: tuple[np.ndarray, ...], src: tuple[np.ndarray, ...]) -> None:
+    for d, s in zip(dst, src, strict=True):
+        np.copyto(d, s)
 
 
 # -- message ring -------------------------------------------------------------------------------
