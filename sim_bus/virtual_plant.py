@@ -228,7 +228,6 @@ class VirtualPlant:
         self._snap_q, self._snap_dq = np.zeros(nq), np.zeros(nq)
         self._snap_p, self._snap_sp = np.zeros(self.n_chambers), np.zeros(self.n_chambers)
         self._snap_frames = self._plant.frames_base()
-        self._frames = self._snap_frames.copy()  # the arm at the next tick's instant
         self._snap_t_s = 0.0
 
         self._apply_lock = threading.Lock()
@@ -490,16 +489,17 @@ class VirtualPlant:
         if self._error_hz or self._unknown_hz:
             self._emit_noise()
         # A capture at t_ns sees the arm as it is at t_ns, where the last step left it (not
-        # after this tick's step, which integrates the interval that follows).
+        # after this tick's step, which integrates the interval that follows). This thread is
+        # the snapshot's only writer: it reads it without the lock.
         mocap = self._mocap
         if mocap.due(t_ns):
             self._captures += 1
-            mocap.capture(t_ns, self._frames)
+            mocap.capture(t_ns, self._snap_frames)
         node = self._node
         node.step(t_ns)
         p = self._valves.step(node.setpoints_bar)
         self._plant.step(p, self.step_s)
-        frames = self._frames = self._plant.frames_base()
+        frames = self._plant.frames_base()
         node.send_feedback(p, t_ns)
         # Published last, right before this thread sleeps: its Zenoh and CAN threads run at
         # its priority and send only once it does (the publication log has the instant).
