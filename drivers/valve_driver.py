@@ -27,6 +27,7 @@ from drivers.feedback_decoder import (
     pressure,
     pressures_into,
 )
+from drivers.frame_io import ECHO, ERROR, EXTENDED, GARBLED, ODD, TxFrame, frame_io
 from drivers.protocol import (
     CHANNELS_PER_BANK,
     COUNTER_MASK,
@@ -90,14 +91,11 @@ class ValveBusConfig:
 class _TxStream:
     """One setpoint ID: its preallocated frame and alive counter."""
 
-    __slots__ = ("count", "counter", "msg", "seed", "start")
+    __slots__ = ("count", "counter", "frame", "seed", "start")
 
-    def __init__(self, can_id: int, start: int, count: int) -> None:
-        # python-can serialises msg.data inside send() (socketcan packs it, virtual
-        # copies it), so one Message per ID is reused every cycle.
-        self.msg = can.Message(arbitration_id=can_id, is_extended_id=False,
-                               data=bytearray(FRAME_DLC))
-        self.seed = data_id_seed(can_id)
+    def __init__(self, frame: TxFrame, start: int, count: int) -> None:
+        self.frame = frame  # the encoder writes frame.data in place
+        self.seed = data_id_seed(frame.can_id)
         self.start = start
         self.count = count
         self.counter = 0  # value the next frame carries; advanced only when sent
@@ -155,20 +153,16 @@ class ValveDriver:
         self._n = cfg.n_chambers
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
         self.last_error: BaseException | None = None
-
-        self._banks = [
-            _TxStream(can_id, b * CHANNELS_PER_BANK,
-                      min(CHANNELS_PER_BANK, cfg.n_chambers - b * CHANNELS_PER_BANK))
-            for b, can_id in enumerate(self.ids.setpoint)
-        ]
-        self._gripper = _TxStream(self.ids.gripper_setpoint, 0, 1)
-        self._tx = (*self._banks, self._gripper)
-        self._tx_ids = frozenset(s.msg.arbitration_id for s in self._tx)
+        # (first channel, channels) of each bank
+        spans = [(b * CHANNELS_PER_BANK, min(CHANNELS_PER_BANK,
+                                             cfg.n_chambers - b * CHANNELS_PER_BANK))
+                 for b in range(len(self.ids.setpoint))]
         self._gripper_value = [0.0]
 
         self._rx: dict[int, _RxStream] = {
-            can_id: _RxStream(_FEEDBACK, can_id, b, s.start, s.count)
-            for b, (can_id, s) in enumerate(zip(self.ids.feedback, self._banks, strict=True))
+            can_id: _RxStream(_FEEDBACK, can_id, b, start, count)
+            for b, (can_id, (start, count)) in enumerate(zip(self.ids.feedback, spans,
+                                                             strict=True))
         }
         self._rx[self.ids.gripper_feedback] = _RxStream(_GRIPPER_FEEDBACK,
                                                         self.ids.gripper_feedback)
@@ -177,7 +171,7 @@ class ValveDriver:
         self.measured_bar = np.full(cfg.n_chambers, np.nan)
         self.measured_gripper_bar = math.nan
         self.node_reports_vented = True  # Vented flag of the latest feedback frame
-        self._feedback_ns = [-1] * len(self._banks)
+        self._feedback_ns = [-1] * len(spans)
         self._heartbeat_ns = -1
         self._status: StatusFields | None = None
 
@@ -186,6 +180,13 @@ class ValveDriver:
             bus = open_bus(cfg.interface, cfg.channel, cfg.bitrate)
         self._bus = bus
         self._closed = False
+        self._io = io = frame_io(bus)
+        self.frame_io = io.kind  # how frames meet this bus (drivers/frame_io.py)
+        self._banks = [_TxStream(io.tx_frame(can_id), start, count)
+                       for can_id, (start, count) in zip(self.ids.setpoint, spans, strict=True)]
+        self._gripper = _TxStream(io.tx_frame(self.ids.gripper_setpoint), 0, 1)
+        self._tx = (*self._banks, self._gripper)
+        self._tx_ids = frozenset(s.frame.can_id for s in self._tx)
 
     # ---- transmit -------------------------------------------------------------------
 
@@ -214,9 +215,10 @@ class ValveDriver:
         try:
             # Encode every frame before sending any, so bad input sends nothing.
             for s in self._banks:
-                enc.encode_into(s.msg.data, values, s.start, s.count, s.counter, False, s.seed)
+                enc.encode_into(s.frame.data, values, s.start, s.count, s.counter, False,
+                                s.seed)
             g = self._gripper
-            enc.encode_into(g.msg.data, self._gripper_value, 0, 1, g.counter, False, g.seed)
+            enc.encode_into(g.frame.data, self._gripper_value, 0, 1, g.counter, False, g.seed)
         except TypeError:
             raise ValueError(
                 f"setpoints must be real numbers, got pressures_bar={values!r}, "
@@ -229,12 +231,12 @@ class ValveDriver:
         """Ask the node to vent everything now (VentRequest frames, all values 0)."""
         enc = self._encoder
         for s in self._tx:
-            enc.encode_into(s.msg.data, (), 0, 0, s.counter, True, s.seed)
+            enc.encode_into(s.frame.data, (), 0, 0, s.counter, True, s.seed)
             self._send(s)
 
     def _send(self, s: _TxStream) -> None:
         try:
-            self._bus.send(s.msg, timeout=0.0)  # never block the control cycle
+            self._io.send(s.frame)  # never blocks the control cycle
         except Exception as exc:  # any interface's failure is counted, never fatal
             self.counters[tx_failure_counter(exc)] += 1
             self.last_error = exc
@@ -246,40 +248,45 @@ class ValveDriver:
 
     def poll(self, now_ns: int) -> None:
         """Drain received frames without blocking; `now_ns` stamps what arrived."""
-        bus = self._bus
+        recv = self._io.recv
         rx = self._rx
         counters = self.counters
         for _ in range(MAX_FRAMES_PER_POLL):
             try:
-                msg = bus.recv(0.0)
+                got = recv()
             except Exception as exc:  # a dead interface must not stop the control loop
                 counters["rx_errors"] += 1
                 self.last_error = exc
                 return
-            if msg is None:
+            if got is None:
                 return
+            can_id, flags, data = got
+            if flags & ECHO:
+                continue
             counters["rx_frames"] += 1
             try:
-                self._handle(msg, rx, counters, now_ns)
+                self._handle(can_id, flags, data, rx, counters, now_ns)
             except Exception as exc:  # a frame python-can built oddly: count, go on
                 counters["malformed_frames"] += 1
                 self.last_error = exc
         counters["rx_backlog"] += 1
 
-    def _handle(self, msg: can.Message, rx: dict[int, _RxStream], counters: dict[str, int],
-                now_ns: int) -> None:
-        if msg.is_error_frame:
-            count_error_frame(counters, msg.arbitration_id)
+    def _handle(self, can_id: int, flags: int, data: bytes | bytearray,
+                rx: dict[int, _RxStream], counters: dict[str, int], now_ns: int) -> None:
+        if flags & ERROR:
+            count_error_frame(counters, can_id)
             return
-        stream = None if msg.is_extended_id else rx.get(msg.arbitration_id)
+        if flags & GARBLED:
+            counters["malformed_frames"] += 1
+            return
+        stream = None if flags & EXTENDED else rx.get(can_id)
         if stream is None:
-            if not msg.is_extended_id and msg.arbitration_id in self._tx_ids:
+            if not flags & EXTENDED and can_id in self._tx_ids:
                 counters["foreign_setpoints"] += 1
             else:
                 counters["unknown_frames"] += 1
             return
-        data = msg.data
-        if msg.is_remote_frame or msg.is_fd or msg.dlc != FRAME_DLC or len(data) != FRAME_DLC:
+        if flags & ODD or len(data) != FRAME_DLC:
             counters["malformed_frames"] += 1
             return
         if not crc_ok(data, stream.seed):

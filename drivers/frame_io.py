@@ -1,0 +1,223 @@
+"""The valve driver's frames on the bus, every cycle, with nothing built per frame.
+
+python-can opens, configures and closes every bus (interface names, the network-namespace
+check, socket options). Its per-frame `Message` API is another matter on the real-time path:
+building, packing and logging a `Message` per frame, and a `select` before every send and
+receive, cost more than the rest of a control cycle on a small host (benchmarks/bench_can.py
+prints both). So for the two interfaces this project runs on, the driver then reads and writes
+python-can's own socket with frames laid out once:
+
+- socketcan: `struct can_frame` (16 bytes, <linux/can.h>), laid out as python-can builds it;
+- udp_multicast: python-can's msgpack record of the frame, packed once by python-can itself,
+  of which only the 8 data bytes change. Its timestamp field, which python-can's receivers
+  replace with their own receive time, carries a tag of this driver, so the echo of its own
+  frames (udp_multicast loops every datagram back to its sender) is dropped, as SocketCAN
+  never delivers them.
+
+Every other interface (python-can's in-process `virtual`, vendor drivers) goes through
+`bus.send` / `bus.recv` (`MessageIO`). All three give the driver the same per received frame:
+(can_id, flags, data); sends raise what the socket or python-can raises, for the driver to
+count.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import struct
+
+import can
+import msgpack
+
+FRAME_BYTES = 8  # the protocol's frames are classic CAN, 8 data bytes
+
+# Flags of a received frame.
+EXTENDED = 1  # 29-bit identifier
+ERROR = 2  # an error frame: can_id holds the error class bits
+ODD = 4  # remote, CAN FD, or a DLC that is not its data length
+GARBLED = 8  # not a CAN frame at all (an undecodable datagram)
+ECHO = 16  # this driver's own frame, back from a bus that loops frames to their sender
+
+# <linux/can.h>
+CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
+CAN_EFF_MASK = 0x1FFFFFFF
+CAN_MTU, CANFD_MTU = 16, 72
+_HEADER = struct.Struct("=IBB1xB")  # can_id, len, flags, len8_dlc; data at offset 8
+
+_NOTHING = (0, GARBLED, b"")
+_ECHO = (0, ECHO, b"")
+
+
+class TxFrame:
+    """One outgoing frame's buffer: the encoder writes `data` (8 bytes) in place."""
+
+    __slots__ = ("buf", "can_id", "data", "msg")
+
+    def __init__(self, can_id: int, buf: bytearray, data, msg: can.Message | None = None):
+        self.can_id = can_id
+        self.buf = buf  # what goes on the wire (MessageIO: msg.data)
+        self.data = data
+        self.msg = msg
+
+
+class MessageIO:
+    """python-can's own send/recv: any interface."""
+
+    kind = "python-can"
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+
+    def tx_frame(self, can_id: int) -> TxFrame:
+        # python-can serialises msg.data inside send() (socketcan packs it, virtual copies
+        # it), so one Message per ID is reused every cycle.
+        msg = can.Message(arbitration_id=can_id, is_extended_id=False,
+                          data=bytearray(FRAME_BYTES))
+        return TxFrame(can_id, msg.data, msg.data, msg)
+
+    def send(self, f: TxFrame) -> None:
+        self.bus.send(f.msg, timeout=0.0)  # never block the control cycle
+
+    def recv(self) -> tuple[int, int, bytes | bytearray] | None:
+        msg = self.bus.recv(0.0)
+        if msg is None:
+            return None
+        data = msg.data
+        if msg.is_error_frame:
+            return msg.arbitration_id, ERROR, data
+        flags = EXTENDED if msg.is_extended_id else 0
+        if msg.is_remote_frame or msg.is_fd or msg.dlc != len(data):
+            flags |= ODD
+        return msg.arbitration_id, flags, data
+
+
+class SocketcanIO:
+    """A bound raw CAN socket (python-can's SocketcanBus.socket)."""
+
+    kind = "socketcan raw"
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        self._rx = bytearray(CANFD_MTU)
+        self._view = memoryview(self._rx)
+        self._dontwait = socket.MSG_DONTWAIT
+
+    def tx_frame(self, can_id: int) -> TxFrame:
+        buf = bytearray(_HEADER.pack(can_id, FRAME_BYTES, 0, FRAME_BYTES) + bytes(FRAME_BYTES))
+        return TxFrame(can_id, buf, memoryview(buf)[8:16])
+
+    def send(self, f: TxFrame) -> None:
+        if self.sock.send(f.buf, self._dontwait) != CAN_MTU:
+            raise can.CanOperationError("Transmit buffer full")
+
+    def recv(self) -> tuple[int, int, bytes] | None:
+        try:
+            n = self.sock.recv_into(self._rx, CANFD_MTU, self._dontwait)
+        except BlockingIOError:
+            return None
+        return parse_can_frame(self._view[:n])
+
+
+def parse_can_frame(frame) -> tuple[int, int, bytes]:
+    """(can_id, flags, data) of a raw `struct can_frame` / `canfd_frame`, as python-can reads
+    one (can.interfaces.socketcan.dissect_can_frame)."""
+    n = len(frame)
+    if n != CAN_MTU and n != CANFD_MTU:
+        return _NOTHING
+    raw_id, data_len, _, len8_dlc = _HEADER.unpack_from(frame)
+    can_id = raw_id & CAN_EFF_MASK
+    data = bytes(frame[8:8 + min(data_len, n - 8)])
+    if raw_id & CAN_ERR_FLAG:
+        return can_id, ERROR, data
+    flags = EXTENDED if raw_id & CAN_EFF_FLAG else 0
+    if raw_id & CAN_RTR_FLAG or n == CANFD_MTU or (data_len == 8 and len8_dlc > 8) \
+            or data_len > 8:
+        flags |= ODD
+    return can_id, flags, data
+
+
+class UdpMulticastIO:
+    """python-can's udp_multicast socket, with python-can's msgpack frame records."""
+
+    kind = "udp_multicast raw"
+
+    def __init__(self, sock: socket.socket, destination: tuple, max_bytes: int = 4096) -> None:
+        self.sock = sock
+        self.destination = destination
+        self._rx = bytearray(max_bytes)
+        self._view = memoryview(self._rx)
+        self._dontwait = socket.MSG_DONTWAIT
+        # The tag in our records' timestamp: a finite double no other driver picks.
+        self.tag = float(int.from_bytes(os.urandom(6), "little") | 1) + os.getpid() * 2.0**-20
+        self._tag_bytes = b"\xcb" + struct.pack(">d", self.tag)
+        self._echo: dict[int, int] = {}  # record length -> offset of the tag in it
+        self._unpack = msgpack.unpackb
+
+    def tx_frame(self, can_id: int) -> TxFrame:
+        from can.interfaces.udp_multicast.utils import pack_message
+
+        mark = bytes(range(0xA0, 0xA0 + FRAME_BYTES))  # found once in the packed record
+        record = bytearray(pack_message(can.Message(
+            timestamp=self.tag, arbitration_id=can_id, is_extended_id=False, data=mark)))
+        at = record.find(b"\xc4\x08" + mark) + 2  # msgpack bin 8 of length 8
+        tag_at = record.find(self._tag_bytes)
+        if at < 2 or tag_at < 0 or record.count(mark) != 1:
+            raise ValueError("python-can's udp_multicast record layout is not the one expected")
+        record[at:at + FRAME_BYTES] = bytes(FRAME_BYTES)
+        self._echo[len(record)] = tag_at
+        return TxFrame(can_id, record, memoryview(record)[at:at + FRAME_BYTES])
+
+    def send(self, f: TxFrame) -> None:
+        self.sock.sendto(f.buf, self._dontwait, self.destination)
+
+    def recv(self) -> tuple[int, int, bytes] | None:
+        try:
+            n = self.sock.recv_into(self._rx, 0, self._dontwait)
+        except BlockingIOError:
+            return None
+        at = self._echo.get(n)
+        if at is not None and self._view[at:at + 9] == self._tag_bytes:
+            return _ECHO  # our own frame back: skipped, as SocketCAN never delivers it
+        return self.parse(self._view[:n])
+
+    def parse(self, record) -> tuple[int, int, bytes]:
+        """(can_id, flags, data) of one python-can udp_multicast record."""
+        try:
+            d = self._unpack(record, raw=False)
+            can_id, data, dlc = d["arbitration_id"], d["data"], d["dlc"]
+            if type(can_id) is not int or type(data) is not bytes or type(dlc) is not int:
+                return _NOTHING
+            if d["is_error_frame"]:
+                return can_id, ERROR, data
+            flags = EXTENDED if d["is_extended_id"] else 0
+            if d["is_remote_frame"] or d["is_fd"] or dlc != len(data):
+                flags |= ODD
+            return can_id, flags, data
+        except Exception:  # not a record python-can wrote: hostile or garbled
+            return _NOTHING
+
+
+def frame_io(bus: can.BusABC) -> MessageIO | SocketcanIO | UdpMulticastIO:
+    """The cheapest way to this bus's frames that keeps python-can's semantics."""
+    try:
+        from can.interfaces.socketcan import SocketcanBus
+
+        if isinstance(bus, SocketcanBus) and bus.channel \
+                and bus.protocol != can.CanProtocol.CAN_FD:
+            return SocketcanIO(bus.socket)
+    except ImportError:  # not Linux
+        pass
+    from can.interfaces.udp_multicast import UdpMulticastBus
+
+    if isinstance(bus, UdpMulticastBus):  # FD or not: each record says what it carries
+        mc = getattr(bus, "_multicast", None)
+        sock = getattr(mc, "_socket", None)
+        dest = getattr(mc, "_send_destination", None)
+        if isinstance(sock, socket.socket) and isinstance(dest, tuple):
+            io = UdpMulticastIO(sock, dest)
+            try:
+                io.tx_frame(0)  # python-can's record still has the layout expected
+            except ValueError:
+                return MessageIO(bus)
+            return io
+    return MessageIO(bus)
