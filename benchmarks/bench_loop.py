@@ -7,7 +7,8 @@ plant as a separate process (`python -m sim_bus.main`), CAN between them on pyth
 `udp_multicast` inside a private network namespace this benchmark makes for itself
 (`unshare -n`, or `-rn` without root: loopback up, multicast on `lo` only; it re-executes
 itself there), Zenoh on loopback. The plant's mocap has no modelled latency; it logs when it
-hands each frame to its publisher (`--publication-log`), and the end-to-end latency is counted from
+hands each frame to its publisher (`--publication-log`; each capture is one sample on
+mocap/frame unless `--mocap-wire bodies`), and the end-to-end latency is counted from
 there to the CAN frame that answers it (joined on the frame's source stamp, which the core
 keeps per answered frame). The time from the capture stamp is printed too: it adds the
 plant's own wake-up and capture. The daemon
@@ -136,9 +137,9 @@ def bare_loop(duration_s: float, rate_hz: float, fifo: bool, tmp: Path, cpu: int
     return {"wake_ns": arrays["wake"], "missed": info["missed"], "notes": info["notes"]}
 
 
-def _sim_toml() -> str:
+def _sim_toml(mocap_wire: str) -> str:
     return ("[node]\nwatchdog_s = 0.05\n\n[timing]\nstep_s = 0.001\n\n"
-            "[mocap]\nlatency_s = 0.0\nseed = 1\n")
+            f"[mocap]\nlatency_s = 0.0\nseed = 1\nwire = \"{mocap_wire}\"\n")
 
 
 def _off_cpu(cpu: int):
@@ -150,7 +151,8 @@ def _off_cpu(cpu: int):
 
 
 def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_every_s: float,
-               tmp: Path, flood_hz: float = 0.0, cpu: int = -1, idle: str = "sleep") -> dict:
+               tmp: Path, flood_hz: float = 0.0, cpu: int = -1, idle: str = "sleep",
+               mocap_wire: str = "frame") -> dict:
     from softarmd.daemon.config import DaemonConfig
     from softarmd.daemon.daemon import Daemon
     from softarmd.daemon.faults import fault_names
@@ -167,7 +169,7 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
                   recording=replace(cfg.recording, directory=rec))
     cfg_path, sim_path = tmp / "softarm.toml", tmp / "sim.toml"
     cfg_path.write_text(cfg.to_toml())
-    sim_path.write_text(_sim_toml())
+    sim_path.write_text(_sim_toml(mocap_wire))
     pub_log = tmp / "publications.npy"
     plant_argv = [sys.executable, "-m", "sim_bus.main", "--config", str(cfg_path),
                   "--sim-config", str(sim_path), "--can", f"udp_multicast:{GROUP}",
@@ -317,6 +319,9 @@ def main() -> int:
                          "lab host's other work off the loop's CPU (-1: no pinning)")
     ap.add_argument("--idle", choices=("sleep", "poll"), default="sleep",
                     help="loop.idle for the core, and the bare loop's wait (poll needs --cpu)")
+    ap.add_argument("--mocap-wire", choices=("frame", "bodies"), default="frame",
+                    help="the plant publishes each capture as one sample (mocap/frame) or one "
+                         "sample per body (mocap/{body})")
     a = ap.parse_args()
     if a.idle == "poll" and a.cpu < 0:
         ap.error("--idle poll needs --cpu (the core polls up to 3/4 of its CPU)")
@@ -335,11 +340,14 @@ def main() -> int:
         if a.cpu >= 0:
             print(f"  the core and the bare loop on CPU {a.cpu}; the plant, the companion and "
                   "the load kept off it")
+        wire = "one sample per capture (mocap/frame)" if a.mocap_wire == "frame" \
+            else "one sample per body (mocap/{body})"
+        print(f"  mocap on the wire: {wire}")
         bare = bare_loop(a.bare_duration_s or a.duration_s, a.rate_hz, a.fifo, tmp, a.cpu,
                          a.idle)
         print(f"  bare loop    wake-up {stats_us(bare['wake_ns'])}, missed {bare['missed']}")
         d = daemon_run(a.duration_s, a.rate_hz, a.port, a.fifo, a.plan_every_s, tmp,
-                       a.status_flood_hz, a.cpu, a.idle)
+                       a.status_flood_hz, a.cpu, a.idle, a.mocap_wire)
         transport, frames = transport_cost(a.rate_hz, a.cpu, a.fifo, a.idle, tmp)  # same load
     finally:
         if hog is not None:

@@ -58,6 +58,9 @@ class MocapSettings(MocapConfig, Table):  # its defaults, bounded
     rotation_noise_rad: number(ge=0, le=0.5) = MocapConfig.rotation_noise_rad
     dropout_prob: number(ge=0, le=1) = MocapConfig.dropout_prob
     seed: Annotated[int, Field(ge=0, strict=True)] = MocapConfig.seed
+    # How captures go on the wire: one sample per body on mocap/{body}, as most bridges do,
+    # or each capture as one sample on mocap/frame (docs/zenoh.md).
+    wire: one_of(("bodies", "frame")) = "bodies"
 
 
 @table("faults[]")

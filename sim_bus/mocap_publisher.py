@@ -1,7 +1,10 @@
-"""MocapPublisher: puts pose samples on ``{prefix}/mocap/{body}`` like a mocap bridge would.
+"""MocapPublisher: puts pose samples on ``{prefix}/mocap/{body}`` like a mocap bridge would,
+or (``frames=True``) each capture as one sample on ``{prefix}/mocap/frame``.
 
 It publishes exactly what it is given (noise, latency and dropout are modelled by the caller),
-giving each body its own sequence number, increasing by one per published sample.
+giving each body its own sequence number, increasing by one per published sample. A frame
+sample holds the same pose objects, one per body it carries: the daemon then decodes one
+sample and writes the frame for its real-time core once, instead of once per body.
 """
 
 from __future__ import annotations
@@ -11,31 +14,31 @@ from collections.abc import Sequence
 import numpy as np
 import zenoh
 
-from softarmd.wire.codec import MIME, SCHEMA_POSE, encode_pose
+from softarmd.wire.codec import MIME, SCHEMA_POSE, SCHEMA_POSE_FRAME, encode_pose, encode_pose_frame
 from softarmd.wire.keys import WireKeys
 from softarmd.wire.mocap import undeclare_all
 
 
 class MocapPublisher:
     def __init__(
-        self, session: zenoh.Session, keys: WireKeys, bodies: Sequence[str] | None = None
+        self, session: zenoh.Session, keys: WireKeys, bodies: Sequence[str] | None = None,
+        *, frames: bool = False,
     ) -> None:
         self.bodies = tuple(keys.bodies if bodies is None else bodies)
         for b in self.bodies:
             keys.body_index(b)  # raises ValueError naming an unknown body
-        encoding = zenoh.Encoding(MIME).with_schema(SCHEMA_POSE)
+        self.frames = frames
         # A late pose is worthless: top priority, dropped rather than queued under congestion.
         # Not express: the real-time queue holds one batch, so express puts of one frame's
         # bodies in a row can drop each other; batched, a frame's bodies share a batch.
-        self._pubs = [
-            session.declare_publisher(
-                keys.mocap(b),
-                encoding=encoding,
+        def declare(key: str, schema: str) -> zenoh.Publisher:
+            return session.declare_publisher(
+                key, encoding=zenoh.Encoding(MIME).with_schema(schema),
                 congestion_control=zenoh.CongestionControl.DROP,
-                priority=zenoh.Priority.REAL_TIME,
-            )
-            for b in self.bodies
-        ]
+                priority=zenoh.Priority.REAL_TIME)
+
+        self._pubs = [declare(keys.mocap_frame, SCHEMA_POSE_FRAME)] if frames else [
+            declare(keys.mocap(b), SCHEMA_POSE) for b in self.bodies]
         self._seq = [0] * len(self.bodies)
 
     @property
@@ -71,6 +74,14 @@ class MocapPublisher:
             raise ValueError(f"non-finite pose for bodies {names}")
         t = int(t_source_ns)
         p_rows, q_rows = p.tolist(), q.tolist()
+        if self.frames:
+            poses = [(body, self._seq[i], t, p_rows[i], q_rows[i])
+                     for i, body in enumerate(self.bodies) if send[i]]
+            if poses:
+                self._pubs[0].put(encode_pose_frame(poses))
+            for i in range(nb):
+                self._seq[i] += bool(send[i])
+            return
         for i, body in enumerate(self.bodies):
             if send[i]:
                 self._pubs[i].put(encode_pose(body, self._seq[i], t, p_rows[i], q_rows[i]))

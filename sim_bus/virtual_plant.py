@@ -254,7 +254,8 @@ class VirtualPlant:
             self._snap_state, self._snap_reason = self._node.state, self._node.vent_reason
             self._session = open_sim_session(cfg.zenoh) if zenoh_session is None \
                 else zenoh_session
-            self._publisher = MocapPublisher(self._session, self.keys)
+            self._publisher = MocapPublisher(self._session, self.keys,
+                                             frames=cfg.mocap.wire == "frame")
             self._server = FaultServer(self._session, cfg.zenoh.prefix, self._on_fault)
         except BaseException:
             self._close_transports()

@@ -47,6 +47,9 @@ IN_PROCESS_STALE_S = 0.5
 DEFAULT_CAN = "virtual:softarm-demo"
 NETNS_GROUP = "239.74.163.2"  # python-can's default group; nothing outside the namespace
 NETNS_SETUP = "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\""
+# The plant's mocap publishes each capture as one sample (mocap/frame): one callback and one
+# write to the core per frame instead of one per body (docs/zenoh.md).
+SIM_TOML = '[mocap]\nwire = "frame"\n'
 PLANT_FIFO_PRIORITY = 50  # below the core's loop.priority: real hardware is never starved
 
 
@@ -151,20 +154,22 @@ def run_demo(args: argparse.Namespace) -> int:
     daemon = Daemon(cfg)
     plant = proc = None
     if args.separate_processes:
-        cfg_path = out / "softarm.toml"
+        cfg_path, sim_path = out / "softarm.toml", out / "sim.toml"
         cfg_path.write_text(cfg.to_toml())
+        sim_path.write_text(SIM_TOML)
         plant_argv = [sys.executable, "-m", "sim_bus.main", "--config", str(cfg_path),
-                      "--connect", endpoint, "--payload-g", str(args.payload_g),
-                      "--plant", args.plant]
+                      "--sim-config", str(sim_path), "--connect", endpoint,
+                      "--payload-g", str(args.payload_g), "--plant", args.plant]
         if os.geteuid() == 0 and shutil.which("chrt"):
             plant_argv = ["chrt", "-f", str(PLANT_FIFO_PRIORITY), *plant_argv]
         proc = subprocess.Popen(plant_argv, stdin=subprocess.DEVNULL)
     else:
-        from sim_bus.config import NodeSettings, SimConfig
+        from sim_bus.config import MocapSettings, NodeSettings, SimConfig
         from sim_bus.virtual_plant import VirtualPlant
 
         plant = VirtualPlant(SimConfig.from_daemon(cfg, payload_kg=args.payload_g / 1000.0,
                                                    plant=args.plant,
+                                                   mocap=MocapSettings(wire="frame"),
                                                    node=NodeSettings(
                                                        watchdog_s=IN_PROCESS_STALE_S)))
     daemon.start()

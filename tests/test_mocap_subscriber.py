@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import logging
 import time
+import types
 
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from softarmd.wire.codec import encode_pose
+from softarmd.wire.codec import encode_pose, encode_pose_frame
 from softarmd.wire.keys import WireKeys
 from softarmd.wire.mocap import MocapSubscriber
 
@@ -132,3 +133,62 @@ def test_one_source_with_dropped_samples_raises_no_suspicion(caplog) -> None:
         session.put("seg1", k, t0 + k * FRAME_NS, POS[1] + [0.001 * k, 0.0, 0.0])
     assert sub.suspect_samples == 0 and sub.seq_jumps == 0
     assert not caplog.records
+
+
+# ---- frame samples ------------------------------------------------------------------------
+
+def put_frame(session: FakeSession, k: int, t_ns: int, mask=None, pos=POS) -> None:
+    poses = [(b, k, t_ns, pos[i], QUAT) for i, b in enumerate(BODIES)
+             if mask is None or mask[i]]
+    session.callbacks[KEYS.mocap_frame](_Sample(encode_pose_frame(poses)))
+
+
+@settings(max_examples=80, deadline=None)
+@given(delivered=st.lists(st.lists(st.booleans(), min_size=NB, max_size=NB), min_size=1,
+                          max_size=30))
+def test_frame_samples_count_partial_frames_as_body_samples_do(
+    delivered: list[list[bool]],
+) -> None:
+    (s_frames, by_frame), (s_bodies, by_body) = make(), make()
+    t0 = time.time_ns() - 500 * MS
+    for k, mask in enumerate(delivered):
+        if any(mask):
+            put_frame(s_frames, k, t0 + k * FRAME_NS, mask)
+        for b, body in enumerate(BODIES):
+            if mask[b]:
+                s_bodies.put(body, k, t0 + k * FRAME_NS, POS[b])
+    assert by_frame.decoder.rejected == by_body.decoder.rejected
+    np.testing.assert_array_equal(by_frame.received_counts(), by_body.received_counts())
+    out_f = [np.zeros((NB, 3)), np.zeros((NB, 4)), np.zeros(NB, np.int64), np.zeros(NB, np.int64)]
+    out_b = [a.copy() for a in out_f]
+    by_frame.read_into(*out_f)
+    by_body.read_into(*out_b)
+    for a, b in zip(out_f, out_b, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_frame_sample_is_stored_whole_and_written_to_the_core_once() -> None:
+    from softarmd.daemon.companion import SharedMocapSubscriber
+
+    session = FakeSession()
+    sub = SharedMocapSubscriber(session, KEYS, n_bodies=NB, stale_s=1.0)
+    writes = []
+    sub.seqlock = types.SimpleNamespace(write=lambda bufs: writes.append(bufs[2].copy()))
+    t = time.time_ns() - 100 * MS
+    put_frame(session, 0, t)
+    assert len(writes) == 1 and (writes[0] == t).all()  # every body, one write
+    for b, body in enumerate(BODIES):
+        session.put(body, 1, t + FRAME_NS, POS[b])
+    assert len(writes) == 1 + NB  # per body: a write per sample
+    put_frame(session, 1, t + FRAME_NS)  # replayed: every element out of order
+    assert len(writes) == 1 + NB and sub.decoder.rejected["out_of_order"] == NB
+
+
+def test_a_second_source_on_the_frame_key_is_logged(caplog) -> None:
+    session, sub = make()
+    t = time.time_ns() - 100 * MS
+    put_frame(session, 5, t)
+    with caplog.at_level(logging.WARNING, logger="softarmd.mocap"):
+        put_frame(session, 6, t + FRAME_NS, pos=POS + 2.0)  # 2 m in 10 ms
+    assert sub.decoder.rejected["jump"] == NB and sub.suspect_samples == 1
+    assert KEYS.mocap_frame in caplog.text

@@ -376,6 +376,29 @@ def test_mocap_poses_arrive_at_120_hz_stamped_at_capture_and_decode(make_rig) ->
             (published_at[t_ns] - t_ns, rx - t_ns)
 
 
+def test_with_the_frame_wire_each_capture_is_one_sample_the_subscriber_takes(make_rig) -> None:
+    from sim_bus.config import MocapSettings
+
+    r = make_rig(mocap=MocapSettings(dropout_prob=0.0, wire="frame"))
+    frames: list[bytes] = []
+    spy = r.router.declare_subscriber(r.keys.mocap_frame,
+                                      lambda s: frames.append(s.payload.to_bytes()))
+    sub = MocapSubscriber(r.router, r.keys, stale_s=1.0)
+    try:
+        assert wait_until(lambda: len(frames) >= 30)
+        assert r.poses.count("seg2") == 0  # nothing on the per-body keys
+        decoder = PoseDecoder(r.keys.bodies, stale_s=1.0)
+        for payload in frames[-20:]:
+            got = decoder.decode_frame(payload, time.time_ns())
+            assert [s.body_index for s in got] == [0, 1, 2], decoder.rejected
+            assert len({s.t_ns for s in got}) == 1  # one capture instant
+        assert wait_until(lambda: (sub.received_counts() >= 30).all())
+        assert sum(sub.decoder.rejected.values()) == 0, sub.decoder.rejected
+    finally:
+        sub.close()
+        spy.undeclare()
+
+
 def test_the_publication_log_keeps_the_newest_frames_in_order(make_rig, monkeypatch) -> None:
     import sim_bus.virtual_plant as vp
 
@@ -648,6 +671,7 @@ def test_plant_from_a_daemon_config_uses_its_base_pose_and_channel() -> None:
     ({"mocap": MocapConfig(rate_hz=0.0)}, r"^mocap\.rate_hz: must be > 0, got 0\.0$"),
     ({"mocap": MocapConfig(dropout_prob=1.5)}, r"mocap\.dropout_prob: must be <= 1, got 1\.5"),
     ({"mocap": MocapConfig(seed=-1)}, r"mocap\.seed: must be >= 0, got -1"),
+    ({"mocap": {"wire": "udp"}}, r"mocap\.wire: must be one of 'bodies', 'frame', got 'udp'"),
     ({"payload_kg": 2.0}, r"^payload_kg: must be <= 1, got 2\.0$"),
     ({"payload_kg": math.nan}, "payload_kg: must be a finite number"),
     ({"mismatch": "yes"}, "mismatch: expected true or false"),

@@ -16,6 +16,7 @@ from softarmd.wire.codec import (
     PoseDecoder,
     dumps,
     encode_pose,
+    encode_pose_frame,
     loads_object,
     to_jsonable,
 )
@@ -349,3 +350,59 @@ def test_one_metre_jump_is_rejected_and_no_bound_means_no_check():
 def test_bad_speed_bound_is_refused(speed):
     with pytest.raises(ValueError, match="speed_max_m_s"):
         PoseDecoder(BODIES, speed_max_m_s=speed)
+
+
+# ---- frame samples (mocap/frame) ----------------------------------------------------------
+
+def test_a_frame_decodes_to_the_samples_each_body_key_would_give():
+    poses = [(b, 7, T0, [0.01 * i, 0.0, -0.1 * i], [1.0, 0.0, 0.0, 0.0])
+             for i, b in enumerate(BODIES)]
+    one, per_body = PoseDecoder(BODIES), PoseDecoder(BODIES)
+    got = one.decode_frame(encode_pose_frame(poses), RX)
+    ref = [per_body.decode(encode_pose(*pose), RX, i) for i, pose in enumerate(poses)]
+    assert got == ref and one.accepted == 3 and sum(one.rejected.values()) == 0
+
+
+@pytest.mark.parametrize(("payload", "reason"), [
+    (b"\xff\xfe", "malformed"),
+    (b"{}", "schema"),  # an object, not a list
+    (b"[]", "schema"),
+    (json.dumps([pose_obj(body=b, seq=i) for i, b in enumerate(BODIES * 2)]).encode(),
+     "schema"),  # more elements than bodies
+    (b"[" + b" " * (3 * MAX_POSE_BYTES) + b"]", "too_large"),
+])
+def test_a_payload_that_is_no_frame_counts_one_reason(payload, reason):
+    dec = PoseDecoder(BODIES)
+    assert dec.decode_frame(payload, RX) == []
+    assert dec.rejected[reason] == 1 and total(dec) == 1
+
+
+def test_each_bad_element_of_a_frame_counts_its_own_reason_and_the_rest_are_kept():
+    dec = PoseDecoder(BODIES)
+    frame = [pose_obj(body="base"), pose_obj(body="seg1", p_m=[1e9, 0, 0]), "not a pose"]
+    got = dec.decode_frame(json.dumps(frame).encode(), RX)
+    assert [s.body_index for s in got] == [0]
+    assert dec.rejected["out_of_range"] == 1 and dec.rejected["schema"] == 1
+    assert total(dec) == 3
+    again = dec.decode_frame(json.dumps([pose_obj(body="base")]).encode(), RX)
+    assert again == [] and dec.rejected["out_of_order"] == 1  # same checks as per body
+
+
+@SETTINGS
+@given(obj=st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(),
+                        lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(), c,
+                                                                            max_size=4),
+                        max_leaves=20))
+def test_random_frames_never_raise_and_every_element_is_counted(obj):
+    dec = PoseDecoder(BODIES)
+    got = dec.decode_frame(json.dumps(obj).encode(), RX)
+    counted = total(dec)
+    if isinstance(obj, list) and 0 < len(obj) <= len(BODIES):
+        assert counted == len(obj) and len(got) == dec.accepted
+    else:
+        assert counted == 1 and got == []
+
+
+def test_encode_pose_frame_refuses_non_finite():
+    with pytest.raises(ValueError):
+        encode_pose_frame([("base", 0, T0, [math.nan, 0, 0], [1, 0, 0, 0])])

@@ -422,3 +422,39 @@ def test_rate_limiter_never_admits_more_than_its_rates(steps):
         assert n <= 20.0 * now + 20.0 + 1e-9  # one second of burst, then the rate
     assert sum(admitted.values()) <= 50.0 * now + 50.0 + 1e-9
     assert sum(admitted.values()) + lim.limited == len(steps)
+
+
+def test_mocap_frames_reach_the_subscriber_as_one_sample_each(sessions):
+    daemon, client = sessions
+    nb = len(KEYS.bodies)
+    got: list[bytes] = []
+    spy = daemon.declare_subscriber(KEYS.mocap_frame, lambda s: got.append(s.payload.to_bytes()))
+    with (
+        MocapSubscriber(daemon, KEYS, KEYS.bodies, stale_s=0.5) as sub,
+        MocapPublisher(client, KEYS, KEYS.bodies, frames=True) as pub,
+    ):
+        pos, quat = np.zeros((nb, 3)), np.zeros((nb, 4))
+        t_ns, seq = np.zeros(nb, np.int64), np.zeros(nb, np.int64)
+
+        def seq_now():
+            sub.read_into(pos, quat, t_ns, seq)
+            return seq.copy()
+
+        n, deadline = 0, time.monotonic() + WAIT_S
+        while (seq_now() < 0).any() and time.monotonic() < deadline:
+            p, q = frame(n)
+            t_last = time.time_ns()
+            pub.publish(p, q, t_last)
+            n += 1
+            time.sleep(0.002)
+        assert wait_until(lambda: (seq_now() == n - 1).all()), sub.decoder.rejected
+        np.testing.assert_array_equal(pos, frame(n - 1)[0])
+        assert (t_ns == t_last).all() and sum(sub.decoder.rejected.values()) == 0
+        assert wait_until(lambda: len(got) >= n)
+        assert [d["body"] for d in json.loads(got[-1])] == list(KEYS.bodies)
+        # A dropped body is left out of its frame and keeps its own seq.
+        pub.publish(*frame(n), time.time_ns(), mask=np.array([True, False, True]))
+        assert pub.next_seq == (n + 1, n, n + 1)
+        assert wait_until(lambda: len(got) >= n + 1)
+        assert [d["body"] for d in json.loads(got[-1])] == ["base", "seg2"]
+    spy.undeclare()

@@ -55,7 +55,8 @@ def in_process_bus(cfg: DaemonConfig) -> bool:
 
 
 class SharedMocapSubscriber(MocapSubscriber):
-    """The subscriber, plus a seqlock write of every body's latest pose after each sample."""
+    """The subscriber, plus a seqlock write of every body's latest pose after each sample it
+    accepted (a frame sample: one write for all its bodies)."""
 
     def __init__(self, session, keys, *, n_bodies: int, **kw) -> None:
         nb = n_bodies
@@ -65,14 +66,8 @@ class SharedMocapSubscriber(MocapSubscriber):
         self.seqlock: Seqlock | None = None  # attached once the segment exists
         super().__init__(session, keys, **kw)
 
-    def _callback(self, i: int):
-        inner = super()._callback(i)
-
-        def on_sample(sample) -> None:
-            inner(sample)
-            self.publish()
-
-        return on_sample
+    def _stored(self) -> None:
+        self.publish()
 
     def publish(self) -> None:
         lock = self.seqlock

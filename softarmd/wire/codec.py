@@ -29,6 +29,7 @@ WIRE_VERSION = 1
 # Zenoh encoding (MIME + schema) attached to every put/reply, for generic tools and recorders.
 MIME = "application/json"
 SCHEMA_POSE = "softarm.pose.v1"
+SCHEMA_POSE_FRAME = "softarm.pose_frame.v1"  # a JSON list of pose objects, one per body
 SCHEMA_COMMAND = "softarm.command.v1"
 SCHEMA_REPLY = "softarm.reply.v1"
 SCHEMA_TELEMETRY = "softarm.telemetry.v1"
@@ -62,6 +63,7 @@ REJECT_REASONS = (
 JUMP_MARGIN_M = 0.01
 
 _NUMBER_TYPES = frozenset({float, int})
+_REJECTED = object()  # what PoseDecoder._parse returns for a payload it counted as rejected
 
 
 class PoseSample(NamedTuple):
@@ -74,11 +76,9 @@ class PoseSample(NamedTuple):
     q_wxyz: tuple[float, float, float, float]
 
 
-def encode_pose(
-    body: str, seq: int, t_ns: int, p_m: Sequence[float], q_wxyz: Sequence[float]
-) -> bytes:
-    """Encode one pose sample. Raises ValueError on non-finite values (strict JSON only)."""
-    obj = {
+def _pose_object(body: str, seq: int, t_ns: int, p_m: Sequence[float],
+                 q_wxyz: Sequence[float]) -> dict:
+    return {
         "v": WIRE_VERSION,
         "body": body,
         "seq": int(seq),
@@ -86,7 +86,22 @@ def encode_pose(
         "p_m": [float(p_m[0]), float(p_m[1]), float(p_m[2])],
         "q_wxyz": [float(q_wxyz[0]), float(q_wxyz[1]), float(q_wxyz[2]), float(q_wxyz[3])],
     }
-    return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
+
+
+def encode_pose(
+    body: str, seq: int, t_ns: int, p_m: Sequence[float], q_wxyz: Sequence[float]
+) -> bytes:
+    """Encode one pose sample. Raises ValueError on non-finite values (strict JSON only)."""
+    return json.dumps(_pose_object(body, seq, t_ns, p_m, q_wxyz), allow_nan=False,
+                      separators=(",", ":")).encode()
+
+
+def encode_pose_frame(poses: Sequence[tuple[str, int, int, Sequence[float], Sequence[float]]]
+                      ) -> bytes:
+    """Encode a frame: the pose samples of one capture, (body, seq, t_ns, p_m, q_wxyz) each,
+    as one payload for ``{prefix}/mocap/frame``. Raises ValueError on non-finite values."""
+    return json.dumps([_pose_object(*pose) for pose in poses], allow_nan=False,
+                      separators=(",", ":")).encode()
 
 
 class PoseDecoder:
@@ -159,21 +174,49 @@ class PoseDecoder:
         payload's ``body`` field must name the same body.
         """
         try:
-            return self._decode(payload, rx_wall_ns, body_index)
+            d = self._parse(payload, MAX_POSE_BYTES)
+            return None if d is _REJECTED else self._check(d, rx_wall_ns, body_index)
         except Exception:  # last line of defence: hostile input must never raise
             self._reject("malformed")
             return None
 
-    def _decode(self, payload: Any, rx_wall_ns: int, body_index: int | None) -> PoseSample | None:
-        if len(payload) > MAX_POSE_BYTES:
+    def decode_frame(self, payload: Any, rx_wall_ns: int) -> list[PoseSample]:
+        """The accepted samples of a frame payload (a JSON list of up to one pose object per
+        body, as `encode_pose_frame` makes). Each rejected element counts one reason, as the
+        same sample on its body's key would; a payload that is no such list counts one."""
+        out: list[PoseSample] = []
+        try:
+            items = self._parse(payload, MAX_POSE_BYTES * len(self.bodies))
+            if items is _REJECTED:
+                return out
+            if type(items) is not list or not 0 < len(items) <= len(self.bodies):
+                self._reject("schema")
+                return out
+            for d in items:
+                try:
+                    s = self._check(d, rx_wall_ns, None)
+                except Exception:
+                    self._reject("malformed")
+                    continue
+                if s is not None:
+                    out.append(s)
+        except Exception:
+            self._reject("malformed")
+        return out
+
+    def _parse(self, payload: Any, max_bytes: int) -> Any:
+        """The JSON value of a payload, or _REJECTED (its reason counted)."""
+        if len(payload) > max_bytes:
             self._reject("too_large")
-            return None
+            return _REJECTED
         try:
             # Decode explicitly: json.loads(bytes) would also accept UTF-16/32.
-            d = json.loads(payload if type(payload) is str else payload.decode())
+            return json.loads(payload if type(payload) is str else payload.decode())
         except (ValueError, RecursionError, TypeError, AttributeError):
             self._reject("malformed")
-            return None
+            return _REJECTED
+
+    def _check(self, d: Any, rx_wall_ns: int, body_index: int | None) -> PoseSample | None:
         if type(d) is not dict:
             self._reject("schema")
             return None

@@ -3,6 +3,7 @@
 Layout under a configurable prefix (default ``softarm/arm0``)::
 
     {prefix}/mocap/{body}      pose samples, one key per rigid body (put, mocap -> daemon)
+    {prefix}/mocap/frame       or all bodies of one capture in one sample (put, mocap -> daemon)
     {prefix}/cmd/{verb}        commands (query -> reply, client -> daemon)
     {prefix}/telemetry         control-loop telemetry (put, daemon -> observers)
     {prefix}/status            daemon status snapshot (put, daemon -> observers)
@@ -107,6 +108,11 @@ class WireKeys:
     def mocap(self, body: str) -> str:
         self.body_index(body)
         return f"{self.prefix}/mocap/{body}"
+
+    @property
+    def mocap_frame(self) -> str:
+        """One sample per capture, every body's pose in it (no body is called "frame")."""
+        return f"{self.prefix}/mocap/frame"
 
     @property
     def mocap_all(self) -> str:

@@ -33,6 +33,13 @@ SEQ_RATE_MAX_HZ = 2000.0
 SEQ_SLACK = 10
 
 
+def _payload(sample: zenoh.Sample) -> bytes:
+    try:
+        return sample.payload.to_bytes()
+    except Exception:
+        return b""  # counted as malformed by the decoder
+
+
 def undeclare_all(entities: Iterable[zenoh.Subscriber | zenoh.Publisher]) -> None:
     """Undeclare each subscriber or publisher (those of a closed session are gone already)."""
     for e in entities:
@@ -43,8 +50,9 @@ def undeclare_all(entities: Iterable[zenoh.Subscriber | zenoh.Publisher]) -> Non
 
 
 class MocapSubscriber:
-    """Subscribes to ``{prefix}/mocap/{body}`` for each of ``bodies`` (row order = given order):
-    a `drivers.interfaces.MocapSource` over Zenoh.
+    """Subscribes to ``{prefix}/mocap/{body}`` for each of ``bodies`` (row order = given order)
+    and to ``{prefix}/mocap/frame`` (a whole capture in one sample): a
+    `drivers.interfaces.MocapSource` over Zenoh.
 
     Until a body has a valid sample its row reads seq = -1, t_ns = 0, position 0 and the
     identity quaternion. Rejected samples are counted in ``decoder.rejected`` by reason.
@@ -63,6 +71,7 @@ class MocapSubscriber:
             keys.body_index(b)  # raises ValueError naming an unknown body
         self.bodies = bodies
         self.keys = [keys.mocap(b) for b in bodies]
+        self.frame_key = keys.mocap_frame
         self.decoder = PoseDecoder(bodies, stale_s, speed_max_m_s=speed_max_m_s)
         # Accepted samples whose seq leapt ahead (see SEQ_RATE_MAX_HZ), and every sample that
         # looked like a second source (those, jumps and out-of-order ones).
@@ -88,51 +97,83 @@ class MocapSubscriber:
         try:
             for i, b in enumerate(bodies):
                 self._subs.append(session.declare_subscriber(keys.mocap(b), self._callback(i)))
+            self._subs.append(session.declare_subscriber(keys.mocap_frame,
+                                                         self._frame_callback()))
         except Exception:
             self.close()
             raise
 
     def _callback(self, i: int):
+        """On a body's key: one pose sample."""
         decode = self.decoder.decode
-        decode_lock = self._decode_lock
-        lock = self._lock
-        pos, quat, t_arr, seq_arr = self._pos, self._quat, self._t_ns, self._seq
-        rx_arr, lat_arr, received = self._rx_mono_ns, self._latency_ns, self._received
-
         rejected = self.decoder.rejected
-        bit = 1 << i
 
         def on_sample(sample: zenoh.Sample) -> None:
             rx_mono = time.monotonic_ns()
             rx_wall = time.time_ns()
-            try:
-                payload = sample.payload.to_bytes()
-            except Exception:
-                payload = b""  # counted as malformed by the decoder
-            with decode_lock:
+            payload = _payload(sample)
+            with self._decode_lock:
                 suspect_before = rejected["out_of_order"] + rejected["jump"]
                 s = decode(payload, rx_wall, i)
                 if s is None:
                     if rejected["out_of_order"] + rejected["jump"] != suspect_before:
                         self._suspect(i, rx_mono, "")
                     return
-                self._track_frame(bit, s.t_ns)
-                last_seq = int(seq_arr[i])
-                if last_seq >= 0:
-                    allowed = (s.t_ns - int(t_arr[i])) * SEQ_RATE_MAX_HZ * 1e-9 + SEQ_SLACK
-                    if s.seq - last_seq > allowed:
-                        self.seq_jumps += 1
-                        self._suspect(i, rx_mono, f"seq leapt from {last_seq} to {s.seq}")
-            with lock:
-                pos[i] = s.p_m
-                quat[i] = s.q_wxyz
-                t_arr[i] = s.t_ns
-                seq_arr[i] = s.seq
-                rx_arr[i] = rx_mono
-                lat_arr[i] = rx_wall - s.t_ns
-                received[i] += 1
+                self._admit(s, rx_mono)
+            with self._lock:
+                self._store(s, rx_mono, rx_wall)
+            self._stored()
 
         return on_sample
+
+    def _frame_callback(self):
+        """On the frame key: every body's sample of one capture, stored under one lock."""
+        decode_frame = self.decoder.decode_frame
+        rejected = self.decoder.rejected
+
+        def on_frame(sample: zenoh.Sample) -> None:
+            rx_mono = time.monotonic_ns()
+            rx_wall = time.time_ns()
+            payload = _payload(sample)
+            with self._decode_lock:
+                suspect_before = rejected["out_of_order"] + rejected["jump"]
+                accepted = decode_frame(payload, rx_wall)
+                if rejected["out_of_order"] + rejected["jump"] != suspect_before:
+                    self._suspect(-1, rx_mono, "")
+                for s in accepted:
+                    self._admit(s, rx_mono)
+            if accepted:
+                with self._lock:
+                    for s in accepted:
+                        self._store(s, rx_mono, rx_wall)
+                self._stored()
+
+        return on_frame
+
+    def _stored(self) -> None:
+        """After a callback stored what it accepted (outside every lock)."""
+
+    def _admit(self, s, rx_mono_ns: int) -> None:
+        """An accepted sample's frame bookkeeping and sequence check (decode lock held)."""
+        i = s.body_index
+        self._track_frame(1 << i, s.t_ns)
+        last_seq = int(self._seq[i])
+        if last_seq >= 0:
+            allowed = (s.t_ns - int(self._t_ns[i])) * SEQ_RATE_MAX_HZ * 1e-9 + SEQ_SLACK
+            if s.seq - last_seq > allowed:
+                self.seq_jumps += 1
+                self._suspect(i, rx_mono_ns, f"seq leapt from {last_seq} to {s.seq}")
+
+    def _store(self, s, rx_mono_ns: int, rx_wall_ns: int) -> None:
+        """The latest pose of s's body (lock held)."""
+        i = s.body_index
+        self._pos[i] = s.p_m
+        self._quat[i] = s.q_wxyz
+        self._t_ns[i] = s.t_ns
+        self._seq[i] = s.seq
+        self._rx_mono_ns[i] = rx_mono_ns
+        self._latency_ns[i] = rx_wall_ns - s.t_ns
+        self._received[i] += 1
 
     def _track_frame(self, bit: int, t_ns: int) -> None:
         """Count frames whose bodies never all carried the same t_ns (decode lock held)."""
@@ -145,7 +186,8 @@ class MocapSubscriber:
         # An older t_ns (a late body of a superseded frame) was counted with that frame.
 
     def _suspect(self, i: int, rx_mono_ns: int, detail: str) -> None:
-        """A sample that looks like a second publisher on key i: count it, log rate-limited."""
+        """A sample that looks like a second publisher on key i (-1: the frame key): count it,
+        log rate-limited."""
         self.suspect_samples += 1
         if rx_mono_ns - self._last_log_ns < LOG_INTERVAL_S * 1e9:
             return
@@ -153,7 +195,8 @@ class MocapSubscriber:
         r = self.decoder.rejected
         log.warning("mocap: a second source on %s? %s%d jump, %d out-of-order samples rejected, "
                     "%d sequence leaps so far; only an ACL keeps other publishers off the mocap "
-                    "keys (docs/zenoh.md)", self.keys[i], f"{detail}; " if detail else "",
+                    "keys (docs/zenoh.md)", self.keys[i] if i >= 0 else self.frame_key,
+                    f"{detail}; " if detail else "",
                     r["jump"], r["out_of_order"], self.seq_jumps)
 
     def read_into(
