@@ -94,6 +94,7 @@ class ControlLoop:
         self.e2e_src_ns = np.zeros(E2E_RING, dtype=np.int64)
         self.e2e_count = 0
         self._fresh = False
+        self._tracking = False  # this cycle sent the controller's pressures: check them
         # State.
         self.state = State.INIT
         self.faults = Fault.NONE
@@ -167,9 +168,12 @@ class ControlLoop:
         return self.submit(lambda lp, now: apply_envelope(lp, now, env))
 
     def _apply_requests(self, now_ns: int) -> None:
+        requests = self.requests
         for _ in range(4):
+            if requests.empty():  # the usual case: no exception raised and caught per cycle
+                return
             try:
-                req = self.requests.get_nowait()
+                req = requests.get_nowait()
             except Empty:
                 return
             try:
@@ -185,7 +189,7 @@ class ControlLoop:
             self._apply_requests(now_ns)
             p = self._read_update(now_ns)
         except Exception as e:
-            self._fresh = False
+            self._fresh = self._tracking = False
             self.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} in the loop: {e}")
             p = self.zero
         self.valves.write(p)  # write: one transmission per cycle
@@ -196,6 +200,16 @@ class ControlLoop:
             self.rx_to_can_ns[k] = self.clock() - self.mocap.last_frame_rx_mono_ns
             self.e2e_src_ns[k] = src
             self.e2e_count += 1
+        # What the setpoints just sent do not depend on: after the write. A tracking fault
+        # takes effect from the next cycle, as it did when checked before the write.
+        try:
+            if self.state != State.INIT:
+                self._tip_world()
+            if self._tracking:
+                self._tracking = False
+                self._check_tracking()
+        except Exception as e:
+            self.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} in the loop: {e}")
 
     def _read_update(self, now_ns: int) -> np.ndarray:
         # read
@@ -217,7 +231,6 @@ class ControlLoop:
             if self.state != st:
                 return self.zero
         if st != State.RUNNING or self.trajectory is None:
-            self._tip_world()
             return self.zero
         t = (now_ns - self.t0_ns) * 1e-9
         if t > self.trajectory.duration_s:
@@ -232,8 +245,7 @@ class ControlLoop:
             self.fault(Fault.NON_FINITE, "the controller produced a non-finite output")
             return self.zero
         np.copyto(self.p_cmd, res.p_bar)
-        self._tip_world()
-        self._check_tracking()
+        self._tracking = True
         return self.p_cmd
 
     @property

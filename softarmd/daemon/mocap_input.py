@@ -25,8 +25,7 @@ class MocapInput:
         self.t_ns = np.zeros(nb, dtype=np.int64)
         self.seq = np.zeros(nb, dtype=np.int64)
         self.rx_mono = np.zeros(nb, dtype=np.int64)
-        self._prev_pos = np.zeros((nb, 3))
-        self._prev_quat = np.zeros((nb, 4))
+        self._prev_pose = b""  # the last frame's pose bytes (pos, then quat)
         self.last_frame_t_ns = 0  # source (wall) time of the last complete frame
         self.last_frame_rx_mono_ns = 0  # when its last body arrived (monotonic)
         self.frames = 0
@@ -37,22 +36,21 @@ class MocapInput:
         """Pull the latest samples; True when a new complete frame is in pos/quat."""
         self.source.read_into(self.pos, self.quat, self.t_ns, self.seq,
                               out_rx_mono_ns=self.rx_mono)
-        t = int(self.t_ns[0])
-        if t <= self.last_frame_t_ns or self.seq.min() < 0:
+        # A few scalars per body: Python lists cost less than numpy reductions here.
+        stamps = self.t_ns.tolist()
+        t = stamps[0]
+        if t <= self.last_frame_t_ns or min(self.seq.tolist()) < 0:
             return False
-        if not (self.t_ns == t).all():
-            if int(self.t_ns.min()) > self.last_frame_t_ns:
+        if min(stamps) != max(stamps):
+            if min(stamps) > self.last_frame_t_ns:
                 self.partial += 1
             return False
         self.last_frame_t_ns = t
-        self.last_frame_rx_mono_ns = int(self.rx_mono.max())
+        self.last_frame_rx_mono_ns = max(self.rx_mono.tolist())
         self.frames += 1
-        if np.array_equal(self.pos, self._prev_pos) and np.array_equal(self.quat, self._prev_quat):
-            self.identical += 1
-        else:
-            self.identical = 0
-        np.copyto(self._prev_pos, self.pos)
-        np.copyto(self._prev_quat, self.quat)
+        pose = self.pos.tobytes() + self.quat.tobytes()
+        self.identical = self.identical + 1 if pose == self._prev_pose else 0
+        self._prev_pose = pose
         return True
 
     def age_s(self, now_mono_ns: int) -> float:
