@@ -3,9 +3,11 @@
 python-can opens, configures and closes every bus (interface names, the network-namespace
 check, socket options). Its per-frame `Message` API is another matter on the real-time path:
 building, packing and logging a `Message` per frame, and a `select` before every send and
-receive, cost more than the rest of a control cycle on a small host (benchmarks/bench_can.py
-prints both). So for the two interfaces this project runs on, the driver then reads and writes
-python-can's own socket with frames laid out once:
+receive, cost more than the rest of a control cycle on a small host (one cycle's write + poll
+on udp_multicast: 133 us median through the Message API, 49 us this way, back to back; 192 and
+89 us after a 1.8 ms sleep: benchmarks/bench_frame_io.py). So for the two interfaces this
+project runs on, the driver then reads and writes python-can's own socket with frames laid out
+once:
 
 - socketcan: `struct can_frame` (16 bytes, <linux/can.h>), laid out as python-can builds it;
 - udp_multicast: python-can's msgpack record of the frame, packed once by python-can itself,

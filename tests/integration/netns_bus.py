@@ -11,8 +11,8 @@ Zenoh crosses the namespace boundary over a `unixsock-stream` endpoint: a Unix s
 file, so the test's own session (outside) and softarmctl reach the daemon inside.
 
 udp_multicast loops every frame back to the bus that sent it (all buses bind one group and
-port, so python-can cannot tell its own), unlike SocketCAN: here the daemon counts its own
-setpoint frames as `foreign_setpoints`. Real SocketCAN semantics (error frames from the
+port); the daemon's driver drops its own by a tag in the record (drivers/frame_io.py), as
+SocketCAN never delivers them. Real SocketCAN semantics (error frames from the
 controller, DLC rules, bus-off, AF_CAN hardening) stay in the vcan suite.
 """
 

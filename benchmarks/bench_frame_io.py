@@ -1,0 +1,96 @@
+"""One control cycle's CAN I/O (ValveDriver.write + poll) through python-can's Message API and
+through the driver's own frame I/O on python-can's socket (drivers/frame_io.py), same run.
+
+    python benchmarks/bench_frame_io.py [--cycles 5000] [--sleep-us 1800]
+
+On python-can's udp_multicast in a private network namespace this benchmark makes for itself
+(it re-executes itself under `unshare -n`, as bench_loop does): the driver, and a node
+stand-in bus that receives every frame and answers with one feedback frame every 5 cycles
+(100 Hz at 500 Hz, the node's rate), sent outside the timed region. Each variant runs hot
+(cycles back to back) and after a sleep of --sleep-us before each cycle, as the loop sleeps
+between cycles (its caches are colder then). The SocketCAN raw path needs a CAN kernel: the
+vcan suite covers it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+GROUP = "239.74.163.3"
+FEEDBACK_EVERY = 5
+
+
+def measure(kind: str, cycles: int, sleep_s: float) -> list[int]:
+    import can
+    import numpy as np
+
+    from drivers import protocol
+    from drivers.frame_io import MessageIO
+    from drivers.valve_driver import ValveBusConfig, ValveDriver
+
+    drv = ValveDriver(ValveBusConfig(interface="udp_multicast", channel=GROUP))
+    if kind == "python-can":
+        io = MessageIO(drv._bus)
+        drv._io = io
+        for s in drv._tx:
+            s.frame = io.tx_frame(s.frame.can_id)
+    node = can.Bus(interface="udp_multicast", channel=GROUP)
+    fb_id = protocol.node_ids(1, 6).feedback[0]
+    fb = can.Message(arbitration_id=fb_id, is_extended_id=False, data=bytes(8))
+    p = np.full(6, 0.3)
+    out = []
+    clock = time.perf_counter_ns
+    try:
+        for i in range(cycles):
+            if i % FEEDBACK_EVERY == 0:
+                node.send(fb)
+            while node.recv(0.0) is not None:  # the node takes what the driver sent
+                pass
+            if sleep_s > 0:
+                time.sleep(sleep_s)
+            t0 = clock()
+            drv.write(p)
+            drv.poll(i)
+            out.append(clock() - t0)
+    finally:
+        drv.close()
+        node.shutdown()
+    return out
+
+
+def stats(ns: list[int]) -> str:
+    s = sorted(ns)
+    p99 = s[int(0.99 * (len(s) - 1))]
+    return f"median {statistics.median(s) / 1e3:6.1f}  p99 {p99 / 1e3:6.1f} us"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cycles", type=int, default=5000)
+    ap.add_argument("--sleep-us", type=float, default=1800.0)
+    a = ap.parse_args()
+    from bench_loop import _in_private_netns, _reexec_in_netns
+
+    if not _in_private_netns():
+        return _reexec_in_netns()
+    print(f"CAN I/O of one cycle (ValveDriver.write + poll: 2 frames out, a feedback frame in "
+          f"every {FEEDBACK_EVERY} cycles), udp_multicast in a private namespace, "
+          f"{a.cycles} cycles each")
+    for sleep_us in (0.0, a.sleep_us):
+        when = "hot" if sleep_us == 0 else f"after {sleep_us:.0f} us asleep"
+        for kind in ("python-can", "raw"):
+            ns = measure(kind, a.cycles, sleep_us * 1e-6)
+            label = "python-can Message API" if kind == "python-can" else "frame_io on its socket"
+            print(f"  {when:22s} {label:24s} {stats(ns)}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
