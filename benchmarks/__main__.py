@@ -22,6 +22,7 @@ HERE = Path(__file__).resolve().parent
 # Short runs for the overview; a script not listed here runs with its own defaults.
 SHORT_ARGS: dict[str, list[str]] = {
     "bench_can": ["--n", "5000"],
+    "bench_frame_io": ["--cycles", "1000"],
     "bench_wire": ["--n", "5000", "--frames", "500"],
     "bench_loop": ["--duration-s", "5"],
     "bench_recording": ["--duration-s", "5", "--baseline-s", "2"],

@@ -147,6 +147,26 @@ def _sim_toml(mocap_wire: str) -> str:
             f"[mocap]\nlatency_s = 0.0\nseed = 1\nwire = \"{mocap_wire}\"\n")
 
 
+def steal_ms() -> list[float]:
+    """Per CPU, the time the hypervisor ran something else on it (/proc/stat steal) [ms]: a
+    virtual machine's stall that no scheduling inside it can prevent."""
+    tick_ms = 1000.0 / os.sysconf("SC_CLK_TCK")
+    out = []
+    with open("/proc/stat") as f:
+        for line in f:
+            parts = line.split()
+            if parts[0].startswith("cpu") and parts[0] != "cpu":
+                out.append(int(parts[8]) * tick_ms if len(parts) > 8 else 0.0)
+    return out
+
+
+def steal_note(before: list[float], after: list[float]) -> str:
+    stolen = [b - a for a, b in zip(before, after, strict=False)]
+    if not any(stolen):
+        return ""
+    return "; steal " + ", ".join(f"CPU {i} {ms:.0f} ms" for i, ms in enumerate(stolen))
+
+
 def _off_cpu(cpu: int):
     """preexec_fn keeping a child off the loop's CPU (what isolcpus does for a lab's host)."""
     if cpu < 0:
@@ -348,11 +368,15 @@ def main() -> int:
         wire = "one sample per capture (mocap/frame)" if a.mocap_wire == "frame" \
             else "one sample per body (mocap/{body})"
         print(f"  mocap on the wire: {wire}")
+        steal0 = steal_ms()
         bare = bare_loop(a.bare_duration_s or a.duration_s, a.rate_hz, a.fifo, tmp, a.cpu,
                          a.idle)
-        print(f"  bare loop    wake-up {stats_us(bare['wake_ns'])}, missed {bare['missed']}")
+        steal1 = steal_ms()
+        print(f"  bare loop    wake-up {stats_us(bare['wake_ns'])}, missed {bare['missed']}"
+              f"{steal_note(steal0, steal1)}")
         d = daemon_run(a.duration_s, a.rate_hz, a.port, a.fifo, a.plan_every_s, tmp,
                        a.status_flood_hz, a.cpu, a.idle, a.mocap_wire)
+        d["steal"] = steal_note(steal1, steal_ms())
         transport, frames = transport_cost(a.rate_hz, a.cpu, a.fifo, a.idle, tmp)  # same load
     finally:
         if hog is not None:
@@ -360,7 +384,8 @@ def main() -> int:
             hog.wait()
     for note in d["notes"]:
         print(f"  core: {note}")
-    print(f"  softarmd     wake-up {stats_us(d['wake_ns'])}, overruns {d['overruns']}")
+    print(f"  softarmd     wake-up {stats_us(d['wake_ns'])}, overruns {d['overruns']}"
+          f"{d['steal']}")
     work = d["work_ns"]
     print(f"  softarmd     work    {stats_us(work)} "
           f"({100 * np.median(work) / 1e3 / period_us:.1f} % of the period median, "

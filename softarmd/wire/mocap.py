@@ -22,7 +22,7 @@ import numpy as np
 import zenoh
 
 from drivers.interfaces import copy_pose
-from softarmd.wire.codec import PoseDecoder
+from softarmd.wire.codec import PoseDecoder, PoseSample
 from softarmd.wire.keys import WireKeys
 
 log = logging.getLogger("softarmd.mocap")
@@ -153,7 +153,7 @@ class MocapSubscriber:
     def _stored(self) -> None:
         """After a callback stored what it accepted (outside every lock)."""
 
-    def _admit(self, s, rx_mono_ns: int) -> None:
+    def _admit(self, s: PoseSample, rx_mono_ns: int) -> None:
         """An accepted sample's frame bookkeeping and sequence check (decode lock held)."""
         i = s.body_index
         self._track_frame(1 << i, s.t_ns)
@@ -164,7 +164,7 @@ class MocapSubscriber:
                 self.seq_jumps += 1
                 self._suspect(i, rx_mono_ns, f"seq leapt from {last_seq} to {s.seq}")
 
-    def _store(self, s, rx_mono_ns: int, rx_wall_ns: int) -> None:
+    def _store(self, s: PoseSample, rx_mono_ns: int, rx_wall_ns: int) -> None:
         """The latest pose of s's body (lock held)."""
         i = s.body_index
         self._pos[i] = s.p_m
