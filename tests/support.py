@@ -24,3 +24,17 @@ def wait_until(pred: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
             return True
         time.sleep(0.005)
     return pred()
+
+
+def assert_setpoint_frames_within(frames, limit: float, n_banks: int, context: object) -> None:
+    """One cycle's setpoint frames and the vent after it (2 x (banks + gripper) can.Messages):
+    each decodes with the DBC to pressures in [0, limit], limit <= 1.2 bar, with a valid CRC."""
+    from drivers import protocol
+
+    db = protocol.load_database()
+    assert len(frames) == 2 * (n_banks + 1)
+    for f in frames:
+        decoded = db.get_message_by_frame_id(f.arbitration_id).decode(f.data)
+        pressures = [v for k, v in decoded.items() if k == "Gripper" or k.startswith("P")]
+        assert all(0.0 <= v <= limit <= 1.2 for v in pressures), (decoded, context)
+        assert protocol.frame_crc(f.arbitration_id, f.data) == f.data[7]

@@ -27,6 +27,7 @@ from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from support import assert_setpoint_frames_within
 
 from drivers import frame_io as fio
 from drivers import protocol
@@ -241,12 +242,7 @@ def test_every_raw_frame_decodes_to_pressures_in_0_to_limit(
         driver.write(values, gripper_bar=gripper)
         driver.vent()
         sent = frames()
-    assert len(sent) == 2 * (protocol.n_banks(n) + 1)
-    for f in sent:
-        decoded = DB.get_message_by_frame_id(f.arbitration_id).decode(f.data)
-        pressures = [v for k, v in decoded.items() if k == "Gripper" or k.startswith("P")]
-        assert all(0.0 <= v <= limit <= 1.2 for v in pressures), (decoded, values)
-        assert protocol.frame_crc(f.arbitration_id, f.data) == f.data[7]
+    assert_setpoint_frames_within(sent, limit, protocol.n_banks(n), values)
 
 
 @pytest.mark.parametrize("kind", ["socketcan", "udp_multicast"])

@@ -16,6 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from support import assert_setpoint_frames_within
 
 from drivers import protocol
 from drivers.bus_errors import CAN_ERR_ACK, CAN_ERR_BUSERROR, CAN_ERR_BUSOFF, CAN_ERR_CRTL
@@ -178,12 +179,7 @@ def test_every_frame_on_the_bus_decodes_to_pressures_in_0_to_limit(
         driver.write(values, gripper_bar=gripper)
         driver.vent()
         frames = drain(peer)
-    assert len(frames) == 2 * (protocol.n_banks(n) + 1)
-    for f in frames:
-        decoded = DB.get_message_by_frame_id(f.arbitration_id).decode(f.data)
-        pressures = [v for k, v in decoded.items() if k == "Gripper" or k.startswith("P")]
-        assert all(0.0 <= v <= limit <= 1.2 for v in pressures), (decoded, values)
-        assert protocol.frame_crc(f.arbitration_id, f.data) == f.data[7]
+    assert_setpoint_frames_within(frames, limit, protocol.n_banks(n), values)
 
 
 @pytest.mark.parametrize(

@@ -134,6 +134,28 @@ def frame(i: int):
     return p, q
 
 
+def publish_until_received(sub: MocapSubscriber, pub: MocapPublisher, nb: int) -> tuple:
+    """Publish frames until the subscription is live (declarations propagate asynchronously),
+    then stop and wait for the last one to land: (frames sent, the last one's stamp, the
+    subscriber's pos, quat, t_ns, seq)."""
+    pos, quat = np.zeros((nb, 3)), np.zeros((nb, 4))
+    t_ns, seq = np.zeros(nb, np.int64), np.zeros(nb, np.int64)
+
+    def seq_now():
+        sub.read_into(pos, quat, t_ns, seq)
+        return seq.copy()
+
+    n, t_last, deadline = 0, 0, time.monotonic() + WAIT_S
+    while (seq_now() < 0).any() and time.monotonic() < deadline:
+        p, q = frame(n)
+        t_last = time.time_ns()
+        pub.publish(p, q, t_last)
+        n += 1
+        time.sleep(0.002)
+    assert wait_until(lambda: (seq_now() == n - 1).all()), sub.decoder.rejected
+    return n, t_last, pos, quat, t_ns, seq
+
+
 def test_mocap_publisher_to_subscriber(sessions):
     daemon, client = sessions
     nb = len(KEYS.bodies)
@@ -147,28 +169,18 @@ def test_mocap_publisher_to_subscriber(sessions):
         sub.read_into(pos, quat, t_ns, seq)
         assert (seq == -1).all() and (quat[:, 0] == 1).all()  # nothing received yet
 
-        def seq_now():
-            sub.read_into(pos, quat, t_ns, seq)
-            return seq.copy()
-
-        # Publish until the subscription is live (declarations propagate asynchronously),
-        # then stop and wait for the last frame to land.
-        n = 0
-        deadline = time.monotonic() + WAIT_S
-        while (seq_now() < 0).any() and time.monotonic() < deadline:
-            p, q = frame(n)
-            t_last = time.time_ns()
-            pub.publish(p, q, t_last)
-            n += 1
-            time.sleep(0.002)
-        assert wait_until(lambda: (seq_now() == n - 1).all()), sub.decoder.rejected
+        n, t_last, *_ = publish_until_received(sub, pub, nb)
         assert pub.next_seq == (n,) * nb
         sub.read_into(pos, quat, t_ns, seq, out_rx_mono_ns=rx, out_latency_ns=lat)
         np.testing.assert_array_equal(pos, frame(n - 1)[0])
         assert (t_ns == t_last).all()
         assert (rx > 0).all() and (rx <= time.monotonic_ns()).all()
         assert (lat >= 0).all()  # same host, same clock
-        assert sum(sub.decoder.rejected.values()) == 0
+        # The bodies' subscriptions go live one by one: frames sent before the last of them
+        # reach only some bodies (partial frames; the last frame sent is whole). Nothing else
+        # may be rejected.
+        rejected = dict(sub.decoder.rejected)
+        assert rejected.pop("partial_frame") < n and sum(rejected.values()) == 0, rejected
 
         # A stale frame is rejected with its reason and leaves the latest pose untouched.
         p, q = frame(999)
@@ -433,21 +445,7 @@ def test_mocap_frames_reach_the_subscriber_as_one_sample_each(sessions):
         MocapSubscriber(daemon, KEYS, KEYS.bodies, stale_s=0.5) as sub,
         MocapPublisher(client, KEYS, KEYS.bodies, frames=True) as pub,
     ):
-        pos, quat = np.zeros((nb, 3)), np.zeros((nb, 4))
-        t_ns, seq = np.zeros(nb, np.int64), np.zeros(nb, np.int64)
-
-        def seq_now():
-            sub.read_into(pos, quat, t_ns, seq)
-            return seq.copy()
-
-        n, deadline = 0, time.monotonic() + WAIT_S
-        while (seq_now() < 0).any() and time.monotonic() < deadline:
-            p, q = frame(n)
-            t_last = time.time_ns()
-            pub.publish(p, q, t_last)
-            n += 1
-            time.sleep(0.002)
-        assert wait_until(lambda: (seq_now() == n - 1).all()), sub.decoder.rejected
+        n, t_last, pos, _, t_ns, _ = publish_until_received(sub, pub, nb)
         np.testing.assert_array_equal(pos, frame(n - 1)[0])
         assert (t_ns == t_last).all() and sum(sub.decoder.rejected.values()) == 0
         assert wait_until(lambda: len(got) >= n)

@@ -106,6 +106,19 @@ class MocapSubscriber:
     def _callback(self, i: int):
         """On a body's key: one pose sample."""
         decode = self.decoder.decode
+
+        def one(payload: bytes, rx_wall_ns: int) -> tuple[PoseSample, ...]:
+            s = decode(payload, rx_wall_ns, i)
+            return () if s is None else (s,)
+
+        return self._on_samples(one, i)
+
+    def _frame_callback(self):
+        """On the frame key: every body's sample of one capture, stored under one lock."""
+        return self._on_samples(self.decoder.decode_frame, -1)
+
+    def _on_samples(self, decode, key_index: int):
+        """A callback storing what `decode(payload, rx_wall_ns)` accepts from each sample."""
         rejected = self.decoder.rejected
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -114,32 +127,9 @@ class MocapSubscriber:
             payload = _payload(sample)
             with self._decode_lock:
                 suspect_before = rejected["out_of_order"] + rejected["jump"]
-                s = decode(payload, rx_wall, i)
-                if s is None:
-                    if rejected["out_of_order"] + rejected["jump"] != suspect_before:
-                        self._suspect(i, rx_mono, "")
-                    return
-                self._admit(s, rx_mono)
-            with self._lock:
-                self._store(s, rx_mono, rx_wall)
-            self._stored()
-
-        return on_sample
-
-    def _frame_callback(self):
-        """On the frame key: every body's sample of one capture, stored under one lock."""
-        decode_frame = self.decoder.decode_frame
-        rejected = self.decoder.rejected
-
-        def on_frame(sample: zenoh.Sample) -> None:
-            rx_mono = time.monotonic_ns()
-            rx_wall = time.time_ns()
-            payload = _payload(sample)
-            with self._decode_lock:
-                suspect_before = rejected["out_of_order"] + rejected["jump"]
-                accepted = decode_frame(payload, rx_wall)
+                accepted = decode(payload, rx_wall)
                 if rejected["out_of_order"] + rejected["jump"] != suspect_before:
-                    self._suspect(-1, rx_mono, "")
+                    self._suspect(key_index, rx_mono, "")
                 for s in accepted:
                     self._admit(s, rx_mono)
             if accepted:
@@ -148,7 +138,7 @@ class MocapSubscriber:
                         self._store(s, rx_mono, rx_wall)
                 self._stored()
 
-        return on_frame
+        return on_sample
 
     def _stored(self) -> None:
         """After a callback stored what it accepted (outside every lock)."""
