@@ -142,8 +142,16 @@ def bare_loop(duration_s: float, rate_hz: float, fifo: bool, tmp: Path, cpu: int
     return {"wake_ns": arrays["wake"], "missed": info["missed"], "notes": info["notes"]}
 
 
+# The plant's clock against the host's [ppm]. On the host's own clock the plant's 1 ms steps
+# keep a fixed phase to the core's period all run, so a 120 Hz mocap's frames land at two
+# phases only and the run's e2e figure depends on which two it drew; 100 ppm (a crystal's
+# tolerance) sweeps the whole 2 ms period every 20 s, as a lab's mocap on its own clock does.
+PLANT_CLOCK_PPM = 100.0
+
+
 def _sim_toml(mocap_wire: str) -> str:
-    return ("[node]\nwatchdog_s = 0.05\n\n[timing]\nstep_s = 0.001\n\n"
+    return (f"[node]\nwatchdog_s = 0.05\n\n[timing]\nstep_s = 0.001\n"
+            f"clock_ppm = {PLANT_CLOCK_PPM}\n\n"
             f"[mocap]\nlatency_s = 0.0\nseed = 1\nwire = \"{mocap_wire}\"\n")
 
 

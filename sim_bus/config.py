@@ -43,6 +43,10 @@ class NodeSettings(Table):
 class TimingSettings(Table):
     step_s: number(ge=1e-4, le=0.01) = 0.001  # plant step: valve node + valves + one RK4 step
     max_catchup_s: number(gt=0, le=10) = 0.2  # further behind, it skips ahead (docs/sim_bus.md)
+    # The plant's own clock runs this much slow (> 0) or fast against the host's [ppm]: a lab's
+    # mocap and valve node have clocks of their own, so their frames reach every phase of the
+    # daemon's period; on the host's clock they would land at the same few phases all run long.
+    clock_ppm: number(ge=-1000, le=1000) = 0.0
 
     def _rules(self) -> Iterable[tuple[str, str]]:
         if self.max_catchup_s < self.step_s:

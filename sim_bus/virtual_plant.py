@@ -10,7 +10,8 @@
   world frame (base pose from the daemon's arm.base_to_world) and `MocapPublisher` puts them
   on Zenoh once their latency has elapsed, stamped with the CLOCK_REALTIME of the capture.
 
-Timing: one thread steps on absolute CLOCK_MONOTONIC deadlines every `timing.step_s`; a late
+Timing: one thread steps on absolute CLOCK_MONOTONIC deadlines every `timing.step_s` (of the
+plant's own clock, `timing.clock_ppm` off the host's); a late
 wake runs every step that is due (catch-up; steps more than one period late count as
 overruns) and beyond `timing.max_catchup_s` skips ahead (counted as a resync). Mocap keeps its
 own schedule on the same clock. Fault commands from other threads are queued and applied by
@@ -169,6 +170,9 @@ class VirtualPlant:
         self.params = params
         self.step_s = cfg.timing.step_s
         self._step_ns = round(self.step_s * 1e9)
+        # One step of the plant's own clock on the host's (timing.clock_ppm); each integrates
+        # step_s of arm time all the same.
+        self._tick_ns = round(self._step_ns * (1 + cfg.timing.clock_ppm * 1e-6))
         self._max_catchup_ns = round(cfg.timing.max_catchup_s * 1e9)
         # The PCC plant integrates one RK4 step per tick; the rod sub-steps on its own.
         self._plant: Plant = make_plant(cfg.plant, params,
@@ -439,7 +443,7 @@ class VirtualPlant:
     # ---- the real-time loop ----------------------------------------------------------------
 
     def _run(self) -> None:
-        step = self._step_ns
+        step = self._tick_ns
         with self._apply_lock:
             self._running = True
         cpu0 = time.thread_time_ns()

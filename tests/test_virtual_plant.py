@@ -399,6 +399,19 @@ def test_with_the_frame_wire_each_capture_is_one_sample_the_subscriber_takes(mak
         spy.undeclare()
 
 
+def test_the_plants_own_clock_spaces_its_captures_by_its_steps(make_rig) -> None:
+    """timing.clock_ppm: captures fall on the plant's step grid, each step 1 ms + 1000 ppm of
+    the host's clock (1.001 ms), not on the host's 1 ms grid."""
+    from sim_bus.config import TimingSettings
+
+    r = make_rig(mocap=MocapConfig(dropout_prob=0.0), timing=TimingSettings(clock_ppm=1000.0))
+    assert wait_until(lambda: r.plant.stats()["mocap_frames_published"] >= 40)
+    stamps = r.plant.publication_log()[:, 0]
+    d = np.diff(stamps[-35:]).astype(float)  # 8 or 9 steps apart (120 Hz)
+    off = [np.median(np.abs(d - np.round(d / tick) * tick)) for tick in (1.001e6, 1.0e6)]
+    assert off[0] < 2e3 < off[1], off  # ns: on the 1.001 ms grid, 8-9 us off the 1 ms one
+
+
 def test_the_publication_log_keeps_the_newest_frames_in_order(make_rig, monkeypatch) -> None:
     import sim_bus.virtual_plant as vp
 
@@ -693,6 +706,8 @@ def test_sim_config_sections_refuse_bad_values() -> None:
         NodeSettings(limit_bar=1.5)
     with pytest.raises(ConfigError, match=r"^timing\.step_s: must be <= 0\.01, got 0\.5$"):
         TimingSettings(step_s=0.5)
+    with pytest.raises(ConfigError, match=r"^timing\.clock_ppm: must be <= 1000, got 5000\.0$"):
+        TimingSettings(clock_ppm=5000.0)
     with pytest.raises(ConfigError, match=r"^faults\[\]\.at_s: must be >= 0, got -1\.0$"):
         ScheduledFault(-1.0, Payload(0.0))
 
