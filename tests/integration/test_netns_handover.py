@@ -23,15 +23,17 @@ the reply):
 
 The host itself sometimes stops every real-time task of the rig at once (this 2-core VM: 110-140
 ms, core and companion alike, with no plan in flight). A sentinel process above the rig's
-priority (`_SENTINEL`) records such stalls; a late step or overrun of the core that overlaps
-one is the host's, reported and excused. No process of the rig can delay the sentinel, so a
-delay the daemon causes itself (a plan, a table copy, a hand-over) is excused only where it
-coincides with a stall of the host.
+priority (`_SENTINEL`, one pinned to each CPU: a VM's CPUs also stall one at a time, when the
+hypervisor runs something else on one) records such stalls; a late step or overrun of the core
+that overlaps one is the host's, reported and excused. No process of the rig can delay the
+sentinels, so a delay the daemon causes itself (a plan, a table copy, a hand-over) is excused
+only where it coincides with a stall of the host.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -73,8 +75,9 @@ SENTINEL_MAX_S = 900.0
 # Stdlib only (starts at once, next to no work per wake-up): wakes every period on absolute
 # deadlines until its stdin closes or the time is up; prints the stalls [due, woke] as JSON.
 _SENTINEL = r"""
-import json, select, sys, time
+import json, os, select, sys, time
 period, late, max_s = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
+os.sched_setaffinity(0, {int(sys.argv[4])})
 stalls, wakes = [], 0
 start = deadline = time.monotonic_ns()
 end = start + int(max_s * 1e9)
@@ -95,34 +98,46 @@ print(json.dumps({"wakes": wakes, "stalls": stalls}), flush=True)
 
 
 class Sentinel:
-    """The host's stalls, as seen by a deadline loop no process of the rig can preempt."""
+    """The host's stalls, as seen by deadline loops no process of the rig can preempt: one
+    pinned to each CPU, since a virtual machine's CPUs stall one at a time (the hypervisor
+    runs something else on one of them) and a loop sees only its own CPU's stalls."""
 
     def __init__(self) -> None:
         self.stalls = np.zeros((0, 2), np.int64)
         self.wakes = 0
-        self.proc: subprocess.Popen | None = None
+        self.procs: list[subprocess.Popen] = []
         if shutil.which("chrt") is None or subprocess.run(
                 ["chrt", "-f", str(SENTINEL_PRIORITY), "true"], capture_output=True).returncode:
             return  # no real-time priority here: nothing is excused
-        self.proc = subprocess.Popen(
-            ["chrt", "-f", str(SENTINEL_PRIORITY), sys.executable, "-S", "-c", _SENTINEL,
-             str(SENTINEL_PERIOD_NS), str(SENTINEL_LATE_NS), str(SENTINEL_MAX_S)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        assert self.proc.stdout.readline().strip() == "sentinel ready", self.proc.stderr.read()
+        for cpu in sorted(os.sched_getaffinity(0)):
+            proc = subprocess.Popen(
+                ["chrt", "-f", str(SENTINEL_PRIORITY), sys.executable, "-S", "-c", _SENTINEL,
+                 str(SENTINEL_PERIOD_NS), str(SENTINEL_LATE_NS), str(SENTINEL_MAX_S),
+                 str(cpu)],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                text=True)
+            self.procs.append(proc)
+            assert proc.stdout.readline().strip() == "sentinel ready", proc.stderr.read()
+
+    @property
+    def proc(self) -> subprocess.Popen | None:
+        """A sentinel runs (None: no real-time priority here)."""
+        return self.procs[0] if self.procs else None
 
     def stop(self, timeout_s: float) -> None:
-        if self.proc is None:
-            return
-        try:
-            out, err = self.proc.communicate(input="", timeout=timeout_s)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-                self.proc.wait()
-        assert self.proc.returncode == 0, err
-        got = json.loads(out)
-        self.wakes = got["wakes"]
-        self.stalls = np.asarray(got["stalls"], np.int64).reshape(-1, 2)
+        stalls = [self.stalls]
+        for proc in self.procs:
+            try:
+                out, err = proc.communicate(input="", timeout=timeout_s)
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+            assert proc.returncode == 0, err
+            got = json.loads(out)
+            self.wakes += got["wakes"]
+            stalls.append(np.asarray(got["stalls"], np.int64).reshape(-1, 2))
+        self.stalls = np.concatenate(stalls)
 
     def overlaps(self, t0_ns: int, t1_ns: int) -> bool:
         """Whether the host stalled at some instant of [t0, t1]."""
@@ -278,10 +293,10 @@ def test_a_run_planned_and_handed_over_with_the_loop_live_delays_no_cycle(
             and REFUSAL in refusal.reason and refused_s <= REFUSAL_S,
         }
         failures += [f"round {k}: {what}" for what, ok in checks.items() if not ok]
-    sentinel = (f"{len(host.stalls)} host stalls over {host.wakes} wake-ups of the sentinel "
+    sentinel = (f"{len(host.stalls)} host stalls over {host.wakes} wake-ups of the sentinels "
                 f"(longest {np.ptp(host.stalls, axis=1).max() / 1e6:.1f} ms)"
                 if host.stalls.size else
-                f"no host stall over {host.wakes} wake-ups of the sentinel"
+                f"no host stall over {host.wakes} wake-ups of the sentinels"
                 if host.proc is not None else "no sentinel (no SCHED_FIFO here): nothing excused")
     text = "\n".join(f"netns rig hand-over {ln}" for ln in report) + (
         f"\nnetns rig hand-over: the run's work median {median_ns / 1e3:.0f} us, p99 "
