@@ -27,20 +27,20 @@ FEEDBACK_EVERY = 5
 
 
 def measure(kind: str, cycles: int, sleep_s: float) -> list[int]:
+    from unittest import mock
+
     import can
     import numpy as np
 
     from drivers import protocol
-    from drivers.frame_io import MessageIO
-    from drivers.valve_driver import ValveBusConfig, ValveDriver
+    from drivers.frame_io import MessageIO, frame_io
+    from drivers.valve_driver import ValveBusConfig, ValveDriver, open_bus
 
-    drv = ValveDriver(ValveBusConfig(interface="udp_multicast", channel=GROUP))
-    if kind == "python-can":
-        io = MessageIO(drv._bus)
-        drv._io = io
-        for s in drv._tx:
-            s.frame = io.tx_frame(s.frame.can_id)
-    node = can.Bus(interface="udp_multicast", channel=GROUP)
+    # Both open the bus through open_bus's check: refused outside a private namespace.
+    with mock.patch("drivers.valve_driver.frame_io", MessageIO if kind == "python-can"
+                    else frame_io):
+        drv = ValveDriver(ValveBusConfig(interface="udp_multicast", channel=GROUP))
+    node = open_bus("udp_multicast", GROUP)
     fb_id = protocol.node_ids(1, 6).feedback[0]
     fb = can.Message(arbitration_id=fb_id, is_extended_id=False, data=bytes(8))
     p = np.full(6, 0.3)

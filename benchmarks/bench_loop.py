@@ -169,7 +169,7 @@ def steal_ms() -> list[float]:
 
 
 def steal_note(before: list[float], after: list[float]) -> str:
-    stolen = [b - a for a, b in zip(before, after, strict=False)]
+    stolen = [b - a for a, b in zip(before, after, strict=True)]
     if not any(stolen):
         return ""
     return "; steal " + ", ".join(f"CPU {i} {ms:.0f} ms" for i, ms in enumerate(stolen))
@@ -292,9 +292,9 @@ NODE = r"""
 import sys, time
 import numpy as np
 sys.path.insert(0, sys.argv[1])
-import can
+from drivers.valve_driver import open_bus
 from sim_bus.valve_node import ValveNode
-bus = can.Bus(interface="udp_multicast", channel=sys.argv[2])
+bus = open_bus("udp_multicast", sys.argv[2])  # refused outside a private namespace
 node = ValveNode(bus, n_chambers=int(sys.argv[3]))
 p = np.full(node.n_chambers, 0.3)
 t_end = time.monotonic() + float(sys.argv[4])

@@ -29,7 +29,12 @@ import socket
 import struct
 
 import can
-import msgpack
+from can.interfaces.udp_multicast.utils import pack_message, unpack_message
+
+try:  # python-can's raw CAN frame layout (Linux)
+    from can.interfaces.socketcan.socketcan import build_can_frame, dissect_can_frame
+except ImportError:
+    build_can_frame = dissect_can_frame = None
 
 FRAME_BYTES = 8  # the protocol's frames are classic CAN, 8 data bytes
 
@@ -44,7 +49,6 @@ ECHO = 16  # this driver's own frame, back from a bus that loops frames to their
 CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
 CAN_EFF_MASK = 0x1FFFFFFF
 CAN_MTU, CANFD_MTU = 16, 72
-_HEADER = struct.Struct("=IBB1xB")  # can_id, len, flags, len8_dlc; data at offset 8
 
 _NOTHING = (0, GARBLED, b"")
 _ECHO = (0, ECHO, b"")
@@ -82,15 +86,18 @@ class MessageIO:
 
     def recv(self) -> tuple[int, int, bytes | bytearray] | None:
         msg = self.bus.recv(0.0)
-        if msg is None:
-            return None
-        data = msg.data
-        if msg.is_error_frame:
-            return msg.arbitration_id, ERROR, data
-        flags = EXTENDED if msg.is_extended_id else 0
-        if msg.is_remote_frame or msg.is_fd or msg.dlc != len(data):
-            flags |= ODD
-        return msg.arbitration_id, flags, data
+        return None if msg is None else message_view(msg)
+
+
+def message_view(msg: can.Message) -> tuple[int, int, bytes | bytearray]:
+    """(can_id, flags, data) of a python-can Message."""
+    data = msg.data
+    if msg.is_error_frame:
+        return msg.arbitration_id, ERROR, data
+    flags = EXTENDED if msg.is_extended_id else 0
+    if msg.is_remote_frame or msg.is_fd or msg.dlc != len(data):
+        flags |= ODD
+    return msg.arbitration_id, flags, data
 
 
 class SocketcanIO:
@@ -105,7 +112,8 @@ class SocketcanIO:
         self._dontwait = socket.MSG_DONTWAIT
 
     def tx_frame(self, can_id: int) -> TxFrame:
-        buf = bytearray(_HEADER.pack(can_id, FRAME_BYTES, 0, FRAME_BYTES) + bytes(FRAME_BYTES))
+        buf = bytearray(build_can_frame(can.Message(arbitration_id=can_id, is_extended_id=False,
+                                                    data=bytes(FRAME_BYTES))))
         return TxFrame(can_id, buf, memoryview(buf)[8:16])
 
     def send(self, f: TxFrame) -> None:
@@ -121,19 +129,17 @@ class SocketcanIO:
 
 
 def parse_can_frame(frame) -> tuple[int, int, bytes]:
-    """(can_id, flags, data) of a raw `struct can_frame` / `canfd_frame`, as python-can reads
-    one (can.interfaces.socketcan.dissect_can_frame)."""
+    """(can_id, flags, data) of a raw `struct can_frame` / `canfd_frame`, read by python-can's
+    own `dissect_can_frame`."""
     n = len(frame)
     if n != CAN_MTU and n != CANFD_MTU:
         return _NOTHING
-    raw_id, data_len, _, len8_dlc = _HEADER.unpack_from(frame)
-    can_id = raw_id & CAN_EFF_MASK
-    data = bytes(frame[8:8 + min(data_len, n - 8)])
+    raw_id, dlc, _, data = dissect_can_frame(frame)
+    can_id, data = raw_id & CAN_EFF_MASK, bytes(data)
     if raw_id & CAN_ERR_FLAG:
         return can_id, ERROR, data
     flags = EXTENDED if raw_id & CAN_EFF_FLAG else 0
-    if raw_id & CAN_RTR_FLAG or n == CANFD_MTU or (data_len == 8 and len8_dlc > 8) \
-            or data_len > 8:
+    if raw_id & CAN_RTR_FLAG or n == CANFD_MTU or dlc != len(data):
         flags |= ODD
     return can_id, flags, data
 
@@ -153,11 +159,11 @@ class UdpMulticastIO:
         self.tag = float(int.from_bytes(os.urandom(6), "little") | 1) + os.getpid() * 2.0**-20
         self._tag_bytes = b"\xcb" + struct.pack(">d", self.tag)
         self._echo: dict[int, int] = {}  # record length -> offset of the tag in it
-        self._unpack = msgpack.unpackb
 
-    def tx_frame(self, can_id: int) -> TxFrame:
-        from can.interfaces.udp_multicast.utils import pack_message
-
+    def record(self, can_id: int) -> tuple[bytearray, int, int]:
+        """python-can's record of an 8-byte frame on `can_id` with this driver's tag, zero
+        data, and where its data and its tag are. ValueError if python-can's layout is not
+        the one expected."""
         mark = bytes(range(0xA0, 0xA0 + FRAME_BYTES))  # found once in the packed record
         record = bytearray(pack_message(can.Message(
             timestamp=self.tag, arbitration_id=can_id, is_extended_id=False, data=mark)))
@@ -166,6 +172,10 @@ class UdpMulticastIO:
         if at < 2 or tag_at < 0 or record.count(mark) != 1:
             raise ValueError("python-can's udp_multicast record layout is not the one expected")
         record[at:at + FRAME_BYTES] = bytes(FRAME_BYTES)
+        return record, at, tag_at
+
+    def tx_frame(self, can_id: int) -> TxFrame:
+        record, at, tag_at = self.record(can_id)
         self._echo[len(record)] = tag_at
         return TxFrame(can_id, record, memoryview(record)[at:at + FRAME_BYTES])
 
@@ -183,18 +193,10 @@ class UdpMulticastIO:
         return self.parse(self._view[:n])
 
     def parse(self, record) -> tuple[int, int, bytes]:
-        """(can_id, flags, data) of one python-can udp_multicast record."""
+        """(can_id, flags, data) of one udp_multicast record, read by python-can's own
+        `unpack_message`."""
         try:
-            d = self._unpack(record, raw=False)
-            can_id, data, dlc = d["arbitration_id"], d["data"], d["dlc"]
-            if type(can_id) is not int or type(data) is not bytes or type(dlc) is not int:
-                return _NOTHING
-            if d["is_error_frame"]:
-                return can_id, ERROR, data
-            flags = EXTENDED if d["is_extended_id"] else 0
-            if d["is_remote_frame"] or d["is_fd"] or dlc != len(data):
-                flags |= ODD
-            return can_id, flags, data
+            return message_view(unpack_message(record))
         except Exception:  # not a record python-can wrote: hostile or garbled
             return _NOTHING
 
@@ -204,7 +206,7 @@ def frame_io(bus: can.BusABC) -> MessageIO | SocketcanIO | UdpMulticastIO:
     try:
         from can.interfaces.socketcan import SocketcanBus
 
-        if isinstance(bus, SocketcanBus) and bus.channel \
+        if isinstance(bus, SocketcanBus) and bus.channel and build_can_frame is not None \
                 and bus.protocol != can.CanProtocol.CAN_FD:
             return SocketcanIO(bus.socket)
     except ImportError:  # not Linux
@@ -218,7 +220,7 @@ def frame_io(bus: can.BusABC) -> MessageIO | SocketcanIO | UdpMulticastIO:
         if isinstance(sock, socket.socket) and isinstance(dest, tuple):
             io = UdpMulticastIO(sock, dest)
             try:
-                io.tx_frame(0)  # python-can's record still has the layout expected
+                io.record(0)  # python-can's record still has the layout expected
             except ValueError:
                 return MessageIO(bus)
             return io

@@ -169,10 +169,9 @@ class VirtualPlant:
                   else replace(self.nominal, payload_mass=payload))
         self.params = params
         self.step_s = cfg.timing.step_s
-        self._step_ns = round(self.step_s * 1e9)
         # One step of the plant's own clock on the host's (timing.clock_ppm); each integrates
         # step_s of arm time all the same.
-        self._tick_ns = round(self._step_ns * (1 + cfg.timing.clock_ppm * 1e-6))
+        self._tick_ns = round(self.step_s * 1e9 * (1 + cfg.timing.clock_ppm * 1e-6))
         self._max_catchup_ns = round(cfg.timing.max_catchup_s * 1e9)
         # The PCC plant integrates one RK4 step per tick; the rod sub-steps on its own.
         self._plant: Plant = make_plant(cfg.plant, params,

@@ -280,11 +280,11 @@ def test_python_can_buses_get_the_io_they_can_take() -> None:
 
 
 _IN_NETNS = r"""
-import time, can, numpy as np
-from drivers.valve_driver import ValveBusConfig, ValveDriver
+import time, numpy as np
+from drivers.valve_driver import ValveBusConfig, ValveDriver, open_bus
 G = "239.74.163.2"
 d = ValveDriver(ValveBusConfig(interface="udp_multicast", channel=G))
-peer = can.Bus(interface="udp_multicast", channel=G)
+peer = open_bus("udp_multicast", G)
 d.write(np.array([0.1, 0.5, 1.3, np.nan, -1.0, 0.9]))
 got, t_end = [], time.monotonic() + 5
 while len(got) < 2 and time.monotonic() < t_end:

@@ -119,11 +119,6 @@ class Sentinel:
             self.procs.append(proc)
             assert proc.stdout.readline().strip() == "sentinel ready", proc.stderr.read()
 
-    @property
-    def proc(self) -> subprocess.Popen | None:
-        """A sentinel runs (None: no real-time priority here)."""
-        return self.procs[0] if self.procs else None
-
     def stop(self, timeout_s: float) -> None:
         stalls = [self.stalls]
         for proc in self.procs:
@@ -297,7 +292,7 @@ def test_a_run_planned_and_handed_over_with_the_loop_live_delays_no_cycle(
                 f"(longest {np.ptp(host.stalls, axis=1).max() / 1e6:.1f} ms)"
                 if host.stalls.size else
                 f"no host stall over {host.wakes} wake-ups of the sentinels"
-                if host.proc is not None else "no sentinel (no SCHED_FIFO here): nothing excused")
+                if host.procs else "no sentinel (no SCHED_FIFO here): nothing excused")
     text = "\n".join(f"netns rig hand-over {ln}" for ln in report) + (
         f"\nnetns rig hand-over: the run's work median {median_ns / 1e3:.0f} us, p99 "
         f"{np.percentile(run_work, 99) / 1e3:.0f} us, max {run_work.max() / 1e3:.0f} us over "
