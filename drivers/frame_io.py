@@ -14,7 +14,9 @@ once:
   of which only the 8 data bytes change. Its timestamp field, which python-can's receivers
   replace with their own receive time, carries a tag of this driver, so the echo of its own
   frames (udp_multicast loops every datagram back to its sender) is dropped, as SocketCAN
-  never delivers them.
+  never delivers them: by a classic BPF filter on the socket, so the kernel never queues
+  them (two fewer receive calls a cycle), and by the same check in `recv` where the kernel
+  takes no filter.
 
 Every other interface (python-can's in-process `virtual`, vendor drivers) goes through
 `bus.send` / `bus.recv` (`MessageIO`). All three give the driver the same per received frame:
@@ -24,6 +26,7 @@ count.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import socket
 import struct
@@ -52,6 +55,12 @@ CAN_MTU, CANFD_MTU = 16, 72
 
 _NOTHING = (0, GARBLED, b"")
 _ECHO = (0, ECHO, b"")
+
+# <linux/filter.h>: classic BPF on a UDP socket sees the datagram from its UDP header on.
+SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
+UDP_HEADER = 8
+_LD_LEN, _LD_B, _LD_W, _JEQ, _RET = 0x80, 0x30, 0x20, 0x15, 0x06
+_ACCEPT, _DROP = 0xFFFFFFFF, 0
 
 
 class TxFrame:
@@ -159,6 +168,7 @@ class UdpMulticastIO:
         self.tag = float(int.from_bytes(os.urandom(6), "little") | 1) + os.getpid() * 2.0**-20
         self._tag_bytes = b"\xcb" + struct.pack(">d", self.tag)
         self._echo: dict[int, int] = {}  # record length -> offset of the tag in it
+        self.kernel_filter = False  # the kernel drops our echoes before they are queued
 
     def record(self, can_id: int) -> tuple[bytearray, int, int]:
         """python-can's record of an 8-byte frame on `can_id` with this driver's tag, zero
@@ -177,6 +187,7 @@ class UdpMulticastIO:
     def tx_frame(self, can_id: int) -> TxFrame:
         record, at, tag_at = self.record(can_id)
         self._echo[len(record)] = tag_at
+        self.kernel_filter = attach_filter(self.sock, echo_filter(self._echo, self._tag_bytes))
         return TxFrame(can_id, record, memoryview(record)[at:at + FRAME_BYTES])
 
     def send(self, f: TxFrame) -> None:
@@ -199,6 +210,53 @@ class UdpMulticastIO:
             return message_view(unpack_message(record))
         except Exception:  # not a record python-can wrote: hostile or garbled
             return _NOTHING
+
+
+def echo_filter(echo: dict[int, int], tag: bytes) -> list[tuple[int, int, int, int]]:
+    """A classic BPF program (code, jt, jf, k) that drops a datagram of one of `echo`'s
+    record lengths carrying `tag` at that length's offset, and accepts every other."""
+    words = [(_LD_B, tag[0])] + [(_LD_W, int.from_bytes(tag[i:i + 4], "big")) for i in (1, 5)]
+    prog: list[tuple[int, int, int, int]] = [(_LD_LEN, 0, 0, 0)]
+    per_length = 1 + 2 * len(words)
+    n_accept = 1 + per_length * len(echo)  # index of the final accept
+    for length, at in echo.items():
+        start = len(prog)
+        # A still holds the length here: a mismatch goes on to the next length.
+        prog.append((_JEQ, 0, per_length - 1, UDP_HEADER + length))
+        for i, (load, value) in enumerate(words):
+            offset = UDP_HEADER + at + (0 if i == 0 else 1 + 4 * (i - 1))
+            prog.append((load, 0, 0, offset))
+            here = len(prog)
+            last = i == len(words) - 1
+            # Matched every part: drop (one past the accept); else accept.
+            jt = n_accept + 1 - here - 1 if last else 0
+            prog.append((_JEQ, jt, n_accept - here - 1, value))
+        assert len(prog) - start == per_length
+    prog += [(_RET, 0, 0, _ACCEPT), (_RET, 0, 0, _DROP)]
+    if n_accept + 1 > 0xFF:  # jumps are 8-bit
+        raise ValueError(f"too many echo lengths for one filter: {len(echo)}")
+    return prog
+
+
+class _SockFilter(ctypes.Structure):
+    _fields_ = [("code", ctypes.c_uint16), ("jt", ctypes.c_uint8), ("jf", ctypes.c_uint8),
+                ("k", ctypes.c_uint32)]
+
+
+class _SockFprog(ctypes.Structure):
+    _fields_ = [("len", ctypes.c_uint16), ("filter", ctypes.POINTER(_SockFilter))]
+
+
+def attach_filter(sock: socket.socket, prog: list[tuple[int, int, int, int]]) -> bool:
+    """Attach (or replace) a classic BPF program on `sock`; False where the kernel or the
+    platform takes none (the caller keeps its own check either way)."""
+    insns = (_SockFilter * len(prog))(*prog)
+    fprog = _SockFprog(len(prog), insns)
+    try:  # the kernel copies the program: the buffers need not outlive the call
+        sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, bytes(fprog))
+    except OSError:
+        return False
+    return True
 
 
 def frame_io(bus: can.BusABC) -> MessageIO | SocketcanIO | UdpMulticastIO:

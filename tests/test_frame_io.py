@@ -36,6 +36,7 @@ from drivers.valve_driver import ValveBusConfig, ValveDriver
 REPO = Path(__file__).resolve().parents[1]
 DB = protocol.load_database()
 CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
+SO_DETACH_FILTER = 27  # <asm-generic/socket.h>
 
 messages = st.builds(
     lambda ext, can_id, data, remote, error, fd: can.Message(
@@ -160,16 +161,50 @@ def test_udp_records_are_python_cans_and_its_receivers_read_the_data() -> None:
         assert msg.equals(ref)
 
 
-def test_the_drivers_own_udp_frames_come_back_as_echoes_and_others_do_not() -> None:
+def test_the_kernel_drops_the_drivers_own_udp_frames_and_no_others() -> None:
     with udp_pair() as (ours, other):
         io = fio.UdpMulticastIO(ours, ours.getsockname())  # loops back, as the group does
         twin = fio.UdpMulticastIO(other, ours.getsockname())  # a second driver
+        f, g, h = io.tx_frame(0x220), io.tx_frame(0x20), twin.tx_frame(0x220)
+        assert io.kernel_filter
+        assert len(f.buf) != len(g.buf)  # fixint vs uint16 identifier: two echo lengths
+        io.send(f)
+        io.send(g)
+        twin.send(h)
+        assert io.recv() == (0x220, 0, bytes(8))  # the other driver's: a foreign setpoint
+        assert io.recv() is None
+
+
+def test_where_the_kernel_takes_no_filter_the_echoes_are_dropped_on_reading() -> None:
+    with udp_pair() as (ours, other):
+        io = fio.UdpMulticastIO(ours, ours.getsockname())
+        twin = fio.UdpMulticastIO(other, ours.getsockname())
         f, g = io.tx_frame(0x220), twin.tx_frame(0x220)
+        ours.setsockopt(socket.SOL_SOCKET, SO_DETACH_FILTER, 0)
         io.send(f)
         twin.send(g)
         assert io.recv()[1] == fio.ECHO
-        assert io.recv() == (0x220, 0, bytes(8))  # the other driver's: a foreign setpoint
+        assert io.recv() == (0x220, 0, bytes(8))
         assert io.recv() is None
+
+
+@settings(max_examples=200, deadline=None)
+@given(payload=st.binary(min_size=0, max_size=64), flip=st.integers(0, 63))
+def test_the_echo_filter_drops_exactly_the_tagged_records(payload: bytes, flip: int) -> None:
+    """Any datagram reaches the driver unless it has an echo length and the driver's tag at
+    that length's place; the driver's own record with one byte changed anywhere in its tag
+    reaches it too."""
+    with udp_pair() as (ours, peer):
+        io = fio.UdpMulticastIO(ours, ours.getsockname())
+        own = bytes(io.tx_frame(0x220).buf)
+        at = own.find(io._tag_bytes)
+        near = bytearray(own)
+        near[at + flip % 9] ^= 0x01 << (flip % 8)  # one bit of the tag (or its marker)
+        for wire in (payload, bytes(near), own):
+            peer.sendto(wire, ours.getsockname())
+        got = recv_all(ours)
+        dropped = len(payload) == len(own) and payload[at:at + 9] == io._tag_bytes
+        assert got == ([] if dropped else [payload]) + [bytes(near)]
 
 
 @settings(max_examples=300, deadline=None)
