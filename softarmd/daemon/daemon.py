@@ -105,10 +105,11 @@ class Daemon:
                                    f"{self.recorder_dir}: {cause.strerror or cause}") from None
             self.core.on_event = self.recorder.event
             self.core.record_sink = self._record
-        # In-process core (virtual bus): its thread must get the interpreter lock back
-        # promptly at its deadline, as the loop thread always did.
-        if self.core.in_thread:
-            sys.setswitchinterval(SWITCH_INTERVAL_S)
+        # The thread the mocap arrives on (a Zenoh callback) must get the interpreter lock
+        # promptly from the recorder's, telemetry's and the mailbox's threads: every frame
+        # waits for it before the core can see it (the default switch interval is 5 ms). So
+        # must an in-process core's thread (virtual bus) at its deadline.
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._started = True
         self.core.start()
         self.rt_notes = list(self.core.rt_notes)
