@@ -14,8 +14,9 @@ import time
 def main() -> int:
     from sim_bus.plant import ArmPlant, true_params
     from softarmd.control import Controller
+    from softarmd.daemon import cycle_tail
     from softarmd.estimate.estimator import ConfigurationEstimator
-    from softarmd.model import ArmModel, ArmParams
+    from softarmd.model import ArmModel, ArmParams, native
 
     t0 = time.monotonic()
     nominal = ArmParams.paper()
@@ -28,7 +29,11 @@ def main() -> int:
     ]
     for lib in built:
         print(f"  {lib.path.name}: {'compiled' if lib.compiled else 'interpreted'}")
-    print(f"prebuild: {len(built)} libraries ready in {time.monotonic() - t0:.1f} s")
+    helpers = {"inplace_call": native._call_helper(), "cycle_tail": cycle_tail._compiled()}
+    for name, fn in helpers.items():
+        print(f"  {name}: {'compiled' if fn is not None else 'Python (no C compiler)'}")
+    print(f"prebuild: {len(built) + len(helpers)} libraries ready in "
+          f"{time.monotonic() - t0:.1f} s")
     return 0
 
 

@@ -414,6 +414,9 @@ class ScriptedController:
     def select(self, law: str) -> None:
         self.law = law
 
+    def bind_inputs(self, q, dq, ref, tip) -> None:
+        pass  # reads nothing
+
     def step(self, q, dq, ref, tip=None) -> StepResult:
         return StepResult(self.p_next.copy(), self.s, np.zeros(4), np.zeros(3),
                           finite=self.finite_next)

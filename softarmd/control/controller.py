@@ -4,8 +4,9 @@
 the static-inverse + PID baseline),
 preallocated input/output buffers, and the adaptive state (a_hat, b_hat) as plain arrays that
 can be snapshotted and restored (`state()` / `restore()`), with the baseline's integral and IK
-posture. A control cycle is `step()`: copy the measurement in (configuration estimate and the
-measured tip), one compiled call (law, allocation, adaptation), copy the state back.
+posture. A control cycle is `step()`: the measurement in (configuration estimate and the
+measured tip; read in place from arrays bound with `bind_inputs`, else copied), one compiled
+call (law, allocation, adaptation) that commits the new state only when the step is valid.
 """
 
 from __future__ import annotations
@@ -17,8 +18,9 @@ import numpy as np
 
 from softarmd.control.gain_bounds import AC_BOUNDS, ID_BOUNDS, PID_BOUNDS, check_gains
 from softarmd.control.laws import COORDS, GAIN_FIELDS, LAWS, TIP_SIZE, build_law, state_size
-from softarmd.model.codegen import CompiledLibrary, FastCall
+from softarmd.model.codegen import CompiledLibrary
 from softarmd.model.dynamics import ArmExpressions
+from softarmd.model.native import InPlaceCall
 from softarmd.model.params import PRESSURE_LIMIT_BAR, ArmParams, CoefficientLayout
 
 TIP_SOURCES = ("measured", "model")
@@ -191,14 +193,19 @@ class Controller:
         self._calls = {}
         for law in LAWS:
             ref = self.ref_q if law == "ac_curvature" else self.ref_task
-            self._calls[law] = FastCall(
-                self.library[law],
+            # Each law changes only its own state: a_hat, b_hat and h, or the baseline's w. A
+            # non-finite step (aux[2] = 0, or any pressure not finite) must not poison it.
+            commit = [(self._w_next, self.w)] if law == "static_pid" else \
+                [(self._a_next, self.a_hat), (self._b_next, self.b_hat), (self._h_next, self.h)]
+            self._calls[law] = InPlaceCall(
+                self.library, law,
                 [self.q, self.dq, ref, self.tip, self.a_hat, self.b_hat, self.w,
                  self._gains[law], self.adapt, self.h],
                 [self.p_bar, self._a_next, self._b_next, self._w_next, self.s, self.tau, self.x,
-                 self.aux, self._h_next])
+                 self.aux, self._h_next],
+                commit=commit, valid=(self.aux, 2), finite=self.p_bar)
+        self._inputs = (self.q, self.dq, self.ref_task, self.tip)
         self.law = "ac_task"
-        self._baseline = False
         self.dt = dt
         self.p_max_bar = min(p_max_bar, PRESSURE_LIMIT_BAR)
         self._fixed = {"dt": dt, "p_max": self.p_max_bar, "jac_damping": jac_damping,
@@ -274,7 +281,20 @@ class Controller:
         if law not in LAWS:
             raise ValueError(f"law: must be one of {LAWS}, got {law!r}")
         self.law = law
-        self._baseline = law == "static_pid"
+
+    def bind_inputs(self, q: np.ndarray, dq: np.ndarray, ref: np.ndarray,
+                    tip: np.ndarray) -> None:
+        """`step()` reads q, dq, the task-space reference (x_d, x_d', x_d'') and the tip from
+        these arrays in place from now on (the real-time loop's own buffers): a call with
+        them copies nothing. Other arrays given to `step()` are copied into them. The
+        curvature-space law keeps its own reference buffer (its reference has 3 nq rows)."""
+        for law, call in self._calls.items():
+            call.bind_input(0, q)
+            call.bind_input(1, dq)
+            if law != "ac_curvature":
+                call.bind_input(2, ref)
+            call.bind_input(3, tip)
+        self._inputs = (q, dq, ref, tip)
 
     def reset_adaptation(self) -> None:
         """a_hat back to the nominal coefficients (payload columns to 0), b_hat to 0; the
@@ -317,23 +337,22 @@ class Controller:
         (q_d, q_d', q_d'') for curvature space; `tip` is the measured tip (x, x') [base frame,
         m, m/s] at the control instant (read by the task-space laws with tip_source
         "measured"). Returns views valid until the next call."""
-        np.copyto(self.q, q)
-        np.copyto(self.dq, dq)
-        np.copyto(self.tip, tip)
-        np.copyto(self.ref_q if self.law == "ac_curvature" else self.ref_task, ref)
-        self._calls[self.law]()
-        res = self.result
-        aux = self.aux
+        bq, bdq, bref, btip = self._inputs
+        if q is not bq:
+            np.copyto(bq, q)
+        if dq is not bdq:
+            np.copyto(bdq, dq)
+        if tip is not btip:
+            np.copyto(btip, tip)
+        if self.law == "ac_curvature":
+            np.copyto(self.ref_q, ref)
+        elif ref is not bref:
+            np.copyto(bref, ref)
         # The compiled law clips p to [0, p_max] with NaN -> 0 and flags non-finite outputs;
-        # a non-finite step must not poison the adaptive state.
-        res.finite = aux[2] > 0.5
-        if res.finite:  # each law changes only its own state: a_hat, b_hat or the baseline's w
-            if self._baseline:
-                np.copyto(self.w, self._w_next)
-            else:
-                np.copyto(self.a_hat, self._a_next)
-                np.copyto(self.b_hat, self._b_next)
-                self.h[0] = self._h_next[0]
+        # the state is committed only for a valid step (InPlaceCall).
+        res = self.result
+        res.finite = self._calls[self.law]() == 1
+        aux = self.aux
         res.saturated = aux[0] > 0.5
         res.error_norm = aux[1]
         return res

@@ -253,6 +253,7 @@ class CoreLoop(ControlLoop):
         self.x_w[:] = np.nan
         self.xd_w[:] = np.nan
         self.mocap.pos = st["body_position"]
+        self._bind_buffers()
         self._r = {name: st[name] for name in (
             "t_mono_ns", "cycle", "wake_latency_ns", "work_ns", "overrun_count",
             "body_quat_xyzw", "pressure_cmd_bar", "pressure_meas_bar", "a_hat", "b_hat", "s",

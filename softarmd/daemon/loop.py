@@ -27,6 +27,7 @@ from drivers.interfaces import MocapSource, ValveBus
 from softarmd.control import Controller
 from softarmd.control.names import CONTROLLER_CODES
 from softarmd.daemon.config import DaemonConfig
+from softarmd.daemon.cycle_tail import RUNNING, TIP, TRACKING, CycleTail
 from softarmd.daemon.faults import Fault, fault_names
 from softarmd.daemon.mocap_input import MocapInput
 from softarmd.daemon.ops import LAW_OF, Envelope, apply_envelope
@@ -83,8 +84,8 @@ class ControlLoop:
         self.tip = np.zeros(6)  # measured tip (x, x'), base frame, at the cycle instant
         self.zero = np.zeros(controller.n_chambers)
         self.p_cmd = np.zeros(controller.n_chambers)
-        self._p_err = np.zeros(controller.n_chambers)
         self.x_w, self.xd_w = np.full(3, np.nan), np.full(3, np.nan)
+        self._bind_buffers()
         # Per answered mocap frame: its source stamp -> the CAN frame that answers it (wall
         # clock), and the mocap input's receipt of it -> that frame (monotonic): the difference
         # is the mocap's transit, the rest the daemon's own part. The stamp itself too, so a
@@ -123,6 +124,15 @@ class ControlLoop:
         self.window_cycles = 0
         self.tele_every = max(1, int(cfg.loop.rate_hz / cfg.telemetry.rate_hz))
         self.watchdog_every = max(1, int(cfg.loop.rate_hz / 4))
+
+    def _bind_buffers(self) -> None:
+        """The compiled calls read and write the loop's buffers in place (again after they
+        move): the estimator's outputs are the controller's inputs."""
+        self.estimator.bind_outputs(self.q, self.dq, self.tip)
+        self.controller.bind_inputs(self.q, self.dq, self.ref, self.tip)
+        self._tail = CycleTail(tip_body=self.mocap.pos[-1], x_w=self.x_w, ref=self.ref,
+                               R_wb=self.R_wb, p_wb=self.p_wb, xd_w=self.xd_w,
+                               measured=self.valves.measured_bar, commanded=self.p_cmd)
 
     # -- state machine ------------------------------------------------------------------------
     def transition(self, dst: State, why: str, now_ns: int | None = None) -> None:
@@ -203,11 +213,16 @@ class ControlLoop:
         # What the setpoints just sent do not depend on: after the write. A tracking fault
         # takes effect from the next cycle, as it did when checked before the write.
         try:
-            if self.state != State.INIT:
-                self._tip_world()
+            st = self.state
+            if st == State.INIT and not self._tracking:
+                return
+            flags = (TIP if st != State.INIT else 0) | (TRACKING if self._tracking else 0)
+            if st == State.RUNNING and self.trajectory is not None:
+                flags |= RUNNING
+            worst = self._tail(flags)  # the measured and desired tip (world), and:
             if self._tracking:
                 self._tracking = False
-                self._check_tracking()
+                self._check_tracking(worst)
         except Exception as e:
             self.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} in the loop: {e}")
 
@@ -271,15 +286,6 @@ class ControlLoop:
     def _handed_over(self) -> None:
         """A queued trajectory became the running one (the core publishes which)."""
 
-    def _tip_world(self) -> None:
-        """Measured tip (the mocap's last body) and, while RUNNING, the desired tip (world)."""
-        np.copyto(self.x_w, self.mocap.pos[-1])
-        if self.state == State.RUNNING and self.trajectory is not None:
-            np.matmul(self.R_wb, self.ref[:3], out=self.xd_w)
-            self.xd_w += self.p_wb
-        else:
-            self.xd_w[:] = np.nan
-
     def _check_limits(self, now_ns: int) -> None:
         age = self.mocap.age_s(now_ns)
         if age > self.stale_s:
@@ -316,12 +322,9 @@ class ControlLoop:
         companion: CoreProxy.interface_counters)."""
         return {"valve_counters": dict(self.valves.counters), "mocap_rejected": {}}
 
-    def _check_tracking(self) -> None:
-        d = self._p_err
-        np.subtract(self.valves.measured_bar, self.p_cmd, out=d)
-        np.abs(d, out=d)
-        # NaN measured (sensor invalid) counts as far off.
-        worst = float(d.max()) if d.size else 0.0
+    def _check_tracking(self, worst: float) -> None:
+        """`worst`: this cycle's largest |measured - commanded| [bar] (NaN: a sensor invalid,
+        which counts as far off)."""
         if not worst <= self.tol_bar:
             self.tracking_bad += 1
             if self.tracking_bad > self.tol_cycles:

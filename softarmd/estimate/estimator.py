@@ -20,7 +20,8 @@ import numpy as np
 
 from softarmd.estimate.configuration import bending, pcc
 from softarmd.estimate.filter import FUSE, KEEP, MAX_GAP_S, RESTART, STATE_ROWS, cv_predict, cv_step
-from softarmd.model.codegen import CompiledLibrary, FastCall
+from softarmd.model.codegen import CompiledLibrary
+from softarmd.model.native import InPlaceCall
 
 # Tip filter: meas_std is the mocap's marker-cluster noise (0.2 mm); accel_std 3 m/s^2 gives the
 # filter the same bandwidth as the configuration's (30 rad/s^2 over 2 mrad).
@@ -89,18 +90,15 @@ class ConfigurationEstimator:
                  tip_meas_std: float = TIP_MEAS_STD_M, tip_accel_std: float = TIP_ACCEL_STD
                  ) -> None:
         self.n = n = n_segments
-        self.library = lib = CompiledLibrary(f"estimator{n}", f"estimator|{n}",
-                                             lambda: [build(n)])
+        self.library = CompiledLibrary(f"estimator{n}", f"estimator|{n}", lambda: [build(n)])
         self._quat, self._tip_w = np.zeros(4 * (n + 1)), np.zeros(3)
         self._base, self._ctl = np.zeros(12), np.zeros(7)
         self._state, self._state_next = np.zeros(_sizes(n)[2]), np.zeros(_sizes(n)[2])
         self._prm = np.array([meas_std**2, accel_std**2, tip_meas_std**2, tip_accel_std**2])
         self._q, self._dq, self._tip = np.zeros(2 * n), np.zeros(2 * n), np.zeros(6)
         self._uv, self._duv = np.zeros(2 * n), np.zeros(2 * n)
-        self._call = FastCall(lib[FUNCTION], [self._quat, self._tip_w, self._base, self._ctl,
-                                              self._state, self._prm],
-                              [self._state_next, self._q, self._dq, self._tip, self._uv,
-                               self._duv])
+        self._bound: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._call = self._make_call(())
         self._quat_rows = self._quat.reshape(n + 1, 4)
         self.set_base_pose(np.eye(3), np.zeros(3))
         self._t_uv: int | None = None  # source time of the last sample each filter fused
@@ -111,6 +109,25 @@ class ConfigurationEstimator:
         self.tip_samples = 0
         self.samples = 0
         self.last_source_ns: int | None = None
+
+    def _make_call(self, outputs: tuple) -> InPlaceCall:
+        """The one compiled call; it commits the filters' new state, and copies q, dq and the
+        tip to `outputs` (q, dq, tip) too when bound."""
+        commit = [(self._state_next, self._state)]
+        commit += list(zip((self._q, self._dq, self._tip), outputs, strict=False))
+        return InPlaceCall(self.library, FUNCTION,
+                           [self._quat, self._tip_w, self._base, self._ctl, self._state,
+                            self._prm],
+                           [self._state_next, self._q, self._dq, self._tip, self._uv,
+                            self._duv], commit=commit)
+
+    def bind_outputs(self, q_out: np.ndarray, dq_out: np.ndarray, tip_out: np.ndarray) -> None:
+        """Every evaluation writes q, dq and the tip into these arrays too (the real-time
+        loop's buffers), so `estimate_into` / `tip_into` with them copy nothing. They hold the
+        last evaluation's values: give `add_sample` positions with every frame, or the tip is
+        the tip filter's untouched state."""
+        self._call = self._make_call((q_out, dq_out, tip_out))
+        self._bound = (q_out, dq_out, tip_out)
 
     def set_base_pose(self, R_wb: np.ndarray, p_wb: np.ndarray) -> None:
         """The arm's base in the mocap (world) frame: x_w = R_wb x_b + p_wb."""
@@ -155,8 +172,7 @@ class ConfigurationEstimator:
         ctl[C_HOLD] = 1.0 if hold else 0.0
         ctl[C_PRED_UV] = 0.0 if self._t_uv is None else max(0.0, (t_ns - self._t_uv) * 1e-9)
         ctl[C_PRED_TIP] = 0.0 if self._t_tip is None else max(0.0, (t_ns - self._t_tip) * 1e-9)
-        self._call()
-        np.copyto(self._state, self._state_next)
+        self._call()  # commits the state
         ctl[C_MODE_UV] = ctl[C_MODE_TIP] = KEEP
         self._pending = False
         self._at = t_ns
@@ -172,7 +188,8 @@ class ConfigurationEstimator:
         if self.tip_samples == 0:
             return False
         self._ready(t_ns)
-        np.copyto(tip_out, self._tip)
+        if self._bound is None or tip_out is not self._bound[2]:
+            np.copyto(tip_out, self._tip)
         return True
 
     def estimate_bending_into(self, t_ns: int, uv_out: np.ndarray, duv_out: np.ndarray) -> bool:
@@ -193,6 +210,8 @@ class ConfigurationEstimator:
         if self.samples == 0:
             return False
         self._ready(t_ns, hold=True)
-        np.copyto(q_out, self._q)
-        np.copyto(dq_out, self._dq)
+        bound = self._bound
+        if bound is None or q_out is not bound[0] or dq_out is not bound[1]:
+            np.copyto(q_out, self._q)
+            np.copyto(dq_out, self._dq)
         return True

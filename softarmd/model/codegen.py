@@ -114,6 +114,31 @@ class CompiledLibrary:
         return self.functions[name]
 
 
+def compile_source(name: str, source: Path) -> Path | None:
+    """A hand-written C source of this package as a shared library, cached by its text like the
+    generated code; None where no C compiler exists (the caller has a Python path)."""
+    cc = compiler()
+    if cc is None:
+        return None
+    text = source.read_bytes()
+    h = hashlib.sha256(text)
+    h.update(" ".join(CFLAGS).encode())
+    h.update(cc.encode())
+    path = cache_dir() / f"{name}-{h.hexdigest()[:20]}.so"
+    if path.exists():
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
+        so_tmp = Path(tmp) / "lib.so"
+        cmd = [cc, *CFLAGS, "-o", str(so_tmp), str(source), "-lm"]
+        res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if res.returncode != 0:
+            raise RuntimeError(f"compiling {source.name} failed ({' '.join(cmd)}):\n"
+                               f"{res.stderr[-4000:]}")
+        os.replace(so_tmp, path)  # atomic, as for the generated libraries
+    return path
+
+
 class FastCall:
     """Zero-allocation evaluation of one CasADi function on preallocated numpy buffers.
 

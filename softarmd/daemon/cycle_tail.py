@@ -1,0 +1,87 @@
+"""What a cycle computes after its setpoints went out: the measured and desired tip in the
+world frame (recorded every cycle), and the worst chamber's pressure-tracking error.
+
+Compiled (cycle_tail.c, one foreign call) where a C compiler exists; the same arithmetic in
+numpy otherwise. The arrays are bound once: the loop's own buffers.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+from pathlib import Path
+
+import numpy as np
+
+from softarmd.model.codegen import compile_source
+
+TIP, RUNNING, TRACKING = 1, 2, 4  # cycle_tail.c
+_SOURCE = Path(__file__).with_name("cycle_tail.c")
+_p = ctypes.c_void_p
+
+
+class _Tail(ctypes.Structure):
+    _fields_ = [("tip_body", _p), ("x_w", _p), ("ref", _p), ("R_wb", _p), ("p_wb", _p),
+                ("xd_w", _p), ("measured", _p), ("commanded", _p), ("n", ctypes.c_longlong)]
+
+
+_fn = None
+
+
+def _compiled():
+    global _fn
+    if _fn is None:
+        path = compile_source("cycle_tail", _SOURCE)
+        if path is None:
+            return None
+        fn = ctypes.CDLL(str(path)).softarm_cycle_tail
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_int]
+        fn.restype = ctypes.c_double
+        _fn = fn
+    return _fn
+
+
+def _checked(arr: np.ndarray, size: int, what: str) -> np.ndarray:
+    if not (isinstance(arr, np.ndarray) and arr.dtype == np.float64 and arr.size == size
+            and arr.flags.c_contiguous and arr.flags.aligned):
+        raise ValueError(f"{what}: needs {size} contiguous, aligned float64")
+    return arr
+
+
+class CycleTail:
+    """`tail(flags)`: with TIP, x_w <- the tip body and xd_w <- R_wb x_d + p_wb (RUNNING) or
+    NaN; with TRACKING, returns max |measured - commanded| (NaN if any is NaN), else 0."""
+
+    def __init__(self, *, tip_body: np.ndarray, x_w: np.ndarray, ref: np.ndarray,
+                 R_wb: np.ndarray, p_wb: np.ndarray, xd_w: np.ndarray, measured: np.ndarray,
+                 commanded: np.ndarray) -> None:
+        n = commanded.size
+        self.arrays = (_checked(tip_body, 3, "tip_body"), _checked(x_w, 3, "x_w"),
+                       _checked(ref[:3], 3, "ref"), _checked(R_wb, 9, "R_wb"),
+                       _checked(p_wb, 3, "p_wb"), _checked(xd_w, 3, "xd_w"),
+                       _checked(measured, n, "measured"), _checked(commanded, n, "commanded"))
+        self._err = np.zeros(n)
+        fn = _compiled()
+        self.compiled = fn is not None
+        if fn is not None:
+            self._tail = _Tail(*(a.ctypes.data for a in self.arrays), n)
+            self._ptr = ctypes.addressof(self._tail)
+            self._fn = fn
+
+    def __call__(self, flags: int) -> float:
+        if self.compiled:
+            return self._fn(self._ptr, flags)
+        tip_body, x_w, ref, R_wb, p_wb, xd_w, measured, commanded = self.arrays
+        if flags & TIP:
+            np.copyto(x_w, tip_body)
+            if flags & RUNNING:
+                np.matmul(R_wb, ref, out=xd_w)
+                xd_w += p_wb
+            else:
+                xd_w[:] = math.nan
+        if not flags & TRACKING or not commanded.size:
+            return 0.0
+        d = self._err
+        np.subtract(measured, commanded, out=d)
+        np.abs(d, out=d)
+        return float(d.max())
