@@ -256,7 +256,8 @@ class ControlLoop:
             t = self._start_queued(t)
         self.trajectory.sample_into(t, self.ref)
         res = self.controller.step(self.q, self.dq, self.ref, self.tip)
-        if not (res.finite and np.isfinite(res.p_bar).all()):
+        # A few floats: the builtins cost a quarter of numpy's ufunc and reduction here.
+        if not (res.finite and all(map(math.isfinite, res.p_bar.tolist()))):
             self.fault(Fault.NON_FINITE, "the controller produced a non-finite output")
             return self.zero
         np.copyto(self.p_cmd, res.p_bar)
