@@ -67,10 +67,13 @@ class MocapSource(Protocol):
     """The latest pose of every rigid body (rows in the arm's body order: base first)."""
 
     def read_into(self, out_pos: np.ndarray, out_quat: np.ndarray, out_t_ns: np.ndarray,
-                  out_seq: np.ndarray, *, out_rx_mono_ns: np.ndarray | None = None) -> None:
+                  out_seq: np.ndarray, *, out_rx_mono_ns: np.ndarray | None = None
+                  ) -> bool | None:
         """Copy the latest pose of every body into caller-owned arrays: positions (nb, 3) m,
         quaternions (nb, 4) w, x, y, z, source CLOCK_REALTIME stamps (nb,) ns, sequence numbers
-        (nb,) (-1: nothing yet), optionally the CLOCK_MONOTONIC receive instants (nb,) ns."""
+        (nb,) (-1: nothing yet), optionally the CLOCK_MONOTONIC receive instants (nb,) ns.
+        May return False when nothing changed since the last call with the same arrays (they
+        still hold it); anything else means they may hold news."""
 
 
 def copy_pose(latest: tuple[np.ndarray, ...], out_pos: np.ndarray, out_quat: np.ndarray,

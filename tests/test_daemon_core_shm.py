@@ -80,8 +80,33 @@ def test_the_mocap_seqlock_never_yields_a_mixed_frame(schedule) -> None:
                     break
             if not aborted:
                 complete.append(k)
-                reader.read_into(*out[:4], out_rx_mono_ns=out[4])
+                assert reader.read_into(*out[:4], out_rx_mono_ns=out[4]) is True
                 assert _which(out) == k  # no write in progress: the newest frame
+                # Nothing written since: the reader says so and the arrays keep the frame.
+                assert reader.read_into(*out[:4], out_rx_mono_ns=out[4]) is False
+                assert _which(out) == k
+    finally:
+        seg.close()
+
+
+def test_the_loops_mocap_input_takes_a_frame_once_and_skips_an_unchanged_segment() -> None:
+    from softarmd.daemon.mocap_input import MocapInput
+
+    seg = _mocap_segment()
+    try:
+        lock = Seqlock(seg.v, "mocap", MOCAP_FIELDS)
+        mocap = MocapInput(ShmMocapSource(seg.v, NB), NB)
+        assert not mocap.read()  # nothing written yet
+        lock.write(_frame(1))
+        assert mocap.read() and mocap.frames == 1 and mocap.last_frame_t_ns == 1001
+        assert not mocap.read() and mocap.frames == 1  # unchanged: no second frame
+        partial = _frame(2)
+        partial[2][-1] = 1003  # the last body already from the next capture
+        lock.write(partial)
+        assert not mocap.read() and mocap.partial == 1
+        assert not mocap.read() and mocap.partial == 1  # the same incomplete frame, once
+        lock.write(_frame(3))
+        assert mocap.read() and mocap.last_frame_t_ns == 1003
     finally:
         seg.close()
 

@@ -165,12 +165,12 @@ class ShmMocapSource:
         self._last_seq = -2
 
     def read_into(self, out_pos: np.ndarray, out_quat: np.ndarray, out_t_ns: np.ndarray,
-                  out_seq: np.ndarray, *, out_rx_mono_ns: np.ndarray | None = None) -> None:
+                  out_seq: np.ndarray, *, out_rx_mono_ns: np.ndarray | None = None) -> bool:
         """`out` must be the same arrays every call (MocapInput's): with no write since the
-        last read they already hold the frame, and nothing is copied."""
+        last read they already hold the frame, nothing is copied and this returns False."""
         s = int(self.lock.seq[0])
         if s == self._last_seq:
-            return
+            return False
         got = self.lock.read_frame(self._scratch)
         if got >= 0:
             self._last_seq = got
@@ -178,6 +178,7 @@ class ShmMocapSource:
         else:
             self.torn += 1
         copy_pose(self._good, out_pos, out_quat, out_t_ns, out_seq, out_rx_mono_ns)
+        return True
 
 
 class CoreRecorder:

@@ -29,13 +29,15 @@ class MocapInput:
         self.last_frame_t_ns = 0  # source (wall) time of the last complete frame
         self.last_frame_rx_mono_ns = 0  # when its last body arrived (monotonic)
         self.frames = 0
-        self.partial = 0
+        self.partial = 0  # incomplete frames seen (bodies of different captures)
         self.identical = 0
 
     def read(self) -> bool:
         """Pull the latest samples; True when a new complete frame is in pos/quat."""
-        self.source.read_into(self.pos, self.quat, self.t_ns, self.seq,
-                              out_rx_mono_ns=self.rx_mono)
+        if self.source.read_into(self.pos, self.quat, self.t_ns, self.seq,
+                                 out_rx_mono_ns=self.rx_mono) is False:
+            return False  # the source says nothing changed: nothing to look at
+
         # A few scalars per body: Python lists cost less than numpy reductions here.
         stamps = self.t_ns.tolist()
         t = stamps[0]
