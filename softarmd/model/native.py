@@ -5,9 +5,9 @@ next state that becomes the state only when the step is valid. `InPlaceCall` bin
 buffers to one function of a compiled library once; each call then evaluates it, tests the
 step's validity flag and the finiteness of chosen outputs, and copies the next state over the
 state, all in one foreign call (inplace_call.c). The same work at interpreter level (a
-`FastCall` and a few array copies and tests) costs about three times as much after a sleep
-between calls, as the loop makes them: the control law 7 against 22 us median
-(`python benchmarks/bench_hot_path.py`).
+`FastCall` and a few array copies and tests) costs several times as much after a sleep
+between calls, as the loop makes them (`python benchmarks/bench_hot_path.py`,
+docs/realtime.md).
 
 Where there is no C compiler, or the library runs interpreted, the same steps run through
 `FastCall` in Python: same results.
