@@ -16,7 +16,10 @@ once:
   frames (udp_multicast loops every datagram back to its sender) is dropped, as SocketCAN
   never delivers them: by a classic BPF filter on the socket, so the kernel never queues
   them (two fewer receive calls a cycle), and by the same check in `recv` where the kernel
-  takes no filter.
+  takes no filter. A record of a frame the driver expects (`expect`) that python-can packed
+  as it packs an ordinary 8-byte frame is read off its bytes: it equals python-can's record
+  of that frame everywhere but its timestamp and its data, so decoding it would give exactly
+  those. Any other record goes through python-can's `unpack_message`.
 
 Every other interface (python-can's in-process `virtual`, vendor drivers) goes through
 `bus.send` / `bus.recv` (`MessageIO`). All three give the driver the same per received frame:
@@ -93,6 +96,9 @@ class MessageIO:
     def send(self, f: TxFrame) -> None:
         self.bus.send(f.msg, timeout=0.0)  # never block the control cycle
 
+    def expect(self, can_id: int) -> None:
+        """Nothing to prepare: python-can reads every frame."""
+
     def recv(self) -> tuple[int, int, bytes | bytearray] | None:
         msg = self.bus.recv(0.0)
         return None if msg is None else message_view(msg)
@@ -128,6 +134,9 @@ class SocketcanIO:
     def send(self, f: TxFrame) -> None:
         if self.sock.send(f.buf, self._dontwait) != CAN_MTU:
             raise can.CanOperationError("Transmit buffer full")
+
+    def expect(self, can_id: int) -> None:
+        """Nothing to prepare: every raw frame is read the same way."""
 
     def recv(self) -> tuple[int, int, bytes] | None:
         try:
@@ -168,6 +177,8 @@ class UdpMulticastIO:
         self.tag = float(int.from_bytes(os.urandom(6), "little") | 1) + os.getpid() * 2.0**-20
         self._tag_bytes = b"\xcb" + struct.pack(">d", self.tag)
         self._echo: dict[int, int] = {}  # record length -> offset of the tag in it
+        # record length -> (can_id, its record's fixed parts, where its data is) per ID
+        self._expected: dict[int, list[tuple[int, tuple, int]]] = {}
         self.kernel_filter = False  # the kernel drops our echoes before they are queued
 
     def record(self, can_id: int) -> tuple[bytearray, int, int]:
@@ -184,6 +195,17 @@ class UdpMulticastIO:
         record[at:at + FRAME_BYTES] = bytes(FRAME_BYTES)
         return record, at, tag_at
 
+    def expect(self, can_id: int) -> None:
+        """Frames on `can_id` (standard, 8 bytes) will be read often: match their records
+        against python-can's own record of such a frame."""
+        record, at, tag_at = self.record(can_id)
+        stamp = tag_at + 1  # the 8 bytes of the timestamp's value (after its 0xcb marker)
+        if not stamp + 8 <= at:  # python-can puts the timestamp first
+            return
+        fixed = ((0, bytes(record[:stamp])), (stamp + 8, bytes(record[stamp + 8:at])),
+                 (at + FRAME_BYTES, bytes(record[at + FRAME_BYTES:])))
+        self._expected.setdefault(len(record), []).append((can_id, fixed, at))
+
     def tx_frame(self, can_id: int) -> TxFrame:
         record, at, tag_at = self.record(can_id)
         self._echo[len(record)] = tag_at
@@ -198,10 +220,16 @@ class UdpMulticastIO:
             n = self.sock.recv_into(self._rx, 0, self._dontwait)
         except BlockingIOError:
             return None
+        view = self._view
         at = self._echo.get(n)
-        if at is not None and self._view[at:at + 9] == self._tag_bytes:
+        if at is not None and view[at:at + 9] == self._tag_bytes:
             return _ECHO  # our own frame back: skipped, as SocketCAN never delivers it
-        return self.parse(self._view[:n])
+        for can_id, fixed, data_at in self._expected.get(n, ()):
+            (a0, f0), (a1, f1), (a2, f2) = fixed
+            if view[a0:a0 + len(f0)] == f0 and view[a1:a1 + len(f1)] == f1 and \
+                    view[a2:n] == f2:
+                return can_id, 0, bytes(view[data_at:data_at + FRAME_BYTES])
+        return self.parse(view[:n])
 
     def parse(self, record) -> tuple[int, int, bytes]:
         """(can_id, flags, data) of one udp_multicast record, read by python-can's own

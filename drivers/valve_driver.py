@@ -187,6 +187,8 @@ class ValveDriver:
         self._gripper = _TxStream(io.tx_frame(self.ids.gripper_setpoint), 0, 1)
         self._tx = (*self._banks, self._gripper)
         self._tx_ids = frozenset(s.frame.can_id for s in self._tx)
+        for can_id in self._rx:  # the node's frames: read every cycle or two
+            io.expect(can_id)
 
     # ---- transmit -------------------------------------------------------------------
 

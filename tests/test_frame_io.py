@@ -218,6 +218,58 @@ def test_a_udp_record_reads_as_python_can_reads_it(msg: can.Message) -> None:
         assert io.recv() == message_view(ref)
 
 
+EXPECTED = (0x1A0, 0x2A5)  # frames the driver reads often, as the node's feedback and status
+
+# Frames on an expected ID as a node packs them, and ones that only look alike.
+expected_like = st.builds(
+    lambda can_id, ts, data, ext, dlc, channel: can.Message(
+        timestamp=ts, arbitration_id=can_id, is_extended_id=ext, data=data, dlc=dlc,
+        channel=channel, check=False),
+    can_id=st.sampled_from((*EXPECTED, 0x1A1)),
+    ts=st.floats(allow_nan=True, allow_infinity=True),
+    data=st.one_of(st.binary(min_size=8, max_size=8), st.binary(max_size=8)),
+    ext=st.sampled_from([False, False, False, True]),
+    dlc=st.sampled_from([None, None, None, 8, 7]),
+    channel=st.sampled_from([None, None, None, "vcan0", 0]),
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(msg=expected_like, flip=st.one_of(st.none(), st.tuples(st.integers(0, 200),
+                                                                 st.integers(1, 255))))
+def test_an_expected_frames_record_reads_as_python_can_reads_it(msg, flip) -> None:
+    """Read off its bytes where it is python-can's ordinary record of the frame: the same
+    (can_id, flags, data) as python-can's own decoding, for any timestamp and data, and for a
+    record with any one byte changed (python-can's reading, or garbled where it has none)."""
+    with udp_pair() as (ours, peer):
+        io = fio.UdpMulticastIO(ours, peer.getsockname())
+        for can_id in EXPECTED:
+            io.expect(can_id)
+        wire = bytearray(pack_message(msg))
+        if flip is not None and flip[0] < len(wire):
+            wire[flip[0]] ^= flip[1]
+        try:
+            want = message_view(unpack_message(bytes(wire)))
+        except Exception:
+            want = (0, fio.GARBLED, b"")
+        peer.sendto(wire, ours.getsockname())
+        assert io.recv() == want
+
+
+def test_the_driver_expects_the_nodes_frames(monkeypatch) -> None:
+    with udp_pair() as (ours, peer):
+        io = fio.UdpMulticastIO(ours, peer.getsockname())
+        monkeypatch.setattr("drivers.valve_driver.frame_io", lambda bus: io)
+        drv = ValveDriver(ValveBusConfig(channel="expect", n_chambers=6),
+                          bus=can.Bus(interface="virtual", channel="expect"))
+        try:
+            ids = protocol.node_ids(1, 6)
+            got = {c for per_length in io._expected.values() for c, _, _ in per_length}
+            assert got == {*ids.feedback, ids.gripper_feedback, ids.status}
+        finally:
+            drv.close()
+
+
 @given(junk=st.binary(max_size=300))
 @settings(max_examples=200, deadline=None)
 def test_an_undecodable_datagram_is_garbled_never_raised(junk: bytes) -> None:
