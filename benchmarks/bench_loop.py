@@ -20,11 +20,11 @@ node's watchdog).
 The bare loop is the same wait (loop.idle's) at the same rate doing nothing, in a process of its
 own, measured right before the daemon. `--load` keeps one core busy with an unrelated process
 (a Python busy loop) during both; `--fifo` runs both loops (and the plant, below the daemon's
-processes: PLANT_FIFO_PRIORITY) as SCHED_FIFO where permitted. `--cpu N` gives CPU N to the
-core (`loop.cpu`) and to the bare loop, and keeps the plant, the companion (the daemon does,
-for `loop.cpu`) and the load off it: a lab host's isolated CPU (isolcpus), on a host this
-small. `--idle poll` (with `--cpu`) sets
-`loop.idle = "poll"` and makes the bare loop and the CAN I/O replay wait the same way.
+processes: sim_bus.main.PLANT_FIFO_PRIORITY) as SCHED_FIFO where permitted. `--cpu N` gives
+CPU N to the core (`loop.cpu`) and to the bare loop, and keeps the plant, the companion (the
+daemon does, for `loop.cpu`) and the load off it: a lab host's isolated CPU (isolcpus), on a
+host this small. `--idle poll` (with `--cpu`) sets `loop.idle = "poll"` and makes the bare
+loop and the CAN I/O replay wait the same way.
 
 Targets (issue 9): wake-up p99 <= 1.5x the bare loop's; overruns <= 2x the bare loop's missed
 + 10; cycle work median <= 50 us, p99 <= 200 us; mocap publication -> CAN frame p99 <= one
@@ -51,11 +51,6 @@ sys.path.insert(0, str(ROOT))
 
 GROUP = "239.74.163.2"
 HOLD = ("ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\"")
-# The plant is a lab's hardware: it must not take the daemon's CPU, which on a host this small
-# it shares with the companion. Below the companion's threads (FIFO 10, daemon.py), above any
-# unrelated load. Interleaved 30 s runs (--fifo --load --cpu 1 --idle poll, frame wire): the
-# publication -> companion transit p99 was 1.10-1.33 ms at 5 and 1.84-1.97 ms at 50.
-PLANT_FIFO_PRIORITY = 5
 HOG = "while True: pass"
 
 
@@ -186,6 +181,7 @@ def _off_cpu(cpu: int):
 def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_every_s: float,
                tmp: Path, flood_hz: float = 0.0, cpu: int = -1, idle: str = "sleep",
                mocap_wire: str = "frame") -> dict:
+    from sim_bus.main import PLANT_FIFO_PRIORITY
     from softarmd.daemon.config import DaemonConfig
     from softarmd.daemon.daemon import Daemon
     from softarmd.daemon.faults import fault_names

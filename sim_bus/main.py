@@ -33,6 +33,11 @@ from softarmd.daemon.config import ConfigError, DaemonConfig, load_config
 from softarmd.wire.session import SessionError
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+# Where the demo or bench_loop runs this process SCHED_FIFO: the plant stands for a lab's
+# hardware, which never takes the daemon's CPU, and on a host this small it shares one with the
+# companion. So below the companion's threads (FIFO 10, softarmd/daemon/daemon.py) and above any
+# unrelated load (docs/realtime.md has the transit it costs at 50).
+PLANT_FIFO_PRIORITY = 5
 
 
 def _print_json(obj: dict[str, Any], stream=sys.stdout) -> None:

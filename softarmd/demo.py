@@ -50,7 +50,6 @@ NETNS_SETUP = "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$0
 # The plant's mocap publishes each capture as one sample (mocap/frame): one callback and one
 # write to the core per frame instead of one per body (docs/zenoh.md).
 SIM_TOML = '[mocap]\nwire = "frame"\n'
-PLANT_FIFO_PRIORITY = 50  # below the core's loop.priority: real hardware is never starved
 
 
 def _in_private_netns() -> bool:
@@ -161,6 +160,8 @@ def run_demo(args: argparse.Namespace) -> int:
                       "--sim-config", str(sim_path), "--connect", endpoint,
                       "--payload-g", str(args.payload_g), "--plant", args.plant]
         if os.geteuid() == 0 and shutil.which("chrt"):
+            from sim_bus.main import PLANT_FIFO_PRIORITY
+
             plant_argv = ["chrt", "-f", str(PLANT_FIFO_PRIORITY), *plant_argv]
         proc = subprocess.Popen(plant_argv, stdin=subprocess.DEVNULL)
     else:
