@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from softarmd.model.codegen import compile_source
+from softarmd.model.codegen import c_function
 
 TIP, RUNNING, TRACKING = 1, 2, 4  # cycle_tail.c
 _SOURCE = Path(__file__).with_name("cycle_tail.c")
@@ -25,20 +25,10 @@ class _Tail(ctypes.Structure):
                 ("xd_w", _p), ("measured", _p), ("commanded", _p), ("n", ctypes.c_longlong)]
 
 
-_fn = None
-
-
 def _compiled():
-    global _fn
-    if _fn is None:
-        path = compile_source("cycle_tail", _SOURCE)
-        if path is None:
-            return None
-        fn = ctypes.CDLL(str(path)).softarm_cycle_tail
-        fn.argtypes = [ctypes.c_void_p, ctypes.c_int]
-        fn.restype = ctypes.c_double
-        _fn = fn
-    return _fn
+    """softarm_cycle_tail (None without a C compiler)."""
+    return c_function("cycle_tail", _SOURCE, "softarm_cycle_tail",
+                      (ctypes.c_void_p, ctypes.c_int), ctypes.c_double)
 
 
 def _checked(arr: np.ndarray, size: int, what: str) -> np.ndarray:

@@ -10,6 +10,8 @@ with a warning: same results, about 5-20x slower.
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import hashlib
 import os
 import shutil
@@ -137,6 +139,19 @@ def compile_source(name: str, source: Path) -> Path | None:
                                f"{res.stderr[-4000:]}")
         os.replace(so_tmp, path)  # atomic, as for the generated libraries
     return path
+
+
+@functools.cache
+def c_function(name: str, source: Path, symbol: str, argtypes: tuple, restype):
+    """`symbol` of the hand-written `source` compiled as `name`, as a ctypes function (loaded
+    once per process); None where no C compiler exists."""
+    path = compile_source(name, source)
+    if path is None:
+        return None
+    fn = getattr(ctypes.CDLL(str(path)), symbol)
+    fn.argtypes = list(argtypes)
+    fn.restype = restype
+    return fn
 
 
 class FastCall:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from softarmd.model.codegen import CompiledLibrary, FastCall, compile_source
+from softarmd.model.codegen import CompiledLibrary, FastCall, c_function
 
 _SOURCE = Path(__file__).with_name("inplace_call.c")
 MAX_COPIES = 8  # inplace_call.c
@@ -39,21 +39,10 @@ class _Call(ctypes.Structure):
                 ("n_copies", _c_ll), ("copies", _Copy * MAX_COPIES)]
 
 
-_helper: ctypes._CFuncPtr | None = None
-
-
 def _call_helper():
-    """softarm_inplace_call, compiled once per machine (None without a compiler)."""
-    global _helper
-    if _helper is None:
-        path = compile_source("inplace_call", _SOURCE)
-        if path is None:
-            return None
-        fn = ctypes.CDLL(str(path)).softarm_inplace_call
-        fn.argtypes = [ctypes.c_void_p]
-        fn.restype = ctypes.c_int
-        _helper = fn
-    return _helper
+    """softarm_inplace_call (None without a C compiler)."""
+    return c_function("inplace_call", _SOURCE, "softarm_inplace_call", (ctypes.c_void_p,),
+                      ctypes.c_int)
 
 
 def _address(arr: np.ndarray, size: int, what: str) -> int:
