@@ -256,8 +256,8 @@ def echo_filter(echo: dict[int, int], tag: bytes) -> list[tuple[int, int, int, i
             prog.append((load, 0, 0, offset))
             here = len(prog)
             last = i == len(words) - 1
-            # Matched every part: drop (one past the accept); else accept.
-            jt = n_accept + 1 - here - 1 if last else 0
+            # Matched every part: drop (one past the accept, here + 1 + jt); else accept.
+            jt = n_accept - here if last else 0
             prog.append((_JEQ, jt, n_accept - here - 1, value))
         assert len(prog) - start == per_length
     prog += [(_RET, 0, 0, _ACCEPT), (_RET, 0, 0, _DROP)]
