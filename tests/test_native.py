@@ -121,6 +121,22 @@ def test_the_helper_source_is_compiled_once_and_cached(tmp_path, monkeypatch) ->
     assert codegen.compile_source("cycle_tail", cycle_tail._SOURCE) == first
 
 
+def test_every_c_source_ships_with_the_package() -> None:
+    """The helpers compile at first use, so an installed package must carry their sources."""
+    import fnmatch
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    data = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    patterns = data["package-data"]["softarmd"]
+    sources = sorted(p.relative_to(root / "softarmd").as_posix()
+                     for p in (root / "softarmd").rglob("*.c"))
+    assert sources == ["daemon/cycle_tail.c", "model/inplace_call.c"]
+    for src in sources:
+        assert any(fnmatch.fnmatch(src, pat) for pat in patterns), src
+
+
 # -- the cycle's tail ------------------------------------------------------------------------
 
 def _tail(python: bool, monkeypatch, n: int = 6):
