@@ -31,17 +31,9 @@ def _step_function() -> ca.Function:
 
 @pytest.fixture(scope="module")
 def library(tmp_path_factory) -> CompiledLibrary:
-    import os
-
-    old = os.environ.get("SOFTARM_CACHE_DIR")
-    os.environ["SOFTARM_CACHE_DIR"] = str(tmp_path_factory.mktemp("codegen"))
-    try:
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SOFTARM_CACHE_DIR", str(tmp_path_factory.mktemp("codegen")))
         yield CompiledLibrary("native_test", "native_test|1", lambda: [_step_function()])
-    finally:
-        if old is None:
-            os.environ.pop("SOFTARM_CACHE_DIR")
-        else:
-            os.environ["SOFTARM_CACHE_DIR"] = old
 
 
 def _call(library, *, python: bool, monkeypatch=None):

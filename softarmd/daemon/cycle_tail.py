@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from softarmd.model.codegen import c_function
+from softarmd.model.native import buffer_address
 
 TIP, RUNNING, TRACKING = 1, 2, 4  # cycle_tail.c
 _SOURCE = Path(__file__).with_name("cycle_tail.c")
@@ -31,13 +32,6 @@ def _compiled():
                       (ctypes.c_void_p, ctypes.c_int), ctypes.c_double)
 
 
-def _checked(arr: np.ndarray, size: int, what: str) -> np.ndarray:
-    if not (isinstance(arr, np.ndarray) and arr.dtype == np.float64 and arr.size == size
-            and arr.flags.c_contiguous and arr.flags.aligned):
-        raise ValueError(f"{what}: needs {size} contiguous, aligned float64")
-    return arr
-
-
 class CycleTail:
     """`tail(flags)`: with TIP, x_w <- the tip body and xd_w <- R_wb x_d + p_wb (RUNNING) or
     NaN; with TRACKING, returns max |measured - commanded| (NaN if any is NaN), else 0."""
@@ -46,15 +40,16 @@ class CycleTail:
                  R_wb: np.ndarray, p_wb: np.ndarray, xd_w: np.ndarray, measured: np.ndarray,
                  commanded: np.ndarray) -> None:
         n = commanded.size
-        self.arrays = (_checked(tip_body, 3, "tip_body"), _checked(x_w, 3, "x_w"),
-                       _checked(ref[:3], 3, "ref"), _checked(R_wb, 9, "R_wb"),
-                       _checked(p_wb, 3, "p_wb"), _checked(xd_w, 3, "xd_w"),
-                       _checked(measured, n, "measured"), _checked(commanded, n, "commanded"))
+        self.arrays = (tip_body, x_w, ref[:3], R_wb, p_wb, xd_w, measured, commanded)
+        sizes = (3, 3, 3, 9, 3, 3, n, n)
+        names = ("tip_body", "x_w", "ref", "R_wb", "p_wb", "xd_w", "measured", "commanded")
+        addresses = [buffer_address(a, k, what, order="C")  # R_wb: row-major
+                     for a, k, what in zip(self.arrays, sizes, names, strict=True)]
         self._err = np.zeros(n)
         fn = _compiled()
         self.compiled = fn is not None
         if fn is not None:
-            self._tail = _Tail(*(a.ctypes.data for a in self.arrays), n)
+            self._tail = _Tail(*addresses, n)
             self._ptr = ctypes.addressof(self._tail)
             self._fn = fn
 

@@ -214,9 +214,9 @@ class ControlLoop:
         # takes effect from the next cycle, as it did when checked before the write.
         try:
             st = self.state
-            if st == State.INIT and not self._tracking:
+            if st == State.INIT:  # nothing measured yet, nothing commanded
                 return
-            flags = (TIP if st != State.INIT else 0) | (TRACKING if self._tracking else 0)
+            flags = TIP | (TRACKING if self._tracking else 0)
             if st == State.RUNNING and self.trajectory is not None:
                 flags |= RUNNING
             worst = self._tail(flags)  # the measured and desired tip (world), and:

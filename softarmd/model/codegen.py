@@ -101,12 +101,7 @@ class CompiledLibrary:
             for f in functions:
                 gen.add(f)
             gen.generate(tmp + os.sep)
-            so_tmp = Path(tmp) / "lib.so"
-            cmd = [cc, *CFLAGS, "-o", str(so_tmp), str(Path(tmp) / cname), "-lm"]
-            res = subprocess.run(cmd, capture_output=True, text=True, check=False)
-            if res.returncode != 0:
-                raise RuntimeError(f"compiling generated code failed ({' '.join(cmd)}):\n"
-                                   f"{res.stderr[-4000:]}")
+            so_tmp = _cc(cc, Path(tmp) / cname, Path(tmp), "generated code")
             names_tmp = Path(tmp) / "names"
             names_tmp.write_text(" ".join(f.name() for f in functions))
             os.replace(names_tmp, self.path.with_suffix(".names"))
@@ -114,6 +109,17 @@ class CompiledLibrary:
 
     def __getitem__(self, name: str) -> ca.Function:
         return self.functions[name]
+
+
+def _cc(cc: str, source: Path, tmp: Path, what: str) -> Path:
+    """`source` compiled into a shared library in the directory `tmp`; RuntimeError with the
+    compiler's message when it fails."""
+    so_tmp = tmp / "lib.so"
+    cmd = [cc, *CFLAGS, "-o", str(so_tmp), str(source), "-lm"]
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        raise RuntimeError(f"compiling {what} failed ({' '.join(cmd)}):\n{res.stderr[-4000:]}")
+    return so_tmp
 
 
 def compile_source(name: str, source: Path) -> Path | None:
@@ -131,12 +137,7 @@ def compile_source(name: str, source: Path) -> Path | None:
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
-        so_tmp = Path(tmp) / "lib.so"
-        cmd = [cc, *CFLAGS, "-o", str(so_tmp), str(source), "-lm"]
-        res = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        if res.returncode != 0:
-            raise RuntimeError(f"compiling {source.name} failed ({' '.join(cmd)}):\n"
-                               f"{res.stderr[-4000:]}")
+        so_tmp = _cc(cc, source, Path(tmp), source.name)
         os.replace(so_tmp, path)  # atomic, as for the generated libraries
     return path
 

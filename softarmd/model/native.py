@@ -45,14 +45,17 @@ def _call_helper():
                       ctypes.c_int)
 
 
-def _address(arr: np.ndarray, size: int, what: str) -> int:
-    """The buffer's address; the array must be the memory itself (no copy can stand in)."""
+def buffer_address(arr: np.ndarray, size: int, what: str, order: str = "F") -> int:
+    """The address of `size` float64 that C code reads or writes in place: the array must be
+    that memory itself (no copy can stand in), in `order` if 2-D (CasADi's: column-major)."""
     if not isinstance(arr, np.ndarray) or arr.dtype != np.float64 or arr.size != size:
         raise ValueError(f"{what}: needs {size} float64 in an ndarray, got "
                          f"{getattr(arr, 'dtype', type(arr).__name__)} x "
                          f"{getattr(arr, 'size', '?')}")
-    if not (arr.flags.f_contiguous or (arr.ndim <= 1 and arr.flags.c_contiguous)):
-        raise ValueError(f"{what}: must be contiguous (column-major if 2-D)")
+    major = arr.flags.f_contiguous if order == "F" else arr.flags.c_contiguous
+    if not (major or (arr.ndim <= 1 and arr.flags.c_contiguous)):
+        kind = "column-major" if order == "F" else "row-major"
+        raise ValueError(f"{what}: must be contiguous ({kind} if 2-D)")
     if not arr.flags.aligned:
         raise ValueError(f"{what}: must be aligned to 8 bytes")
     return arr.ctypes.data
@@ -81,7 +84,6 @@ class InPlaceCall:
         self.native = helper is not None
         if not self.native:
             self._fast = FastCall(fn, self.inputs, self.outputs)
-            self._py_valid = None if valid is None else (valid[0].reshape(-1), int(valid[1]))
             return
         lib = ctypes.CDLL(str(library.path))
         sz = [_c_ll() for _ in range(4)]
@@ -102,18 +104,19 @@ class InPlaceCall:
         for i, arr in enumerate(self.inputs):
             self.bind_input(i, arr)
         for i, arr in enumerate(self.outputs):
-            self._res[i] = _address(arr, self._sizes_out[i], f"{name} output {i}")
+            self._res[i] = buffer_address(arr, self._sizes_out[i], f"{name} output {i}")
         if valid is not None:
             arr, k = valid
             if not any(arr is o for o in self.outputs) or not 0 <= k < arr.size:
                 raise ValueError("valid: must be an element of one of the outputs")
             c.valid = arr.ctypes.data + 8 * k
         if finite is not None:
-            c.finite = _address(finite, finite.size, f"{name} finite")
+            c.finite = buffer_address(finite, finite.size, f"{name} finite")
             c.n_finite = finite.size
         for k, (src, dst) in enumerate(self.commit):
-            c.copies[k] = _Copy(_address(src, src.size, f"{name} commit source {k}"),
-                                _address(dst, src.size, f"{name} commit target {k}"), src.size)
+            c.copies[k] = _Copy(buffer_address(src, src.size, f"{name} commit source {k}"),
+                                buffer_address(dst, src.size, f"{name} commit target {k}"),
+                                src.size)
         c.n_copies = len(self.commit)
         self._ptr = ctypes.addressof(c)
         self._helper = helper
@@ -121,7 +124,7 @@ class InPlaceCall:
     def bind_input(self, i: int, arr: np.ndarray) -> None:
         """Read input i from `arr` from now on (kept referenced while bound)."""
         if self.native:
-            self._arg[i] = _address(arr, self._sizes_in[i], f"input {i}")
+            self._arg[i] = buffer_address(arr, self._sizes_in[i], f"input {i}")
         else:
             self._fast = FastCall(self._fast.fn, [*self.inputs[:i], arr, *self.inputs[i + 1:]],
                                   self.outputs)
@@ -131,10 +134,8 @@ class InPlaceCall:
         if self.native:
             return self._helper(self._ptr)
         self._fast()
-        if self._py_valid is not None:
-            flags, k = self._py_valid
-            if not flags[k] > 0.5:
-                return 0
+        if self.valid is not None and not self.valid[0].flat[self.valid[1]] > 0.5:
+            return 0
         if self.finite is not None and not np.isfinite(self.finite).all():
             return 0
         for src, dst in self.commit:
