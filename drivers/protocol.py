@@ -37,6 +37,8 @@ RAW_SENSOR_INVALID = 255  # feedback raw value meaning "no valid measurement"
 RAW_FEEDBACK_MAX = 254  # largest valid measured raw value (1.27 bar)
 RECOVERY_FRAMES = 3  # consecutive valid frames per stream to leave the vented state
 DEFAULT_WATCHDOG_S = 0.05
+# An unchanged gripper setpoint is refreshed this often, not every cycle (docs/protocol.md 8).
+GRIPPER_REFRESH_S = 0.010
 # The chambers' hard pressure ceiling [bar gauge], defined once, here, because this layer is the
 # one that enforces it on the bus: the DBC's setpoint maximum may not exceed it (check_layout),
 # the setpoint encoder clamps every frame to that maximum and the node vents on a value above

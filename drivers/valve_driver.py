@@ -33,6 +33,7 @@ from drivers.protocol import (
     COUNTER_MASK,
     FRAME_DLC,
     PROTOCOL_VERSION,
+    RECOVERY_FRAMES,
     VENT_FLAG,
     Fault,
     NodeState,
@@ -71,6 +72,9 @@ class ValveBusConfig:
     limit_bar: float = protocol.PRESSURE_LIMIT_BAR
     heartbeat_timeout_s: float = 0.2
     bitrate: int | None = None
+    # Writes per gripper frame while its setpoint is unchanged and the node active (1: every
+    # write); the daemon sets it from its rate and protocol.GRIPPER_REFRESH_S.
+    gripper_every: int = 1
 
     def __post_init__(self) -> None:
         if not isinstance(self.interface, str) or not self.interface:
@@ -86,6 +90,9 @@ class ValveBusConfig:
             raise ValueError(f"heartbeat_timeout_s must be a positive number, got {t!r}")
         if self.bitrate is not None and (not isinstance(self.bitrate, int) or self.bitrate <= 0):
             raise ValueError(f"bitrate must be None or a positive int, got {self.bitrate!r}")
+        g = self.gripper_every
+        if not isinstance(g, int) or isinstance(g, bool) or not 1 <= g <= 255:
+            raise ValueError(f"gripper_every must be an int in 1..255, got {g!r}")
 
 
 class _TxStream:
@@ -185,6 +192,10 @@ class ValveDriver:
         self._banks = [_TxStream(io.tx_frame(can_id), start, count)
                        for can_id, (start, count) in zip(self.ids.setpoint, spans, strict=True)]
         self._gripper = _TxStream(io.tx_frame(self.ids.gripper_setpoint), 0, 1)
+        self._grip_every = cfg.gripper_every
+        self._grip_wait = 0  # writes until an unchanged gripper setpoint is due again
+        self._grip_burst = 0  # writes that send the gripper frame whatever (after a vent)
+        self._grip_sent = math.nan  # the gripper value of its last frame sent (NaN: none)
         self._tx = (*self._banks, self._gripper)
         self._tx_ids = frozenset(s.frame.can_id for s in self._tx)
         for can_id in self._rx:  # the node's frames: read every cycle or two
@@ -193,11 +204,16 @@ class ValveDriver:
     # ---- transmit -------------------------------------------------------------------
 
     def write(self, pressures_bar: np.ndarray, gripper_bar: float = 0.0) -> None:
-        """Send one setpoint frame per bank and the gripper frame.
+        """Send one setpoint frame per bank, and the gripper frame when it is due.
 
         Values are sanitised by the setpoint encoder (NaN/inf/negative -> 0, above
         `limit_bar` -> `limit_bar`). A wrong shape or a non-numeric value raises
         ValueError and sends nothing (the node vents on its watchdog).
+
+        The gripper frame goes out every write while its value changes, the node reports
+        itself vented (it needs every stream's frames to recover) and for RECOVERY_FRAMES
+        writes after a vent; otherwise every `gripper_every`-th write, and at the next one
+        after a failed send (docs/protocol.md, host rules).
         """
         if isinstance(pressures_bar, np.ndarray):
             if pressures_bar.shape != (self._n,):
@@ -212,22 +228,34 @@ class ValveDriver:
                                  f"{type(pressures_bar).__name__}") from None
             if len(values) != self._n:
                 raise ValueError(f"pressures_bar has {len(values)} values, expected {self._n}")
-        self._gripper_value[0] = gripper_bar
+        g = self._gripper
+        # NaN is never equal to itself: a NaN setpoint (sent as 0) goes out every write.
+        grip = (self._grip_wait <= 0 or self._grip_burst > 0 or self.node_reports_vented
+                or gripper_bar != self._grip_sent)
         enc = self._encoder
         try:
             # Encode every frame before sending any, so bad input sends nothing.
             for s in self._banks:
                 enc.encode_into(s.frame.data, values, s.start, s.count, s.counter, False,
                                 s.seed)
-            g = self._gripper
-            enc.encode_into(g.frame.data, self._gripper_value, 0, 1, g.counter, False, g.seed)
+            if grip:
+                self._gripper_value[0] = gripper_bar
+                enc.encode_into(g.frame.data, self._gripper_value, 0, 1, g.counter, False,
+                                g.seed)
         except TypeError:
             raise ValueError(
                 f"setpoints must be real numbers, got pressures_bar={values!r}, "
                 f"gripper_bar={gripper_bar!r}"
             ) from None
-        for s in self._tx:
+        for s in self._banks:
             self._send(s)
+        if not grip:
+            self._grip_wait -= 1
+        elif self._send(g):
+            self._grip_wait = self._grip_every - 1
+            self._grip_sent = gripper_bar
+            if self._grip_burst > 0:
+                self._grip_burst -= 1
 
     def vent(self) -> None:
         """Ask the node to vent everything now (VentRequest frames, all values 0)."""
@@ -235,16 +263,18 @@ class ValveDriver:
         for s in self._tx:
             enc.encode_into(s.frame.data, (), 0, 0, s.counter, True, s.seed)
             self._send(s)
+        self._grip_burst = RECOVERY_FRAMES  # the node leaves Vented on every stream's frames
 
-    def _send(self, s: _TxStream) -> None:
+    def _send(self, s: _TxStream) -> bool:
         try:
             self._io.send(s.frame)  # never blocks the control cycle
         except Exception as exc:  # any interface's failure is counted, never fatal
             self.counters[tx_failure_counter(exc)] += 1
             self.last_error = exc
-            return
+            return False
         self.counters["tx_ok"] += 1
         s.counter = (s.counter + 1) & COUNTER_MASK
+        return True
 
     # ---- receive --------------------------------------------------------------------
 

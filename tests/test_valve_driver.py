@@ -114,6 +114,9 @@ class ScriptedBus(can.BusABC):
         ({"heartbeat_timeout_s": 0.0}, "heartbeat_timeout_s"),
         ({"heartbeat_timeout_s": math.inf}, "heartbeat_timeout_s"),
         ({"bitrate": 0}, "bitrate"),
+        ({"gripper_every": 0}, "gripper_every"),
+        ({"gripper_every": 256}, "gripper_every"),
+        ({"gripper_every": 2.0}, "gripper_every"),
     ],
 )
 def test_bad_config_is_refused_naming_the_field(kwargs: dict, field: str) -> None:
@@ -245,6 +248,52 @@ def test_send_failures_are_counted_not_raised_and_do_not_skip_the_counter(
     bus.fail_with = None
     driver.write(np.full(6, 0.5))
     assert [d[6] & 0xF for d in bus.sent] == [0, 0]  # first frame actually sent: counter 0
+    driver.close()
+    bus.shutdown()
+
+
+def _gripper_sent(bus: ScriptedBus, driver: ValveDriver, writes: int, **kw: float) -> list[int]:
+    """For each of `writes` writes: how many gripper frames it sent (banks: one each)."""
+    out = []
+    for _ in range(writes):
+        before = len(bus.sent)
+        driver.write(np.full(6, 0.5), **kw)
+        out.append(len(bus.sent) - before - 1)
+    return out
+
+
+def test_an_unchanged_gripper_setpoint_goes_out_every_nth_write_once_the_node_is_active(
+) -> None:
+    bus = ScriptedBus()
+    driver = ValveDriver(ValveBusConfig(gripper_every=5), bus=bus)
+    # Vented (as at start-up, until feedback says otherwise): every write.
+    assert _gripper_sent(bus, driver, 6) == [1] * 6
+    driver.node_reports_vented = False  # what a feedback frame of an active node sets
+    assert _gripper_sent(bus, driver, 12) == [0, 0, 0, 0, 1] * 2 + [0, 0]
+    # A new value goes out in the write that carries it, and the count starts again.
+    assert _gripper_sent(bus, driver, 6, gripper_bar=0.3) == [1, 0, 0, 0, 0, 1]
+    assert _gripper_sent(bus, driver, 1, gripper_bar=math.nan) == [1]
+    assert _gripper_sent(bus, driver, 2, gripper_bar=math.nan) == [1, 1]  # NaN never equal
+    # After a vent, the node needs RECOVERY_FRAMES frames on every stream: every write.
+    driver.vent()
+    assert _gripper_sent(bus, driver, protocol.RECOVERY_FRAMES + 5) == \
+        [1] * protocol.RECOVERY_FRAMES + [0, 0, 0, 0, 1]
+    counters = [d[6] & 0xF for d in bus.sent]
+    assert counters[-1] == (counters[-7] + 1) % 16  # gripper counter: +1 per frame sent
+    driver.close()
+    bus.shutdown()
+
+
+def test_a_failed_gripper_send_is_retried_at_the_next_write() -> None:
+    bus = ScriptedBus()
+    driver = ValveDriver(ValveBusConfig(gripper_every=5), bus=bus)
+    driver.node_reports_vented = False
+    assert _gripper_sent(bus, driver, 5) == [1, 0, 0, 0, 0]
+    bus.fail_with = can.CanOperationError("Transmit buffer full")
+    driver.write(np.full(6, 0.5))  # due: both sends fail
+    bus.fail_with = None
+    assert _gripper_sent(bus, driver, 6) == [1, 0, 0, 0, 0, 1]
+    assert driver.counters["tx_queue_full"] == 2
     driver.close()
     bus.shutdown()
 

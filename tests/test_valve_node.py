@@ -45,6 +45,15 @@ class Rig:
         self.node.send_feedback(self.node.setpoints_bar, t_ns)
         self.driver.poll(t_ns)
 
+    def spy_frames(self) -> list[can.Message]:
+        out = []
+        for _ in range(10_000):
+            msg = self.spy.recv(0.0)
+            if msg is None:
+                return out
+            out.append(msg)
+        raise AssertionError("the spy bus did not drain")
+
     def send(self, bank: int | None, raw: list[int], counter: int, *, vent: int = 0,
              reserved: int = 0, grip_reserved: int = 0, bad_crc: bool = False,
              dlc: int = 8) -> None:
@@ -67,12 +76,14 @@ class Rig:
 
 
 @contextmanager
-def rig(n_chambers: int = 6, node_id: int = 1, **node_kwargs: object) -> Iterator[Rig]:
+def rig(n_chambers: int = 6, node_id: int = 1, gripper_every: int = 1,
+        **node_kwargs: object) -> Iterator[Rig]:
     ch = channel()
     node_bus = can.Bus(interface="virtual", channel=ch)
     host = can.Bus(interface="virtual", channel=ch)
     spy = can.Bus(interface="virtual", channel=ch)
-    driver = ValveDriver(ValveBusConfig(channel=ch, n_chambers=n_chambers, node_id=node_id))
+    driver = ValveDriver(ValveBusConfig(channel=ch, n_chambers=n_chambers, node_id=node_id,
+                                        gripper_every=gripper_every))
     node = ValveNode(node_bus, n_chambers=n_chambers, node_id=node_id, **node_kwargs)
     try:
         yield Rig(driver, node, host, spy)
@@ -129,6 +140,34 @@ def test_round_trip_driver_node_driver() -> None:
         assert r.driver.node_state is NodeState.ACTIVE
         assert r.driver.node_faults == Fault(0)
         assert r.driver.counters["crc_errors"] == r.driver.counters["sequence_errors"] == 0
+
+
+def test_a_gripper_refreshed_every_fifth_cycle_keeps_the_node_active_and_recovers_as_fast(
+) -> None:
+    """The daemon's setting at 500 Hz (10 ms, a fifth of the node's watchdog)."""
+    with rig(gripper_every=5) as r:
+        t = activate(r) + 2 * MS
+        for _ in range(200):
+            r.cycle(t)
+            t += 2 * MS
+        ids = r.node.ids
+        host_ids = (ids.setpoint[0], ids.gripper_setpoint)
+        sent = [m.arbitration_id for m in r.spy_frames() if m.arbitration_id in host_ids]
+        assert sent.count(ids.setpoint[0]) == 203
+        tail = sent[-120:]  # the last 100 cycles at most: a bank frame each, every fifth +1
+        assert tail.count(ids.gripper_setpoint) == 20 and tail.count(ids.setpoint[0]) == 100
+        assert r.node.state is NodeState.ACTIVE
+        assert r.node.counters["timeouts"] == r.node.counters["rejected_frames"] == 0
+        assert r.node.gripper_setpoint_bar == pytest.approx(0.4)
+        r.cycle(t, gripper=0.6)  # a new value takes effect in its own cycle
+        assert r.node.gripper_setpoint_bar == pytest.approx(0.6)
+        r.driver.vent()
+        r.node.step(t + MS)
+        assert r.node.state is NodeState.VENTED
+        for k in range(protocol.RECOVERY_FRAMES):  # the feedback still says active here
+            r.cycle(t + (k + 1) * 2 * MS, gripper=0.6)
+        assert r.node.state is NodeState.ACTIVE
+        assert r.node.counters["timeouts"] == 0
 
 
 def test_thirteen_chambers_use_three_banks() -> None:

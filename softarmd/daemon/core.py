@@ -34,6 +34,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from drivers.interfaces import ValveBus, copy_pose
+from drivers.protocol import GRIPPER_REFRESH_S
 from drivers.valve_driver import COUNTER_NAMES, ValveBusConfig, ValveDriver
 from softarmd.control import Controller
 from softarmd.daemon.config import DaemonConfig
@@ -124,6 +125,11 @@ def build_layout(s: CoreShape) -> Layout:
     return lay
 
 
+def gripper_every(rate_hz: float) -> int:
+    """Cycles per frame of the unchanged gripper setpoint: one per GRIPPER_REFRESH_S at most."""
+    return max(1, min(255, int(GRIPPER_REFRESH_S * rate_hz + 1e-9)))
+
+
 def build_parts(cfg: DaemonConfig, can_bus=None) -> tuple[Controller, ConfigurationEstimator,
                                                              ValveDriver]:
     """The compiled controller (from the cache), the estimator and the CAN driver."""
@@ -142,7 +148,7 @@ def build_parts(cfg: DaemonConfig, can_bus=None) -> tuple[Controller, Configurat
         n_chambers=params.n_chambers, node_id=cfg.can.node_id,
         limit_bar=cfg.limits.pressure_max_bar,
         heartbeat_timeout_s=cfg.limits.valve_heartbeat_timeout_s,
-        bitrate=cfg.can.bitrate), bus=can_bus)
+        bitrate=cfg.can.bitrate, gripper_every=gripper_every(cfg.loop.rate_hz)), bus=can_bus)
     return controller, estimator, valves
 
 
