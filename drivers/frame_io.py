@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import select
 import socket
 import struct
 
@@ -115,6 +116,19 @@ def message_view(msg: can.Message) -> tuple[int, int, bytes | bytearray]:
     return msg.arbitration_id, flags, data
 
 
+def readiness(sock: socket.socket):
+    """`ready(0)`: a non-blocking test that `sock` has a frame (or an error) to read.
+
+    Most cycles find none, and a receive that finds none raises BlockingIOError: that
+    exception costs several times the system call after the loop's idle time (python
+    benchmarks/bench_frame_io.py). A poll object answers with an empty list instead; a
+    closed or failed socket still reports, so the receive that follows raises as before.
+    """
+    poller = select.poll()
+    poller.register(sock.fileno(), select.POLLIN)
+    return poller.poll
+
+
 class SocketcanIO:
     """A bound raw CAN socket (python-can's SocketcanBus.socket)."""
 
@@ -125,6 +139,7 @@ class SocketcanIO:
         self._rx = bytearray(CANFD_MTU)
         self._view = memoryview(self._rx)
         self._dontwait = socket.MSG_DONTWAIT
+        self._ready = readiness(sock)
 
     def tx_frame(self, can_id: int) -> TxFrame:
         buf = bytearray(build_can_frame(can.Message(arbitration_id=can_id, is_extended_id=False,
@@ -139,6 +154,8 @@ class SocketcanIO:
         """Nothing to prepare: every raw frame is read the same way."""
 
     def recv(self) -> tuple[int, int, bytes] | None:
+        if not self._ready(0):
+            return None
         try:
             n = self.sock.recv_into(self._rx, CANFD_MTU, self._dontwait)
         except BlockingIOError:
@@ -173,6 +190,7 @@ class UdpMulticastIO:
         self._rx = bytearray(max_bytes)
         self._view = memoryview(self._rx)
         self._dontwait = socket.MSG_DONTWAIT
+        self._ready = readiness(sock)
         # The tag in our records' timestamp: a finite double no other driver picks.
         self.tag = float(int.from_bytes(os.urandom(6), "little") | 1) + os.getpid() * 2.0**-20
         self._tag_bytes = b"\xcb" + struct.pack(">d", self.tag)
@@ -216,6 +234,8 @@ class UdpMulticastIO:
         self.sock.sendto(f.buf, self._dontwait, self.destination)
 
     def recv(self) -> tuple[int, int, bytes] | None:
+        if not self._ready(0):
+            return None
         try:
             n = self.sock.recv_into(self._rx, 0, self._dontwait)
         except BlockingIOError:

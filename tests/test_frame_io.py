@@ -147,6 +147,20 @@ def test_a_closed_raw_socket_raises_for_the_driver_to_count() -> None:
 
 # ---- udp_multicast ------------------------------------------------------------------------
 
+def test_an_empty_udp_socket_reads_none_a_record_reads_and_a_closed_one_raises() -> None:
+    with udp_pair() as (ours, peer):
+        io = fio.UdpMulticastIO(ours, peer.getsockname())
+        assert [io.recv() for _ in range(3)] == [None] * 3  # the readiness poll: no exception
+        node = fio.UdpMulticastIO(peer, ours.getsockname())  # another tag: not an echo
+        f = node.tx_frame(0x230)
+        f.data[:] = bytes(range(8))
+        node.send(f)
+        assert io.recv() == (0x230, 0, bytes(range(8)))
+        assert io.recv() is None
+        ours.close()
+        with pytest.raises(OSError):
+            io.recv()
+
 def test_udp_records_are_python_cans_and_its_receivers_read_the_data() -> None:
     with udp_pair() as (ours, peer):
         io = fio.UdpMulticastIO(ours, peer.getsockname())
