@@ -77,10 +77,11 @@ dur, rate, fifo = float(sys.argv[2]), float(sys.argv[3]), sys.argv[4] == "1"
 cpu, idle, out = int(sys.argv[5]), sys.argv[6], sys.argv[7]
 drv = None
 if len(sys.argv) > 8:  # the CAN I/O replay: the driver's poll and write are each cycle's work
+    from drivers.protocol import gripper_every
     from drivers.valve_driver import ValveBusConfig, ValveDriver
     n = int(sys.argv[9])
     drv = ValveDriver(ValveBusConfig(interface="udp_multicast", channel=sys.argv[8],
-                                     n_chambers=n))
+                                     n_chambers=n, gripper_every=gripper_every(rate)))
     p = np.full(n, 0.3)
 notes = apply_realtime(sched_fifo=fifo, priority=80, cpu=cpu, mlockall=fifo)
 period = int(1e9 / rate)

@@ -39,6 +39,12 @@ RECOVERY_FRAMES = 3  # consecutive valid frames per stream to leave the vented s
 DEFAULT_WATCHDOG_S = 0.05
 # An unchanged gripper setpoint is refreshed this often, not every cycle (docs/protocol.md 8).
 GRIPPER_REFRESH_S = 0.010
+
+
+def gripper_every(rate_hz: float) -> int:
+    """Writes per frame of an unchanged gripper setpoint at `rate_hz` writes per second: one
+    per GRIPPER_REFRESH_S at most (ValveBusConfig.gripper_every)."""
+    return max(1, min(255, int(GRIPPER_REFRESH_S * rate_hz + 1e-9)))
 # The chambers' hard pressure ceiling [bar gauge], defined once, here, because this layer is the
 # one that enforces it on the bus: the DBC's setpoint maximum may not exceed it (check_layout),
 # the setpoint encoder clamps every frame to that maximum and the node vents on a value above

@@ -237,3 +237,12 @@ def test_layout_check_refuses_a_dbc_the_compiled_codec_does_not_follow(
 ) -> None:
     with pytest.raises(ProtocolError, match=complaint):
         protocol.check_layout(_edited(old, new))
+
+
+@given(st.floats(min_value=1.0, max_value=1e5))
+def test_an_unchanged_gripper_setpoint_is_refreshed_within_its_refresh_time(rate_hz: float
+                                                                            ) -> None:
+    every = protocol.gripper_every(rate_hz)
+    assert 1 <= every <= 255
+    assert every == 1 or every / rate_hz <= protocol.GRIPPER_REFRESH_S + 1e-12
+    assert [protocol.gripper_every(r) for r in (50, 100, 500, 1000)] == [1, 1, 5, 10]

@@ -34,7 +34,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from drivers.interfaces import ValveBus, copy_pose
-from drivers.protocol import GRIPPER_REFRESH_S
+from drivers.protocol import gripper_every
 from drivers.valve_driver import COUNTER_NAMES, ValveBusConfig, ValveDriver
 from softarmd.control import Controller
 from softarmd.daemon.config import DaemonConfig
@@ -123,11 +123,6 @@ def build_layout(s: CoreShape) -> Layout:
     lay.add("e2e_src", E2E_RING, np.int64)
     lay.add("traj", (2, s.rows_max, 9), np.float64)
     return lay
-
-
-def gripper_every(rate_hz: float) -> int:
-    """Cycles per frame of the unchanged gripper setpoint: one per GRIPPER_REFRESH_S at most."""
-    return max(1, min(255, int(GRIPPER_REFRESH_S * rate_hz + 1e-9)))
 
 
 def build_parts(cfg: DaemonConfig, can_bus=None) -> tuple[Controller, ConfigurationEstimator,
