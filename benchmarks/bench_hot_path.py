@@ -1,17 +1,20 @@
 """The loop's compiled calls through their C commit (softarmd/model/native.py,
-softarmd/daemon/cycle_tail.py) against the same steps at interpreter level, same run.
+softarmd/daemon/cycle_step.py) against the same steps at interpreter level, same run.
 
     python benchmarks/bench_hot_path.py [--n 3000] [--sleep-us 1800]
 
 Each is timed back to back (hot) and after a sleep of --sleep-us before each call, as the loop
 sleeps between cycles (colder caches): the control law with its commit (Controller.step on
-the loop's bound buffers), the estimator's evaluation with its commit, and the cycle's tail
-(tip in the world frame, pressure-tracking error).
+the loop's bound buffers), the estimator's evaluation with its commit, and the cycle's whole
+compiled part: as the loop makes it (one cycle step: estimator, trajectory row, law, commit,
+tail) and as separate calls (the estimator, the row, Controller.step, the finite check, the
+tail as a call of its own).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import sys
 import time
@@ -39,12 +42,12 @@ def build(python: bool):
 
     from sim_bus.experiments.sim_loop import Scenario, SimLoop, scenario_config
     from sim_bus.plant import make_plant, true_params
-    from softarmd.daemon import cycle_tail
+    from softarmd.daemon import cycle_step
     from softarmd.model import native
     from softarmd.trajectory import circle
 
     patches = [mock.patch.object(native, "_call_helper", lambda: None),
-               mock.patch.object(cycle_tail, "_compiled", lambda: None)] if python else []
+               mock.patch.object(cycle_step, "_compiled", lambda: None)] if python else []
     for p in patches:
         p.start()
     try:
@@ -76,11 +79,31 @@ def main() -> int:
             lp.estimator.tip_into(t[0], lp.tip)
         return go
 
+    from softarmd.daemon.cycle_step import ESTIMATE, LAW, RUNNING, TIP
+
+    def one_step(lp):
+        def go():
+            t[0] += 2_000_000
+            lp.estimator.prepare(t[0])
+            lp._step(ESTIMATE | LAW | TIP | RUNNING, 1.0)
+        return go
+
+    def separate(lp):
+        def go():
+            t[0] += 2_000_000
+            lp.estimator.estimate_into(t[0], lp.q, lp.dq)
+            lp.trajectory.sample_into(1.0, lp.ref)
+            res = lp.controller.step(lp.q, lp.dq, lp.ref, lp.tip)
+            all(map(math.isfinite, res.p_bar.tolist()))
+            lp._step(TIP | RUNNING)  # the tail, as a call of its own
+        return go
+
     cases = {
         "control law + commit": lambda lp: lambda: lp.controller.step(lp.q, lp.dq, lp.ref,
                                                                       lp.tip),
         "estimator + commit": est,
-        "cycle tail": lambda lp: lambda: lp._tail(7),
+        "cycle step, one call": one_step,
+        "same, separate calls": separate,
     }
     print(f"hot-path pieces, {a.n} calls each (median / p99 us)")
     for sleep_s, label in ((0.0, "hot"), (a.sleep_us * 1e-6, f"after {a.sleep_us:.0f} us")):

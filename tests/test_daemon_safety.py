@@ -36,7 +36,8 @@ from test_daemon_rig import (  # noqa: F401  (fixtures)
 )
 
 from drivers import protocol
-from softarmd.control.controller import StepResult
+from softarmd.control.laws import LAWS
+from softarmd.daemon.cycle_step import COMMITTED, LAW
 from softarmd.daemon.faults import Fault, fault_names
 from softarmd.daemon.loop import NODE_GRACE_CYCLES
 from softarmd.daemon.mocap_input import FROZEN_FRAMES
@@ -151,20 +152,34 @@ def trigger_tracking_sensor_invalid(rig: Rig, monkeypatch) -> Triggered:
     return _tracking(rig, measured)
 
 
-def _patch_step(rig: Rig, monkeypatch, p_value: float, finite: bool) -> Callable[[], None]:
-    ctrl = rig.loop.controller
-    real = ctrl.step
+class _PatchedStep:
+    """The loop's cycle step with its call replaced by `fn(real, flags, t)`."""
 
-    def step(q, dq, ref, tip):
-        res = real(q, dq, ref, tip)
-        return StepResult(np.full(N_CHAMBERS, p_value), res.s, res.tau, res.x, finite=finite)
+    def __init__(self, real, fn: Callable) -> None:
+        self._real, self._fn = real, fn
 
-    monkeypatch.setattr(ctrl, "step", step)
-    return lambda: monkeypatch.setattr(ctrl, "step", real)
+    def __getattr__(self, name: str):
+        return getattr(self._real, name)
+
+    def __call__(self, flags: int, t: float = 0.0) -> int:
+        return self._fn(self._real, flags, t)
+
+
+def _patch_step(rig: Rig, monkeypatch, fn: Callable) -> Callable[[], None]:
+    lp = rig.loop
+    real = lp._step
+    monkeypatch.setattr(lp, "_step", _PatchedStep(real, fn))
+    return lambda: monkeypatch.setattr(lp, "_step", real)
+
+
+def _uncommitted(real, flags: int, t: float) -> int:
+    """The law's step does not commit, as the compiled check reports a NaN or inf pressure
+    (tests/test_native.py checks that rule itself)."""
+    return real(flags, t) & ~COMMITTED
 
 
 def trigger_non_finite_flagged(rig: Rig, monkeypatch) -> Triggered:
-    undo = _patch_step(rig, monkeypatch, math.nan, finite=False)
+    undo = _patch_step(rig, monkeypatch, _uncommitted)
     return Triggered(rig.cycle().index, {"NON_FINITE"}, undo)
 
 
@@ -180,16 +195,15 @@ def trigger_exception_in_mocap(rig: Rig, monkeypatch) -> Triggered:
     return Triggered(index, {"EXCEPTION"}, lambda: setattr(rig.mocap, "raise_on_read", None))
 
 
-def trigger_exception_in_controller(rig: Rig, monkeypatch) -> Triggered:
-    ctrl = rig.loop.controller
-    real = ctrl.step
-
-    def step(q, dq, ref, tip):
+def _blows_up(real, flags: int, t: float) -> int:
+    if flags & LAW:
         raise FloatingPointError("solver blew up")
+    return real(flags, t)
 
-    monkeypatch.setattr(ctrl, "step", step)
-    return Triggered(rig.cycle().index, {"EXCEPTION"},
-                     lambda: monkeypatch.setattr(ctrl, "step", real))
+
+def trigger_exception_in_controller(rig: Rig, monkeypatch) -> Triggered:
+    undo = _patch_step(rig, monkeypatch, _blows_up)
+    return Triggered(rig.cycle().index, {"EXCEPTION"}, undo)
 
 
 def trigger_overruns(rig: Rig, monkeypatch) -> Triggered:
@@ -390,36 +404,51 @@ def test_after_a_nan_state_reset_allows_running_again(rig: Rig) -> None:
 
 
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
-def test_non_finite_pressure_faults_even_if_flagged_finite(rig: Rig, monkeypatch,
-                                                           value: float) -> None:
+def test_a_non_finite_reference_faults_and_its_output_is_never_commanded(rig: Rig,
+                                                                         value: float) -> None:
+    """A corrupted trajectory table reaches the compiled law: its step does not commit."""
     rig.to_running()
-    _patch_step(rig, monkeypatch, value, finite=True)
+    p_before = rig.loop.p_cmd.copy()
+    rig.loop.trajectory.table[:] = value
     index = rig.cycle().index
-    assert_vented_from(rig, index + 1, faults={"NON_FINITE"})
+    np.testing.assert_array_equal(rig.loop.p_cmd, p_before)
+    assert_vented_from(rig, index, faults={"NON_FINITE"})
 
 
 # -- nothing above 1.2 bar on the bus -------------------------------------------------------------
 
+class _ScriptedLaw:
+    """A law step (an InPlaceCall's interface, not native): writes the scripted pressures
+    and reports the scripted validity."""
+
+    native = False
+
+    def __init__(self, ctrl: ScriptedController) -> None:
+        self.ctrl = ctrl
+
+    def __call__(self) -> int:
+        np.copyto(self.ctrl.p_bar, self.ctrl.p_next)
+        return 1 if self.ctrl.finite_next else 0
+
+
 class ScriptedController:
-    """Stands in for the compiled Controller: step() returns whatever the test scripts."""
+    """Stands in for the compiled Controller: its laws output whatever the test scripts."""
 
     n, nq, n_chambers, r = 2, 4, N_CHAMBERS, 1
 
     def __init__(self) -> None:
         self.law = "ac_task"
         self.a_hat, self.b_hat, self.s = np.zeros(1), np.zeros(4), np.zeros(4)
+        self.p_bar = np.zeros(N_CHAMBERS)
         self.p_next = np.zeros(N_CHAMBERS)
         self.finite_next = True
+        self.law_calls = {law: _ScriptedLaw(self) for law in LAWS}
 
     def select(self, law: str) -> None:
         self.law = law
 
     def bind_inputs(self, q, dq, ref, tip) -> None:
         pass  # reads nothing
-
-    def step(self, q, dq, ref, tip=None) -> StepResult:
-        return StepResult(self.p_next.copy(), self.s, np.zeros(4), np.zeros(3),
-                          finite=self.finite_next)
 
 
 _EDGES = [math.nan, math.inf, -math.inf, -0.0, 0.0, 5e-324, 1e-3, 1.1975, 1.2,

@@ -1,5 +1,5 @@
 """The compiled hot-path pieces: in-place calls of compiled functions with their commit
-(softarmd/model/native.py) and the cycle's tail (softarmd/daemon/cycle_tail.py) say exactly
+(softarmd/model/native.py) and the cycle's compiled step (softarmd/daemon/cycle_step.py) say exactly
 what their interpreter-level twins say, and the loop's compiled calls read its own buffers."""
 
 from __future__ import annotations
@@ -13,8 +13,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from softarmd.daemon import cycle_tail
-from softarmd.daemon.cycle_tail import RUNNING, TIP, TRACKING, CycleTail
+from softarmd.daemon import cycle_step
+from softarmd.daemon.cycle_step import (
+    COMMITTED,
+    ESTIMATE,
+    LAW,
+    RUNNING,
+    TIP,
+    TRACKING,
+    CycleStep,
+)
 from softarmd.model import codegen, native
 from softarmd.model.codegen import CompiledLibrary
 from softarmd.model.native import InPlaceCall
@@ -103,14 +111,14 @@ def test_a_rebound_input_is_read_in_place_and_no_copy_can_stand_in(library) -> N
 @needs_cc
 def test_the_helper_source_is_compiled_once_and_cached(tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("SOFTARM_CACHE_DIR", str(tmp_path))
-    first = codegen.compile_source("cycle_tail", cycle_tail._SOURCE)
+    first = codegen.compile_source("cycle_step", cycle_step._SOURCE)
     assert first is not None and first.exists() and first.parent == tmp_path
 
     def no_build(*_a, **_k):
         raise AssertionError("rebuilt")
 
     monkeypatch.setattr(codegen.subprocess, "run", no_build)
-    assert codegen.compile_source("cycle_tail", cycle_tail._SOURCE) == first
+    assert codegen.compile_source("cycle_step", cycle_step._SOURCE) == first
 
 
 def test_every_c_source_ships_with_the_package() -> None:
@@ -124,51 +132,100 @@ def test_every_c_source_ships_with_the_package() -> None:
     patterns = data["package-data"]["softarmd"]
     sources = sorted(p.relative_to(root / "softarmd").as_posix()
                      for p in (root / "softarmd").rglob("*.c"))
-    assert sources == ["daemon/cycle_tail.c", "model/inplace_call.c"]
+    assert sources == ["daemon/cycle_step.c", "model/inplace_call.c"]
     for src in sources:
         assert any(fnmatch.fnmatch(src, pat) for pat in patterns), src
 
 
-# -- the cycle's tail ------------------------------------------------------------------------
+# -- the cycle's compiled step -----------------------------------------------------------------
 
-def _tail(python: bool, monkeypatch, n: int = 6):
-    arrays = dict(tip_body=np.zeros(3), x_w=np.zeros(3), ref=np.zeros(9), R_wb=np.zeros((3, 3)),
-                  p_wb=np.zeros(3), xd_w=np.zeros(3), measured=np.zeros(n),
-                  commanded=np.zeros(n))
+def _cycle(library, python: bool, mp: pytest.MonkeyPatch, n: int = 3):
+    """A cycle step on stand-ins: the "estimator" and the "law" are the step function above,
+    the law reading the sampled reference's first three values (out = 2 x_d: its pressures,
+    valid when x_d[0] > 0.5)."""
+    est, est_u, est_state, _ = _call(library, python=python, monkeypatch=mp)
+    law, _, law_state, p_law = _call(library, python=python, monkeypatch=mp)
+    a = dict(ref=np.zeros(9), tip_body=np.zeros(3), x_w=np.zeros(3), R_wb=np.zeros((3, 3)),
+             p_wb=np.zeros(3), xd_w=np.zeros(3), measured=np.zeros(n), commanded=np.zeros(n))
+    law.bind_input(0, a["ref"][:3])
     if python:
-        monkeypatch.setattr(cycle_tail, "_compiled", lambda: None)
-    return CycleTail(**arrays), arrays
+        mp.setattr(cycle_step, "_compiled", lambda: None)
+    step = CycleStep(estimator=est, laws={"law": law}, p_law=p_law, **a)
+    step.select("law")
+    return step, dict(a, est_u=est_u, est_state=est_state, law_state=law_state, p_law=p_law)
 
 
 vec = lambda n: hnp.arrays(np.float64, n, elements=finite_or_not)  # noqa: E731
 
 
+def _doubled_finite(x: np.ndarray) -> bool:
+    """The stand-ins' finiteness rule (out = 2 u), without numpy's overflow warning."""
+    return all(math.isfinite(2.0 * v) for v in x.tolist())
+
+
+def _same(x: np.ndarray, y: np.ndarray) -> None:
+    np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12, equal_nan=True)
+
+
 @needs_cc
-@settings(max_examples=200, deadline=None)
-@given(tip=vec(3), ref=hnp.arrays(np.float64, 9, elements=st.floats(-10, 10)),
-       R=hnp.arrays(np.float64, (3, 3), elements=st.floats(-1, 1)),
-       p=hnp.arrays(np.float64, 3, elements=st.floats(-5, 5)),
-       meas=vec(6), cmd=hnp.arrays(np.float64, 6, elements=st.floats(0, 1.2)),
-       flags=st.integers(0, 7))
-def test_the_compiled_tail_says_what_numpy_says(tip, ref, R, p, meas, cmd, flags) -> None:
+@settings(max_examples=300, deadline=None)
+@given(tip=vec(3), R=hnp.arrays(np.float64, (3, 3), elements=st.floats(-1, 1)),
+       p=hnp.arrays(np.float64, 3, elements=st.floats(-5, 5)), meas=vec(3),
+       table=hnp.arrays(np.float64, st.tuples(st.integers(1, 6), st.just(9)),
+                        elements=st.one_of(st.floats(-2, 2), finite_or_not)),
+       dt=st.floats(1e-3, 1.0), t=st.floats(-1.0, 10.0), est_u=vec(3),
+       flags=st.integers(0, 31))
+def test_the_compiled_cycle_step_says_what_its_python_twin_says(
+        library, tip, R, p, meas, table, dt, t, est_u, flags) -> None:
+    from softarmd.trajectory import Trajectory
+
     with pytest.MonkeyPatch.context() as mp:
-        c, ca_ = _tail(False, mp)
-        py, pa = _tail(True, mp)
+        c, ca_ = _cycle(library, False, mp)
+        py, pa = _cycle(library, True, mp)
     assert c.compiled and not py.compiled
-    for a in (ca_, pa):
-        a["tip_body"][:], a["ref"][:], a["R_wb"][:], a["p_wb"][:] = tip, ref, R, p
-        a["measured"][:], a["commanded"][:] = meas, cmd
-        a["x_w"][:] = a["xd_w"][:] = -1.0
-    w1, w2 = c(flags), py(flags)
+    for step, a in ((c, ca_), (py, pa)):
+        a["tip_body"][:], a["R_wb"][:], a["p_wb"][:], a["measured"][:] = tip, R, p, meas
+        a["est_u"][:] = est_u
+        a["x_w"][:] = a["xd_w"][:] = a["commanded"][:] = -1.0
+        step.set_trajectory(Trajectory.from_table("t", dt, table.copy(), 0.0, "base"))
+    rc1, rc2 = c(flags, t), py(flags, t)
+    assert rc1 == rc2
+    w1, w2 = c.worst[0], py.worst[0]
     assert (math.isnan(w1) and math.isnan(w2)) or w1 == w2
-    np.testing.assert_array_equal(ca_["x_w"], pa["x_w"])
-    np.testing.assert_allclose(ca_["xd_w"], pa["xd_w"], rtol=1e-12, atol=1e-12)
-    if flags & TRACKING:
+    for name in ("x_w", "xd_w", "ref", "commanded", "est_state", "law_state", "p_law"):
+        _same(ca_[name], pa[name])
+    row = table[Trajectory.from_table("t", dt, table, 0.0).index(t)]
+    committed = bool(flags & LAW) and row[0] > 0.5 and _doubled_finite(row[:3])
+    assert bool(rc1 & COMMITTED) == committed
+    if committed:  # the law's pressures are commanded, and tracked against the measured
+        np.testing.assert_array_equal(ca_["commanded"], 2 * row[:3])
         assert math.isnan(w1) == bool(np.isnan(meas).any())
+    else:
+        assert ca_["commanded"].tolist() == [-1.0] * 3  # as they were
+        assert w1 == 0.0  # TRACKING comes from the commit alone, not from the caller
+    if flags & ESTIMATE and est_u[0] > 0.5 and _doubled_finite(est_u):
+        np.testing.assert_array_equal(ca_["est_state"], est_u)  # the stand-in's commit rule
+    else:
+        assert ca_["est_state"].tolist() == [0.0] * 3
     if flags & TIP and not flags & RUNNING:
         assert np.isnan(ca_["xd_w"]).all()
     if not flags & TIP:
         assert ca_["x_w"].tolist() == [-1.0] * 3
+
+
+@needs_cc
+def test_the_cycle_step_refuses_a_law_without_a_trajectory_and_bad_tables(library) -> None:
+    from softarmd.trajectory import Trajectory
+
+    with pytest.MonkeyPatch.context() as mp:
+        step, _ = _cycle(library, False, mp)
+    with pytest.raises(RuntimeError, match="trajectory"):
+        step(LAW | TIP, 0.0)
+    with pytest.raises(ValueError, match="trajectory table"):
+        step.set_trajectory(Trajectory.from_table("t", 0.01, np.zeros((4, 8)), 0.0))
+    with pytest.raises(ValueError, match="contiguous"):
+        step.set_trajectory(Trajectory.from_table("t", 0.01, np.zeros((4, 18))[:, ::2], 0.0))
+    assert step(TRACKING | TIP, 0.0) == 0 and step.worst[0] == 0.0  # the caller's TRACKING
 
 
 # -- the loop's compiled calls read its own buffers -------------------------------------------
@@ -219,9 +276,11 @@ def test_the_cores_staging_record_is_what_the_compiled_calls_read_and_write() ->
         for call in controller._calls.values():
             assert call.inputs[0] is loop.q and call.inputs[1] is loop.dq
         assert estimator._bound[0] is loop.q
-        x_w, xd_w = loop._tail.arrays[1], loop._tail.arrays[5]
+        x_w, xd_w = loop._step.arrays[1], loop._step.arrays[5]
         assert x_w is loop.x_w and xd_w is loop.xd_w
-        assert np.shares_memory(loop._tail.arrays[0], stage["body_position"])
+        assert np.shares_memory(loop._step.arrays[0], stage["body_position"])
+        assert loop._step.estimator is estimator.call  # the one bound to the record
+        assert loop._step.compiled
     finally:
         valves.close()
         seg.unlink()

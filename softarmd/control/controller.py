@@ -277,6 +277,12 @@ class Controller:
         self.adapt[2 * r:3 * r] = hi
         self.adapt[3 * r:] = self.a_nominal
 
+    @property
+    def law_calls(self) -> dict[str, InPlaceCall]:
+        """Each law's compiled step by name (all write `p_bar`): what `step` calls, for a
+        caller that makes the call itself (the loop's cycle step)."""
+        return self._calls
+
     def select(self, law: str) -> None:
         if law not in LAWS:
             raise ValueError(f"law: must be one of {LAWS}, got {law!r}")

@@ -27,7 +27,7 @@ from drivers.interfaces import MocapSource, ValveBus
 from softarmd.control import Controller
 from softarmd.control.names import CONTROLLER_CODES
 from softarmd.daemon.config import DaemonConfig
-from softarmd.daemon.cycle_tail import RUNNING, TIP, TRACKING, CycleTail
+from softarmd.daemon.cycle_step import COMMITTED, ESTIMATE, LAW, RUNNING, TIP, CycleStep
 from softarmd.daemon.faults import Fault, fault_names
 from softarmd.daemon.mocap_input import MocapInput
 from softarmd.daemon.ops import LAW_OF, Envelope, apply_envelope
@@ -128,11 +128,14 @@ class ControlLoop:
     def _bind_buffers(self) -> None:
         """The compiled calls read and write the loop's buffers in place (again after they
         move): the estimator's outputs are the controller's inputs."""
-        self.estimator.bind_outputs(self.q, self.dq, self.tip)
-        self.controller.bind_inputs(self.q, self.dq, self.ref, self.tip)
-        self._tail = CycleTail(tip_body=self.mocap.pos[-1], x_w=self.x_w, ref=self.ref,
+        est, ctrl = self.estimator, self.controller
+        est.bind_outputs(self.q, self.dq, self.tip)
+        ctrl.bind_inputs(self.q, self.dq, self.ref, self.tip)
+        self._step = CycleStep(estimator=est.call, laws=ctrl.law_calls, p_law=ctrl.p_bar,
+                               ref=self.ref, tip_body=self.mocap.pos[-1], x_w=self.x_w,
                                R_wb=self.R_wb, p_wb=self.p_wb, xd_w=self.xd_w,
                                measured=self.valves.measured_bar, commanded=self.p_cmd)
+        self._step_law: str | None = None
 
     # -- state machine ------------------------------------------------------------------------
     def transition(self, dst: State, why: str, now_ns: int | None = None) -> None:
@@ -210,21 +213,14 @@ class ControlLoop:
             self.rx_to_can_ns[k] = self.clock() - self.mocap.last_frame_rx_mono_ns
             self.e2e_src_ns[k] = src
             self.e2e_count += 1
-        # What the setpoints just sent do not depend on: after the write. A tracking fault
-        # takes effect from the next cycle, as it did when checked before the write.
-        try:
-            st = self.state
-            if st == State.INIT:  # nothing measured yet, nothing commanded
-                return
-            flags = TIP | (TRACKING if self._tracking else 0)
-            if st == State.RUNNING and self.trajectory is not None:
-                flags |= RUNNING
-            worst = self._tail(flags)  # the measured and desired tip (world), and:
-            if self._tracking:
-                self._tracking = False
-                self._check_tracking(worst)
-        except Exception as e:
-            self.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} in the loop: {e}")
+        # A tracking fault takes effect from the next cycle, as it did when checked before
+        # the write.
+        if self._tracking:
+            self._tracking = False
+            try:
+                self._check_tracking(float(self._step.worst[0]))
+            except Exception as e:
+                self.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} in the loop: {e}")
 
     def _read_update(self, now_ns: int) -> np.ndarray:
         # read
@@ -233,34 +229,38 @@ class ControlLoop:
         if self._fresh:
             self.estimator.add_sample(self.mocap.quat, self.mocap.last_frame_t_ns,
                                       self.mocap.pos)
-        wall_ns = self.wall_clock()
-        # Both leave their outputs as they were until a first frame (arming needs live mocap).
-        self.estimator.estimate_into(wall_ns, self.q, self.dq)
-        self.estimator.tip_into(wall_ns, self.tip)
+        # Until a first frame the estimator leaves its outputs as they were (arming needs
+        # live mocap); its evaluation is made in the cycle step, below.
+        flags = ESTIMATE if self.estimator.prepare(self.wall_clock()) else 0
         # update
         st = self.state
-        if st == State.INIT:
+        if st == State.INIT:  # nothing measured yet, nothing commanded
+            self._step(flags)
             return self.zero
         if st in (State.ARMED, State.RUNNING):
             self._check_limits(now_ns)
-            if self.state != st:
-                return self.zero
-        if st != State.RUNNING or self.trajectory is None:
+        t = 0.0
+        if self.state == State.RUNNING and self.trajectory is not None:
+            t = (now_ns - self.t0_ns) * 1e-9
+            if t > self.trajectory.duration_s:
+                if self.queued is None:
+                    self._event("info", f"trajectory {self.trajectory_name} finished", {})
+                    self.transition(State.ARMED, "trajectory finished")
+                else:
+                    t = self._start_queued(t)
+        if self.state != State.RUNNING or self.trajectory is None:
+            self._step(flags | TIP)
             return self.zero
-        t = (now_ns - self.t0_ns) * 1e-9
-        if t > self.trajectory.duration_s:
-            if self.queued is None:
-                self._event("info", f"trajectory {self.trajectory_name} finished", {})
-                self.transition(State.ARMED, "trajectory finished")
-                return self.zero
-            t = self._start_queued(t)
-        self.trajectory.sample_into(t, self.ref)
-        res = self.controller.step(self.q, self.dq, self.ref, self.tip)
-        # A few floats: the builtins cost a quarter of numpy's ufunc and reduction here.
-        if not (res.finite and all(map(math.isfinite, res.p_bar.tolist()))):
+        step = self._step
+        if step.trajectory is not self.trajectory:
+            step.set_trajectory(self.trajectory)
+        if self.controller.law != self._step_law:
+            step.select(self.controller.law)
+            self._step_law = self.controller.law
+        # The law's step committed only if valid and its pressures finite (compiled check).
+        if not step(flags | TIP | RUNNING | LAW, t) & COMMITTED:
             self.fault(Fault.NON_FINITE, "the controller produced a non-finite output")
             return self.zero
-        np.copyto(self.p_cmd, res.p_bar)
         self._tracking = True
         return self.p_cmd
 

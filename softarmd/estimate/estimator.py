@@ -154,6 +154,8 @@ class ConfigurationEstimator:
                 np.copyto(self._tip_w, positions[-1])
                 self._t_tip = t_source_ns
             self.tip_samples += 1
+        else:
+            ctl[C_MODE_TIP] = KEEP
         self._pending = True
 
     def reset(self) -> None:
@@ -165,18 +167,41 @@ class ConfigurationEstimator:
         self.tip_samples = 0
         self.last_source_ns = None
 
-    def _evaluate(self, t_ns: int, hold: bool) -> None:
-        """Fuse the pending sample and predict everything to t_ns: the one compiled call.
-        The held phi follows the estimates `estimate_into` reports, no other evaluation."""
+    @property
+    def call(self) -> InPlaceCall:
+        """The one compiled call (replaced by `bind_outputs`): what `prepare` prepares."""
+        return self._call
+
+    def prepare(self, t_ns: int) -> bool:
+        """Set up the evaluation that `estimate_into(t_ns, ...)` would make, and say whether
+        one is due (False before a first sample, or when the outputs are already those of
+        t_ns). With True the caller makes the evaluation: `call()` (the loop's cycle step
+        does, with the control law, in one foreign call)."""
+        if self.samples == 0:
+            return False
+        if self._pending or t_ns != self._at or not self._held:
+            self._setup(t_ns, hold=True)
+            return True
+        return False
+
+    def _setup(self, t_ns: int, hold: bool) -> None:
+        """The compiled call's control inputs for an evaluation at t_ns, and the bookkeeping
+        of having made it. The held phi follows the estimates `estimate_into` reports, no
+        other evaluation."""
         ctl = self._ctl
+        if not self._pending:  # nothing new since the last evaluation: both filters keep
+            ctl[C_MODE_UV] = ctl[C_MODE_TIP] = KEEP
         ctl[C_HOLD] = 1.0 if hold else 0.0
         ctl[C_PRED_UV] = 0.0 if self._t_uv is None else max(0.0, (t_ns - self._t_uv) * 1e-9)
         ctl[C_PRED_TIP] = 0.0 if self._t_tip is None else max(0.0, (t_ns - self._t_tip) * 1e-9)
-        self._call()  # commits the state
-        ctl[C_MODE_UV] = ctl[C_MODE_TIP] = KEEP
         self._pending = False
         self._at = t_ns
         self._held = hold
+
+    def _evaluate(self, t_ns: int, hold: bool) -> None:
+        """Fuse the pending sample and predict everything to t_ns: the one compiled call."""
+        self._setup(t_ns, hold)
+        self._call()  # commits the state
 
     def _ready(self, t_ns: int, hold: bool = False) -> None:
         if self._pending or t_ns != self._at or (hold and not self._held):

@@ -45,6 +45,13 @@ def _call_helper():
                       ctypes.c_int)
 
 
+def call_helper_address() -> int | None:
+    """The address of softarm_inplace_call, for C code that makes such calls itself (the
+    loop's cycle step); None without a C compiler."""
+    helper = _call_helper()
+    return None if helper is None else ctypes.cast(helper, ctypes.c_void_p).value
+
+
 def buffer_address(arr: np.ndarray, size: int, what: str, order: str = "F") -> int:
     """The address of `size` float64 that C code reads or writes in place: the array must be
     that memory itself (no copy can stand in), in `order` if 2-D (CasADi's: column-major)."""
@@ -120,6 +127,13 @@ class InPlaceCall:
         c.n_copies = len(self.commit)
         self._ptr = ctypes.addressof(c)
         self._helper = helper
+
+    @property
+    def address(self) -> int:
+        """The address of this call's `softarm_call` (native calls only)."""
+        if not self.native:
+            raise RuntimeError("not a native call: no softarm_call to pass to C")
+        return self._ptr
 
     def bind_input(self, i: int, arr: np.ndarray) -> None:
         """Read input i from `arr` from now on (kept referenced while bound)."""
