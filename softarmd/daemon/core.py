@@ -294,6 +294,8 @@ class CoreLoop(ControlLoop):
         self.out.put(pickle.dumps(item))
 
     def _apply_requests(self, now_ns: int) -> None:
+        if self.requests.empty() and not self.cmd.pending():
+            return  # the usual cycle: one test each, no loop entered
         super()._apply_requests(now_ns)
         for _ in range(4):
             msg = self.cmd.get()
