@@ -47,6 +47,9 @@ class TimingSettings(Table):
     # mocap and valve node have clocks of their own, so their frames reach every phase of the
     # daemon's period; on the host's clock they would land at the same few phases all run long.
     clock_ppm: number(ge=-1000, le=1000) = 0.0
+    # A fault command or query waits this long for the plant loop to apply it between two
+    # steps, then fails: a loop that stalls longer is not answering (an emulated host's is).
+    command_timeout_s: number(gt=0, le=600) = 2.0
 
     def _rules(self) -> Iterable[tuple[str, str]]:
         if self.max_catchup_s < self.step_s:

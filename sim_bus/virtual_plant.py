@@ -61,7 +61,6 @@ _FAULT_TYPES = (MocapDropout, MocapFreeze, NodeSilence, CanNoise, Payload, Clear
 _MAX_DISCARD = 4096  # frames thrown away per step by a silenced node (bounds the step)
 PUBLICATIONS_KEPT = 1 << 17  # frames (18 min at 120 Hz)
 _INJECT_QUEUE = 1024  # noise frames queued for the node's own receive path
-_APPLY_TIMEOUT_S = 2.0
 _CPU_EVERY = 100  # steps between CPU-time samples of the loop thread
 
 
@@ -173,6 +172,7 @@ class VirtualPlant:
         # step_s of arm time all the same.
         self._tick_ns = round(self.step_s * 1e9 * (1 + cfg.timing.clock_ppm * 1e-6))
         self._max_catchup_ns = round(cfg.timing.max_catchup_s * 1e9)
+        self._command_timeout_s = cfg.timing.command_timeout_s
         # The PCC plant integrates one RK4 step per tick; the rod sub-steps on its own.
         self._plant: Plant = make_plant(cfg.plant, params,
                                         dt=self.step_s if cfg.plant == "pcc" else None)
@@ -339,9 +339,9 @@ class VirtualPlant:
             if not self._running:
                 return self._apply(cmd)
             self._pending.append((cmd, box, done))
-        if not done.wait(_APPLY_TIMEOUT_S):
+        if not done.wait(self._command_timeout_s):
             raise TimeoutError(f"{cmd.name}: the plant loop did not apply it within "
-                               f"{_APPLY_TIMEOUT_S:g} s")
+                               f"{self._command_timeout_s:g} s (timing.command_timeout_s)")
         if box[1] is not None:
             raise box[1]
         return box[0]

@@ -620,6 +620,31 @@ def test_fault_methods_refuse_bad_input(make_rig, call, match: str) -> None:
     assert r.plant.fault_state() == before and r.plant.running
 
 
+def test_a_fault_command_the_stalled_loop_cannot_apply_fails_after_the_timeout(
+        make_rig, monkeypatch) -> None:
+    from sim_bus.config import TimingSettings
+    from sim_bus.faults import Status
+
+    r = make_rig(timing=TimingSettings(command_timeout_s=0.3))
+    r.wait_sim(0.05)
+    stall = threading.Event()
+    real = r.plant._tick
+
+    def stalled(t_ns: int) -> None:  # the loop stops between two steps until released
+        stall.wait(5.0)
+        real(t_ns)
+
+    monkeypatch.setattr(r.plant, "_tick", stalled)
+    time.sleep(0.05)  # the loop is now inside a stalled step
+    t0 = time.monotonic()
+    with pytest.raises(TimeoutError, match=r"within 0.3 s \(timing.command_timeout_s\)"):
+        r.plant.inject(Status())
+    assert 0.3 <= time.monotonic() - t0 < 3.0
+    stall.set()
+    monkeypatch.setattr(r.plant, "_tick", real)
+    assert r.plant.inject(Status()) == r.plant.fault_state()  # answered again, in time
+
+
 def test_inject_refuses_what_is_not_a_fault(make_rig) -> None:
     r = make_rig(start=False)
     with pytest.raises(TypeError, match="expected a fault command"):

@@ -103,6 +103,7 @@ class RigTiming:
     node_watchdog_s: float = protocol.DEFAULT_WATCHDOG_S
     plant_step_s: float = 0.001
     plant_max_catchup_s: float = 0.2
+    plant_command_timeout_s: float = 2.0
     mocap_rate_hz: float | None = None  # None: the plant's default (120 Hz)
     # CAN flood of the noise test (frames/s): error frames and frames on unknown IDs.
     flood_error_hz: float = 1000.0
@@ -126,6 +127,8 @@ class RigTiming:
                    pressure_tracking_time_s=10.0, node_watchdog_s=1.0,
                    plant_step_s=0.004 if moving else 0.01,
                    plant_max_catchup_s=0.1 if moving else 0.2, mocap_rate_hz=30.0,
+                   # A stall of seconds (above) must not fail the rig's plant queries.
+                   plant_command_timeout_s=30.0,
                    # 50 frames/s: the daemon's socket queue (~200 frames at the default
                    # rmem) then outlasts a stall of seconds, so every frame can be counted
                    # (at 250/s a starved guest lost 180 of 400 error frames in the kernel).
@@ -170,7 +173,8 @@ def sim_config_toml(timing: RigTiming, *, seed: int = 1) -> str:
     """The plant's own settings (node watchdog, step) for the rig."""
     return tomli_w.dumps({
         "node": {"watchdog_s": timing.node_watchdog_s},
-        "timing": {"step_s": timing.plant_step_s, "max_catchup_s": timing.plant_max_catchup_s},
+        "timing": {"step_s": timing.plant_step_s, "max_catchup_s": timing.plant_max_catchup_s,
+                   "command_timeout_s": timing.plant_command_timeout_s},
         "mocap": {"seed": seed}})
 
 
