@@ -668,6 +668,7 @@ class VirtualPlant:
             "tip_world_m": self.tip_position_world().tolist(),
             "q_uv": snap.q.tolist(),
             "pressures_bar": snap.pressures_bar.tolist(),
+            "setpoints_bar": snap.setpoints_bar.tolist(),  # the node's outputs to the valves
             "payload_kg": snap.payload_kg,
             "node": {"state": node.state.name, "vent_reason": node.vent_reason.name,
                      "faults": int(node.faults), "silent": node.silent},

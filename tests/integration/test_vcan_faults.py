@@ -138,11 +138,16 @@ def _check_safe_state(rig: Rig, code: Fault, t_inject: float, state_before: str)
     assert code.name in st["faults"], st
     tele = rig.telemetry.wait_for(lambda s: s["state"] == "FAULT", rig.io_timeout_s)
     assert tele is not None and max(tele["p_cmd_bar"]) == 0.0, tele
-    # Every setpoint frame since the fault carries 0 bar on every chamber.
-    t_zero = _first_zero_frame_after(rig, t_inject)
-    assert t_zero is not None, "no 0 bar setpoint frame after the fault"
-    later = rig.monitor.setpoints_since(t_zero)
-    assert later and all(max(f.raw) == 0 for f in later), later[:5]
+    if rig.monitor is not None:
+        # Every setpoint frame since the fault carries 0 bar on every chamber.
+        t_zero = _first_zero_frame_after(rig, t_inject)
+        assert t_zero is not None, "no 0 bar setpoint frame after the fault"
+        later = rig.monitor.setpoints_since(t_zero)
+        assert later and all(max(f.raw) == 0 for f in later), later[:5]
+    else:  # no CAN monitor off SocketCAN (the netns rig): what the node decoded
+        zero = wait_until(lambda: max(rig.plant_status()["setpoints_bar"]) == 0.0,
+                          rig.io_timeout_s, poll_s=0.05)
+        assert zero, rig.plant_status()["setpoints_bar"]
     if state_before == "RUNNING":
         # The node follows: its outputs are 0, the chambers exhaust.
         p = wait_until(lambda: max(rig.plant_status()["pressures_bar"]) < 0.02,
@@ -183,7 +188,18 @@ def test_mocap_dropout_is_a_fault_within_the_staleness_limit(rig: Rig) -> None:
     rig.recover()
 
 
+@pytest.mark.realtime  # deselected in the emulated guest; the netns rig runs it too
 def test_mocap_freeze_is_a_fault(rig: Rig) -> None:
+    check_mocap_freeze(rig)
+
+
+def check_mocap_freeze(rig: Rig) -> None:
+    """Frozen poses (fresh time stamps): FAULT MOCAP_FROZEN, not staleness, 0 bar.
+
+    In a starved guest the race against staleness is lost more often than not (MOCAP_STALE or
+    VALVE_HEARTBEAT first in every one of ATTEMPTS tries, twice in a slower phase of its
+    host): it needs a rig that keeps real time, here or on the netns rig
+    (tests/integration/test_netns_faults.py)."""
     from softarmd.daemon.mocap_input import FROZEN_FRAMES
 
     state, t_inject, t_mono = _inject(rig, "mocap_freeze", Fault.MOCAP_FROZEN, on=True)
