@@ -1,5 +1,4 @@
-"""The daemon's real-time core killed under a live, RUNNING daemon (netns rig, docs/realtime.md),
-after a frozen mocap feed has faulted it (and been recovered from).
+"""The daemon's real-time core killed under a live, RUNNING daemon (netns rig, docs/realtime.md).
 
 Nothing sends setpoints any more, so the node vents on its own watchdog (reason TIMEOUT) and
 the chambers exhaust; the companion stays up and reports the core as dead: FAULT with
@@ -19,15 +18,8 @@ from softarmd.daemon.core import CORE_COMM
 
 from .procs import Rig, go_active, wait_until
 from .test_netns_tracking import netns_bus, rig  # noqa: F401 (this module's own rig)
-from .test_vcan_faults import check_mocap_freeze
 
 pytestmark = pytest.mark.netns
-
-
-def test_mocap_freeze_is_a_fault(rig: Rig) -> None:  # noqa: F811
-    """Before the core is killed below: a frozen feed trips MOCAP_FROZEN before staleness.
-    The emulated vcan guest cannot race the two fairly (test_vcan_faults: `realtime` there)."""
-    check_mocap_freeze(rig)
 
 
 def core_pid(daemon_pid: int) -> int | None:

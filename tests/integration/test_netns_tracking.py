@@ -147,3 +147,12 @@ def test_can_flood_keeps_the_loop_rate(rig: Rig, netns_bus: NetnsBus) -> None:
     assert seen["rx_backlog"] == 0, text
     assert during >= FLOOD_RATE_RATIO * before, text
     rig.recover()
+
+
+def test_mocap_freeze_is_a_fault(rig: Rig) -> None:
+    """A frozen feed trips MOCAP_FROZEN before staleness does. The emulated vcan guest cannot
+    race the two fairly (test_vcan_faults: `realtime` there). Last in the suite: a fault-injected
+    rig is followed by no other module."""
+    from .test_vcan_faults import check_mocap_freeze
+
+    check_mocap_freeze(rig)

@@ -199,7 +199,7 @@ def check_mocap_freeze(rig: Rig) -> None:
     In a starved guest the race against staleness is lost more often than not (MOCAP_STALE or
     VALVE_HEARTBEAT first in every one of ATTEMPTS tries, twice in a slower phase of its
     host): it needs a rig that keeps real time, here or on the netns rig
-    (tests/integration/test_netns_core.py)."""
+    (tests/integration/test_netns_tracking.py, last)."""
     from softarmd.daemon.mocap_input import FROZEN_FRAMES
 
     state, t_inject, t_mono = _inject(rig, "mocap_freeze", Fault.MOCAP_FROZEN, on=True)
