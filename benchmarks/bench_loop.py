@@ -52,6 +52,9 @@ sys.path.insert(0, str(ROOT))
 GROUP = "239.74.163.2"
 HOLD = ("ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\"")
 HOG = "while True: pass"
+# A star plans in about 3 s, but in a slow phase of a shared host it took 30 s: wait for it
+# (the daemon keeps cycling and recording meanwhile) rather than end the run.
+REPLY_WAIT_S = 120.0
 
 
 def _in_private_netns() -> bool:
@@ -215,7 +218,7 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
 
     def call(cmd):
         r = h(cmd)
-        return r.result(timeout=30) if hasattr(r, "result") else r
+        return r.result(timeout=REPLY_WAIT_S) if hasattr(r, "result") else r
 
     plans = 0
     flood = None
@@ -244,7 +247,7 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
                 req = PlanRequest("star", "high", base_rotation=tuple(map(
                     tuple, daemon.loop.R_wb.tolist())), base_position=tuple(
                     daemon.loop.p_wb.tolist()))
-                daemon.planner.submit(req).result(timeout=30)
+                daemon.planner.submit(req).result(timeout=REPLY_WAIT_S)
                 plans += 1
             time.sleep(0.2)
         flood_counts = json.loads(flood.communicate(timeout=60)[0].splitlines()[-1]) \
