@@ -68,26 +68,26 @@ class CycleStep:
         names = ("tip_body", "x_w", "ref", "R_wb", "p_wb", "xd_w", "measured", "commanded")
         addresses = [buffer_address(a, k, what, order="C")  # R_wb: row-major
                      for a, k, what in zip(self.arrays, sizes, names, strict=True)]
-        buffer_address(ref, TABLE_COLUMNS, "ref")
-        buffer_address(p_law, n, "p_law")
+        ref_at = buffer_address(ref, TABLE_COLUMNS, "ref")
+        p_law_at = buffer_address(p_law, n, "p_law")
         self.worst = np.zeros(1)
         self._err = np.zeros(n)
         self.law: InPlaceCall | None = None
+        self.law_name: str | None = None  # the name `select` was given
         self.trajectory: Trajectory | None = None
         fn = _compiled()
         calls = (estimator, *self.laws.values())
         self.compiled = fn is not None and all(c.native for c in calls)
         if self.compiled:
             self._c = _Cycle(call_helper_address(), estimator.address, None, None, 0, 1.0,
-                             ref.ctypes.data, p_law.ctypes.data, self.worst.ctypes.data,
-                             _Tail(*addresses, n))
+                             ref_at, p_law_at, self.worst.ctypes.data, _Tail(*addresses, n))
             self._ptr = ctypes.addressof(self._c)
             self._fn = fn
 
     def select(self, law: str) -> None:
         """LAW evaluates this law from now on."""
         call = self.laws[law]
-        self.law = call
+        self.law, self.law_name = call, law
         if self.compiled:
             self._c.law = call.address
 
@@ -97,12 +97,11 @@ class CycleStep:
         if traj is None or not self.compiled:
             return
         table = traj.table
-        rows = table.shape[0] if table.ndim == 2 else 0
-        if table.ndim != 2 or table.shape[1] != TABLE_COLUMNS or rows < 1:
+        if table.ndim != 2 or table.shape[1] != TABLE_COLUMNS or len(table) < 1:
             raise ValueError(f"trajectory table: needs (rows >= 1, {TABLE_COLUMNS}), got "
                              f"{table.shape}")
         self._c.table = buffer_address(table, table.size, "trajectory table", order="C")
-        self._c.rows, self._c.dt = rows, float(traj.dt)
+        self._c.rows, self._c.dt = len(table), float(traj.dt)
 
     def __call__(self, flags: int, t: float = 0.0) -> int:
         if flags & LAW and (self.law is None or self.trajectory is None):

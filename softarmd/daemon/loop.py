@@ -135,7 +135,6 @@ class ControlLoop:
                                ref=self.ref, tip_body=self.mocap.pos[-1], x_w=self.x_w,
                                R_wb=self.R_wb, p_wb=self.p_wb, xd_w=self.xd_w,
                                measured=self.valves.measured_bar, commanded=self.p_cmd)
-        self._step_law: str | None = None
 
     # -- state machine ------------------------------------------------------------------------
     def transition(self, dst: State, why: str, now_ns: int | None = None) -> None:
@@ -254,9 +253,8 @@ class ControlLoop:
         step = self._step
         if step.trajectory is not self.trajectory:
             step.set_trajectory(self.trajectory)
-        if self.controller.law != self._step_law:
+        if self.controller.law != step.law_name:
             step.select(self.controller.law)
-            self._step_law = self.controller.law
         # The law's step committed only if valid and its pressures finite (compiled check).
         if not step(flags | TIP | RUNNING | LAW, t) & COMMITTED:
             self.fault(Fault.NON_FINITE, "the controller produced a non-finite output")

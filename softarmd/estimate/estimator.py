@@ -177,12 +177,14 @@ class ConfigurationEstimator:
         one is due (False before a first sample, or when the outputs are already those of
         t_ns). With True the caller makes the evaluation: `call()` (the loop's cycle step
         does, with the control law, in one foreign call)."""
-        if self.samples == 0:
+        if self.samples == 0 or not self._due(t_ns, hold=True):
             return False
-        if self._pending or t_ns != self._at or not self._held:
-            self._setup(t_ns, hold=True)
-            return True
-        return False
+        self._setup(t_ns, hold=True)
+        return True
+
+    def _due(self, t_ns: int, hold: bool) -> bool:
+        """Whether the outputs are not yet those of an evaluation at t_ns (with `hold`)."""
+        return self._pending or t_ns != self._at or (hold and not self._held)
 
     def _setup(self, t_ns: int, hold: bool) -> None:
         """The compiled call's control inputs for an evaluation at t_ns, and the bookkeeping
@@ -204,7 +206,7 @@ class ConfigurationEstimator:
         self._call()  # commits the state
 
     def _ready(self, t_ns: int, hold: bool = False) -> None:
-        if self._pending or t_ns != self._at or (hold and not self._held):
+        if self._due(t_ns, hold):
             self._evaluate(t_ns, hold)
 
     def tip_into(self, t_ns: int, tip_out: np.ndarray) -> bool:
