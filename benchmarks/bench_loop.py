@@ -14,7 +14,8 @@ keeps per answered frame). The time from the capture stamp is printed too: it ad
 plant's own wake-up and capture. The daemon
 is armed and tracks the high-speed circle for the whole duration, re-run whenever it ends,
 while the planner worker plans a new star trajectory every --plan-every-s (what a `run`
-command costs the daemon). The daemon keeps the lab's 50 ms limits (mocap staleness, the
+command costs the daemon; a plan due while the last is still planning is counted, not started,
+and the run goes on). The daemon keeps the lab's 50 ms limits (mocap staleness, the
 node's watchdog).
 
 The bare loop is the same wait (loop.idle's) at the same rate doing nothing, in a process of its
@@ -52,8 +53,8 @@ sys.path.insert(0, str(ROOT))
 GROUP = "239.74.163.2"
 HOLD = ("ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\"")
 HOG = "while True: pass"
-# A star plans in about 3 s, but in a slow phase of a shared host it took 30 s: wait for it
-# (the daemon keeps cycling and recording meanwhile) rather than end the run.
+# A command's reply comes within milliseconds; 120 s only bounds a wedged daemon. Plans are
+# not waited on: a star plans in about 3 s, but in a slow phase of a shared host it took 30 s.
 REPLY_WAIT_S = 120.0
 
 
@@ -220,7 +221,8 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
         r = h(cmd)
         return r.result(timeout=REPLY_WAIT_S) if hasattr(r, "result") else r
 
-    plans = 0
+    plans = late = 0  # plans finished; plans due while the last was still planning
+    planning = None
     flood = None
     try:
         daemon.start()
@@ -242,13 +244,18 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
             elif state in ("FAULT", "ESTOP"):  # count it, then carry on measuring
                 call(wc.Reset())
                 call(wc.Arm())
+            if planning is not None and planning.done():
+                planning.result()  # a planner error ends the run: it is a daemon bug
+                planning, plans = None, plans + 1
             if plan_every_s > 0 and time.monotonic() >= next_plan:
                 next_plan = time.monotonic() + plan_every_s
-                req = PlanRequest("star", "high", base_rotation=tuple(map(
-                    tuple, daemon.loop.R_wb.tolist())), base_position=tuple(
-                    daemon.loop.p_wb.tolist()))
-                daemon.planner.submit(req).result(timeout=REPLY_WAIT_S)
-                plans += 1
+                if planning is not None:  # the next starts when this one ends: measure on
+                    late += 1
+                else:
+                    planning = daemon.planner.submit(PlanRequest(
+                        "star", "high", base_rotation=tuple(map(
+                            tuple, daemon.loop.R_wb.tolist())),
+                        base_position=tuple(daemon.loop.p_wb.tolist())))
             time.sleep(0.2)
         flood_counts = json.loads(flood.communicate(timeout=60)[0].splitlines()[-1]) \
             if flood is not None else None
@@ -272,7 +279,7 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
             "e2e_pub_ns": e2e[found] - delay,
             "transit_pub_ns": e2e[found] - delay - rx_to_can[found],
             "cpu_share": lp.cpu_share, "cycles": len(cyc["cycle"]), "faults": faults,
-            "plans": plans, "notes": daemon.rt_notes, "flood": flood_counts,
+            "plans": plans, "late_plans": late, "notes": daemon.rt_notes, "flood": flood_counts,
             "tx_frames": counters["tx_ok"], "rx_frames": counters["rx_frames"]}
 
 
@@ -415,7 +422,8 @@ def main() -> int:
         print(f"    (from the capture stamp, adding the plant's wake-up and capture: "
               f"{stats_us(d['e2e_ns'])})")
     print(f"  core CPU share {100 * d['cpu_share']:.1f} % of one core; {d['cycles']} cycles "
-          f"recorded; {d['plans']} plans meanwhile; faults: {d['faults'] or 'none'}")
+          f"recorded; {d['plans']} plans meanwhile ({d['late_plans']} due while one still "
+          f"planned); faults: {d['faults'] or 'none'}")
     if d["flood"] is not None:
         print(f"  status flood {a.status_flood_hz:.0f}/s for the daemon's run: {d['flood']}")
     bare_s = a.bare_duration_s or a.duration_s
