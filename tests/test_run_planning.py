@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from test_daemon_rig import REAL_TIME_BOUND_S, Rig, controller, fresh_controller, kinematics, rig
 
-from softarmd.daemon.planner import PlanRequest, ThreadPlanner, plan
+from softarmd.daemon.planner import WORKER_NICE, PlanRequest, ProcessPlanner, ThreadPlanner, plan
 from softarmd.daemon.states import State
 from softarmd.wire import commands as wc
 
@@ -193,3 +193,20 @@ def test_a_measured_start_just_outside_the_model_is_snapped_onto_it(kinematics) 
     np.testing.assert_allclose(inside.base.x[0], [0.01, 0.0, 0.265], atol=1e-9)
     with pytest.raises(ValueError, match=r"measured tip .* outside the model's reachable"):
         plan(PlanRequest("circle", "low", rest_m=(0.0, 0.0, -0.30)), kinematics)
+
+
+@pytest.mark.parametrize("nice", [0, WORKER_NICE])
+def test_the_planner_worker_runs_batch_at_its_niceness(nice: int) -> None:
+    """A real-time daemon's worker plans at nice 0 (its FIFO threads preempt it anyway);
+    without real time it stays below the daemon's threads."""
+    import os
+
+    from softarmd.daemon.config import DaemonConfig
+
+    planner = ProcessPlanner(DaemonConfig.default().arm.params(), nice=nice)
+    try:
+        worker = planner._pool.submit(os.sched_getscheduler, 0).result(timeout=120)
+        niceness = planner._pool.submit(os.getpriority, os.PRIO_PROCESS, 0).result(timeout=60)
+    finally:
+        planner.close()
+    assert (worker, niceness) == (os.SCHED_BATCH, nice)

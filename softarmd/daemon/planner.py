@@ -42,7 +42,12 @@ from softarmd.trajectory import (
 from softarmd.trajectory.paths import rest_tip
 from softarmd.trajectory.workspace import reachable_start
 
-WORKER_NICE = 10  # below the daemon's threads: the loop keeps both cores when it needs them
+# Below the daemon's own threads where they are not real-time (no SCHED_FIFO): planning then
+# leaves them both cores when they need them. A real-time daemon preempts the worker whatever
+# its niceness, so there it plans at nice 0: niced, a `run` planned beside any unrelated busy
+# process on the host took ten times as long (the worker's share of a CPU shared with a nice-0
+# process is 1/10 at nice 10).
+WORKER_NICE = 10
 
 
 @dataclass(frozen=True)
@@ -119,14 +124,14 @@ _worker_model: ArmModel | None = None
 _worker_generation = None
 
 
-def _init_worker(params: ArmParams, generation, avoid_cpu: int) -> None:
+def _init_worker(params: ArmParams, generation, avoid_cpu: int, nice: int) -> None:
     global _worker_model, _worker_generation
     # The worker inherits the daemon's scheduling (SCHED_FIFO and CPU affinity where the
     # service sets them): a busy real-time planner on the loop's CPU would starve the loop.
     # Every thread, not just this one: numpy's OpenBLAS threads start at import, before this
     # runs, and Linux applies a policy to one thread only (left at FIFO, they cost the core
     # overruns at the start and end of every plan: tests/integration/test_netns_handover.py).
-    process_background(WORKER_NICE, avoid_cpu)
+    process_background(nice, avoid_cpu)
     # No model crosses a process boundary: this process loads its own from the compiled cache,
     # once; every plan then takes its workspaces from it.
     _worker_model = ArmModel(params)
@@ -163,19 +168,22 @@ class _Planner:
 class ProcessPlanner(_Planner):
     """One worker process; one plan at a time (the command handler enforces it)."""
 
-    def __init__(self, params: ArmParams, avoid_cpu: int = -1) -> None:
-        """`avoid_cpu`: the loop's CPU (loop.cpu), kept free of planning where others exist."""
+    def __init__(self, params: ArmParams, avoid_cpu: int = -1, nice: int = WORKER_NICE) -> None:
+        """`avoid_cpu`: the loop's CPU (loop.cpu), kept free of planning where others exist;
+        `nice`: the worker's niceness (SCHED_BATCH)."""
         ctx = multiprocessing.get_context("spawn")
         self._generation = ctx.Value("q", 0, lock=False)
         self._params = params
         self._avoid_cpu = avoid_cpu
+        self._nice = nice
         self._ctx = ctx
         self._lock = threading.Lock()
         self._pool = self._new_pool()
 
     def _new_pool(self) -> ProcessPoolExecutor:
         pool = ProcessPoolExecutor(1, mp_context=self._ctx, initializer=_init_worker,
-                                   initargs=(self._params, self._generation, self._avoid_cpu))
+                                   initargs=(self._params, self._generation, self._avoid_cpu,
+                                             self._nice))
         pool.submit(_ready)  # start the worker and load the kinematics now, not on first run
         return pool
 
