@@ -20,6 +20,7 @@ the loop between two steps, so a step never sees half a fault; callers wait unti
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections import deque
@@ -506,7 +507,10 @@ class VirtualPlant:
         frames = self._plant.frames_base()
         node.send_feedback(p, t_ns)
         # Published last, right before this thread sleeps: its Zenoh and CAN threads run at
-        # its priority and send only once it does (the publication log has the instant).
+        # its priority (the publication log has the instant). It yields to them after each
+        # publication: a loop catching up after a stall sleeps only once it has, and without
+        # the yield its frames waited for that (mocap gaps of 40+ ms on a loaded 2-CPU host,
+        # where a mocap system keeps publishing).
         for frame in mocap.deliver(t_ns):
             self._publish(frame)
         self._ticks += 1
@@ -543,6 +547,7 @@ class VirtualPlant:
             self._publisher.publish(frame.positions, frame.quats_wxyz, t_wall_ns,
                                     None if mask.all() else mask)
             self._published += 1
+            os.sched_yield()
         except Exception:  # a session going away must not stop the arm
             self._publish_errors += 1
 
