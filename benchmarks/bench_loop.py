@@ -251,7 +251,7 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
                 next_plan = time.monotonic() + plan_every_s
                 if planning is not None:  # the next starts when this one ends: measure on
                     late += 1
-                else:
+                elif state == "RUNNING":  # not in the way of the circle's own re-run
                     planning = daemon.planner.submit(PlanRequest(
                         "star", "high", base_rotation=tuple(map(
                             tuple, daemon.loop.R_wb.tolist())),
