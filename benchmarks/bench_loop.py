@@ -359,6 +359,9 @@ def main() -> int:
                          "lab host's other work off the loop's CPU (-1: no pinning)")
     ap.add_argument("--idle", choices=("sleep", "poll"), default="sleep",
                     help="loop.idle for the core, and the bare loop's wait (poll needs --cpu)")
+    ap.add_argument("--keep", action="store_true",
+                    help="keep the run's directory (its MCAP log, the plant's publication log; "
+                         "tens of MB for a long run): removed after a run that completes")
     ap.add_argument("--mocap-wire", choices=("frame", "bodies"), default="frame",
                     help="the plant publishes each capture as one sample (mocap/frame) or one "
                          "sample per body (mocap/{body})")
@@ -437,6 +440,10 @@ def main() -> int:
           f"{d['overruns']} vs bare missed {bare['missed']} (target <= 2x + 10); work median "
           f"{np.median(work) / 1e3:.1f} / p99 {np.percentile(work, 99) / 1e3:.1f} us (targets "
           f"50 / 200); e2e p99 {e2e_p99:.0f} us (target {period_us + 1000:.0f})")
+    if a.keep:
+        print(f"  the run's files: {tmp}")
+    else:  # a run that failed keeps them, for a look at what went wrong
+        shutil.rmtree(tmp, ignore_errors=True)
     return 0
 
 
