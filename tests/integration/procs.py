@@ -559,7 +559,6 @@ class Rig:
     payload_g: float = 0.0
     daemon_overrides: dict[str, Any] = field(default_factory=dict)
     netns: NetnsBus | None = None
-    plant_cpus: set[int] | None = None  # the plant's CPUs (None: any)
 
     def __post_init__(self) -> None:
         self.keys = WireKeys(self.prefix)
@@ -595,11 +594,10 @@ class Rig:
         if self.netns is None:
             self.monitor = CanMonitor(self.channel)
         self._spawn_daemon()
-        argv = plant_argv(self.config_path, self.sim_path, self.can_spec, self.endpoint,
-                          self.payload_g, self.timing.mocap_rate_hz)
-        if self.plant_cpus:
-            argv = ["taskset", "-c", ",".join(map(str, sorted(self.plant_cpus))), *argv]
-        self.plant = ChildProcess("plant", self._argv(argv), self.log_dir)
+        self.plant = ChildProcess(
+            "plant", self._argv(plant_argv(self.config_path, self.sim_path, self.can_spec,
+                                           self.endpoint, self.payload_g,
+                                           self.timing.mocap_rate_hz)), self.log_dir)
         self._await_daemon()
         if self.plant.wait_line(lambda ln: '"event":"ready"' in ln, self.io_timeout_s,
                                 stream="out") is None:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import os
 import re
 import select
-import shutil
 import subprocess
 import time
 
@@ -65,18 +64,9 @@ def netns_bus(io_timeout_s: float):
 @pytest.fixture(scope="module")
 def rig(netns_bus: NetnsBus, io_timeout_s: float, tmp_path_factory):
     workdir = tmp_path_factory.mktemp("netns")
-    # As a lab runs it (docs/realtime.md) and bench_loop --cpu measures it: the core on a CPU of
-    # its own (loop.cpu; the companion and the planner keep off it), the plant on the others.
-    # Sharing the CPUs at one FIFO priority, a plant or companion busy on both held the core
-    # off its deadline while a long run planned (the hand-over test's overruns).
-    cpus = os.sched_getaffinity(0)
-    isolate = len(cpus) >= 2 and shutil.which("taskset") is not None
-    core_cpu = max(cpus)
     r = Rig(channel=GROUP, timing=RigTiming.netns(), io_timeout_s=io_timeout_s,
             workdir=workdir, log_dir=log_root(workdir) / "netns",
-            prefix=f"softarm/netns-{os.getpid()}", netns=netns_bus,
-            daemon_overrides={"loop": {"cpu": core_cpu}} if isolate else {},
-            plant_cpus=cpus - {core_cpu} if isolate else None)
+            prefix=f"softarm/netns-{os.getpid()}", netns=netns_bus)
     try:
         r.start()
         r.measure_pace()
