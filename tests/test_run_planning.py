@@ -4,6 +4,7 @@ and nothing starts once the requester's timeout has passed."""
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from concurrent.futures import Future
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 from test_daemon_rig import REAL_TIME_BOUND_S, Rig, controller, fresh_controller, kinematics, rig
 
+from softarmd.daemon.config import DaemonConfig
 from softarmd.daemon.planner import WORKER_NICE, PlanRequest, ProcessPlanner, ThreadPlanner, plan
 from softarmd.daemon.states import State
 from softarmd.wire import commands as wc
@@ -195,15 +197,11 @@ def test_a_measured_start_just_outside_the_model_is_snapped_onto_it(kinematics) 
         plan(PlanRequest("circle", "low", rest_m=(0.0, 0.0, -0.30)), kinematics)
 
 
-@pytest.mark.parametrize("nice", [0, WORKER_NICE])
-def test_the_planner_worker_runs_batch_at_its_niceness(nice: int) -> None:
+@pytest.mark.parametrize(("realtime", "nice"), [(True, 0), (False, WORKER_NICE)])
+def test_the_planner_worker_runs_batch_at_its_niceness(realtime: bool, nice: int) -> None:
     """A real-time daemon's worker plans at nice 0 (its FIFO threads preempt it anyway);
     without real time it stays below the daemon's threads."""
-    import os
-
-    from softarmd.daemon.config import DaemonConfig
-
-    planner = ProcessPlanner(DaemonConfig.default().arm.params(), nice=nice)
+    planner = ProcessPlanner(DaemonConfig.default().arm.params(), realtime=realtime)
     try:
         worker = planner._pool.submit(os.sched_getscheduler, 0).result(timeout=120)
         niceness = planner._pool.submit(os.getpriority, os.PRIO_PROCESS, 0).result(timeout=60)

@@ -18,7 +18,7 @@ from softarmd.daemon.commands import CommandHandler
 from softarmd.daemon.companion import CoreLink, CoreProxy, SharedMocapSubscriber
 from softarmd.daemon.config import DaemonConfig
 from softarmd.daemon.notify import Notifier
-from softarmd.daemon.planner import WORKER_NICE, ProcessPlanner
+from softarmd.daemon.planner import ProcessPlanner
 from softarmd.daemon.rt import process_avoid_cpu, process_fifo
 from softarmd.daemon.states import State
 from softarmd.daemon.telemetry_thread import TelemetryThread
@@ -75,8 +75,8 @@ class Daemon:
             self.loop = CoreProxy(cfg, self.core, self.mocap)
             gamma = ac.Gamma if isinstance(ac.Gamma, int | float) else 1.0
             # Runs are planned in a worker process, started now so it is ready for the first.
-            self.planner = ProcessPlanner(
-                params, avoid_cpu=cfg.loop.cpu, nice=0 if cfg.loop.sched_fifo else WORKER_NICE)
+            self.planner = ProcessPlanner(params, avoid_cpu=cfg.loop.cpu,
+                                          realtime=cfg.loop.sched_fifo)
             self.handler = CommandHandler(self.loop, gamma_scale=float(gamma),
                                           planner=self.planner)
             self.server = CommandServer(self.session, self.keys, self.handler)

@@ -168,14 +168,15 @@ class _Planner:
 class ProcessPlanner(_Planner):
     """One worker process; one plan at a time (the command handler enforces it)."""
 
-    def __init__(self, params: ArmParams, avoid_cpu: int = -1, nice: int = WORKER_NICE) -> None:
+    def __init__(self, params: ArmParams, avoid_cpu: int = -1, realtime: bool = False) -> None:
         """`avoid_cpu`: the loop's CPU (loop.cpu), kept free of planning where others exist;
-        `nice`: the worker's niceness (SCHED_BATCH)."""
+        `realtime`: the daemon runs SCHED_FIFO (loop.sched_fifo), so the worker (SCHED_BATCH)
+        plans at nice 0, else at WORKER_NICE."""
         ctx = multiprocessing.get_context("spawn")
         self._generation = ctx.Value("q", 0, lock=False)
         self._params = params
         self._avoid_cpu = avoid_cpu
-        self._nice = nice
+        self._nice = 0 if realtime else WORKER_NICE
         self._ctx = ctx
         self._lock = threading.Lock()
         self._pool = self._new_pool()
