@@ -267,9 +267,10 @@ def test_the_watchdog_vents_within_50_ms_after_the_driver_stops(make_rig) -> Non
     assert (state, reason) == (NodeState.VENTED, VentReason.TIMEOUT)
     t_last = r.plant.snapshot().last_rx_t_s
     watchdog_s, step_s = r.config.node.watchdog_s, r.config.timing.step_s
-    # Simulated time: the node trips on the first step more than watchdog_s after the last
-    # frame, i.e. 50 ms + at most one 1 ms step.
-    assert watchdog_s < t_vent - t_last <= watchdog_s + step_s + 1e-9
+    # Simulated time: the node trips on the first step more than watchdog_s after a stream's
+    # last frame, i.e. 50 ms + at most one 1 ms step. t_last is the step of the last frame of
+    # any stream; one cycle's frames (one per stream) may fall in two adjacent steps.
+    assert watchdog_s - step_s - 1e-9 < t_vent - t_last <= watchdog_s + step_s + 1e-9
     assert np.all(r.plant.node_state().setpoints_bar == 0)
     assert wait_until(lambda: r.plant.chamber_pressures_bar().max() < 0.02)  # exhausted
 
