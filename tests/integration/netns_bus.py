@@ -102,6 +102,10 @@ class NetnsBus:
 
 
 RT_PRIORITY = 50  # below the daemon's own loop.priority default (80), above all normal work
+# test_netns_handover's daemon core (loop.priority, with loop.sched_fifo): above the plant and
+# the daemon's companion (SCHED_FIFO 10), so neither delays a cycle, as on a lab's host; below
+# that test's sentinels (RT_PRIORITY + 10), which must see every stall of the host.
+RIG_CORE_PRIORITY = RT_PRIORITY + 5
 
 
 def rt_prefix() -> list[str]:

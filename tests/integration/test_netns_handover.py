@@ -16,10 +16,18 @@ Over the cycles of each window (from the send to HANDOVER_AFTER_S after the hand
 the reply):
 
 - no cycle missing: the counter +1 each and no step of t_mono_ns above 2 periods + GAP_TOL_NS;
-- no overrun added, no fault; the states the hand-over implies (ARMED up to the first, RUNNING
-  across the queued one);
+- no fault; the states the hand-over implies (ARMED up to the first, RUNNING across the queued
+  one);
 - the hand-over cycle's work within max(HANDOVER_WORK_FACTOR x, + HANDOVER_WORK_SLACK_NS) of
-  the run's median.
+  the run's median, unless the host stalled during it;
+
+and over all the windows together, overruns no more frequent than in the rest of the run
+(OWN_OVERRUN_RATE_*).
+
+This module's rig runs the daemon as a lab runs it (loop.sched_fifo: the core at
+RIG_CORE_PRIORITY, above the plant's 50 and the companion's own 10). At the plant's and the
+companion's priority, as `chrt` alone leaves the core in the tracking rig, the core waited for
+them: in one run 4 steps of 5+ ms with no stall of either CPU.
 
 The host itself sometimes stops every real-time task of the rig at once (this 2-core VM: 110-140
 ms, core and companion alike, with no plan in flight). A sentinel process above the rig's
@@ -27,7 +35,9 @@ priority (`_SENTINEL`, one pinned to each CPU: a VM's CPUs also stall one at a t
 hypervisor runs something else on one) records such stalls; a late step or overrun of the core
 that overlaps one is the host's, reported and excused. No process of the rig can delay the
 sentinels, so a delay the daemon causes itself (a plan, a table copy, a hand-over) is excused
-only where it coincides with a stall of the host.
+only where it coincides with a stall of the host. A few overruns remain that no sentinel saw a
+stall behind (cycles of up to 1 ms work at p99 on this host, plus stalls shorter than the
+sentinels' threshold); they come as often with no plan in flight, hence the rate comparison.
 """
 
 from __future__ import annotations
@@ -45,9 +55,9 @@ import pytest
 
 from softarmd.wire.commands import Reply
 
-from .netns_bus import RT_PRIORITY
+from .netns_bus import RIG_CORE_PRIORITY, RT_PRIORITY
 from .procs import HOLD_POINT_M, PLAN_TIMEOUT_S, Rig, contiguous, read_until
-from .test_netns_tracking import netns_bus, require_pace, rig  # noqa: F401 (this module's rig)
+from .test_netns_tracking import netns_bus, require_pace, running_rig  # noqa: F401 (fixture)
 
 pytestmark = pytest.mark.netns
 
@@ -65,21 +75,31 @@ GAP_TOL_NS = 1_000_000
 # within the 2 ms period; a core that waited on the planning (tens of ms) is far above it.
 HANDOVER_WORK_FACTOR = 5.0
 HANDOVER_WORK_SLACK_NS = 1_500_000
+# Overruns no stall of the host explains, in the windows: at most 1 + this share of their
+# cycles, or this factor times the share in the rest of the run. Before the planner worker's
+# threads were all demoted, 1-30 % of the planning windows' cycles overran.
+OWN_OVERRUN_RATE_FLOOR = 1e-3
+OWN_OVERRUN_RATE_FACTOR = 2.0
 REFUSAL_S = 1.0  # a refusal up front is answered at once: no planning behind it
 REFUSAL = "already queued"
 SENTINEL_PERIOD_NS = 1_000_000
-SENTINEL_LATE_NS = 1_000_000  # a wake-up this late is a stall of the host
+# Wake-ups this much further apart than the period are a stall of the host. The stall lies
+# between the two wake-ups, so that interval is what is recorded: a stall can begin anywhere in
+# the period before the late wake-up, and the lateness alone (due -> woke) misses stalls up to
+# a period longer than its threshold, long enough for a core overrun (work p99 0.7-0.9 ms).
+SENTINEL_LATE_NS = 300_000
 SENTINEL_PRIORITY = RT_PRIORITY + 10  # above every process of the rig
 SENTINEL_MAX_S = 900.0
 
 # Stdlib only (starts at once, next to no work per wake-up): wakes every period on absolute
-# deadlines until its stdin closes or the time is up; prints the stalls [due, woke] as JSON.
+# deadlines until its stdin closes or the time is up; prints the stalls [last wake-up, wake-up]
+# (those further apart than period + late) as JSON.
 _SENTINEL = r"""
 import json, os, select, sys, time
 period, late, max_s = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
 os.sched_setaffinity(0, {int(sys.argv[4])})
 stalls, wakes = [], 0
-start = deadline = time.monotonic_ns()
+start = deadline = last = time.monotonic_ns()
 end = start + int(max_s * 1e9)
 print("sentinel ready", flush=True)
 while deadline < end:
@@ -88,8 +108,9 @@ while deadline < end:
         break
     now = time.monotonic_ns()
     wakes += 1
-    if now - deadline > late and len(stalls) < 100000:
-        stalls.append((deadline, now))
+    if now - last > period + late and len(stalls) < 100000:
+        stalls.append((last, now))
+    last = now
     deadline += period
     if deadline < now:
         deadline = now - (now - deadline) % period + period
@@ -151,11 +172,32 @@ class Window:
     refused: tuple[float, Reply] | None = None  # (seconds, reply) of a run while queued
 
 
+@pytest.fixture(scope="module")
+def rig(netns_bus, io_timeout_s: float, tmp_path_factory):  # noqa: F811
+    """The lab's real-time arrangement (loop.sched_fifo): the core above the plant and above
+    the daemon's own companion."""
+    with running_rig(netns_bus, io_timeout_s, tmp_path_factory.mktemp("handover"),
+                     "netns-handover",
+                     {"loop": {"sched_fifo": True, "priority": RIG_CORE_PRIORITY}}) as r:
+        yield r
+
+
 def _window(c: dict, t0_ns: int, t1_ns: int) -> slice:
     """The recorded cycles in [t0, t1], plus the one before (the window's first step)."""
     t = c["t_mono_ns"]
     i0 = max(0, int(np.searchsorted(t, t0_ns, side="left")) - 1)
     return slice(i0, int(np.searchsorted(t, t1_ns, side="right")))
+
+
+def _own_overruns(c: dict, w: slice, period_ns: int, host: Sentinel) -> np.ndarray:
+    """Per step between the rows `w`: the overruns that no stall of the host overlaps."""
+    t = c["t_mono_ns"][w].astype(np.int64)
+    added = np.diff(c["overrun_count"][w].astype(np.int64))
+    for k in np.flatnonzero(added > 0):
+        # A step ending in an overrun began one period earlier than the cycle that overran.
+        if host.overlaps(int(t[k]) - period_ns, int(t[k + 1])):
+            added[k] = 0
+    return added
 
 
 def _health(c: dict, w: slice, period_ns: int, host: Sentinel) -> dict:
@@ -165,7 +207,6 @@ def _health(c: dict, w: slice, period_ns: int, host: Sentinel) -> dict:
     ov = c["overrun_count"][w].astype(np.int64)
     steps = np.diff(t)
     late = {"late": 0, "overruns": 0, "excused_late": 0, "excused_overruns": 0}
-    # A step ending in an overrun began one period earlier than the cycle that overran.
     for k in np.flatnonzero((steps > 2 * period_ns + GAP_TOL_NS) | (np.diff(ov) > 0)):
         own = "excused_" if host.overlaps(int(t[k]) - period_ns, int(t[k + 1])) else ""
         late[own + "overruns"] += int(ov[k + 1] - ov[k])
@@ -196,7 +237,7 @@ def _send(r: Rig, name: str, **fields) -> Window:
 
 
 def test_a_run_planned_and_handed_over_with_the_loop_live_delays_no_cycle(
-        rig: Rig) -> None:  # noqa: F811
+        rig: Rig) -> None:
     require_pace(rig)
     rig.recover()
     rig.arm()
@@ -245,6 +286,7 @@ def test_a_run_planned_and_handed_over_with_the_loop_live_delays_no_cycle(
     bound_ns = max(HANDOVER_WORK_FACTOR * median_ns, median_ns + HANDOVER_WORK_SLACK_NS)
     swaps = [e for e in log.events if e["kind"] == "info" and "; running " in e["message"]]
     report, failures = [], []
+    in_window = np.zeros(run_rows.stop - run_rows.start - 1, bool)  # per step of the run
     for k, (first, queued, maximal) in enumerate(windows):
         # 1. from ARMED: the first RUNNING cycle after the send
         i = int(np.flatnonzero((t_all >= first.t_send) & (c["state"] == running))[0])
@@ -264,6 +306,8 @@ def test_a_run_planned_and_handed_over_with_the_loop_live_delays_no_cycle(
         # 3. the maximal plan, from its send to its reply
         w3 = _window(c, maximal.t_send, maximal.t_reply + after_ns)
         h3 = _health(c, w3, period_ns, host)
+        for w in (w1, _window(c, queued.t_send, queued.t_reply + after_ns), w2, w3):
+            in_window[w.start - run_rows.start:w.stop - run_rows.start - 1] = True
         refused_s, refusal = queued.refused
         report.append(
             f"round {k}: from ARMED (cycle work {work[i] / 1e3:.0f} us): {_describe(h1)}; "
@@ -277,17 +321,27 @@ def test_a_run_planned_and_handed_over_with_the_loop_live_delays_no_cycle(
         checks = {
             "cycle counter not contiguous": all(h["contiguous"] for h in (h1, h2p, h2, h3)),
             "a step above 2 periods + tolerance": all(h["late"] == 0 for h in (h1, h2p, h2, h3)),
-            "overruns added": all(h["overruns"] == 0 for h in (h1, h2p, h2, h3)),
             "a fault recorded": all(h["faults"] == 0 for h in (h1, h2p, h2, h3)),
             "not ARMED up to the first hand-over": bool(pre.size)
             and bool(np.all(pre == armed)),
             "left RUNNING across the queued hand-over": bool(np.all(c["state"][w2] == running)),
             "not one swap event": len(swap) == 1,
-            "hand-over work above the bound": work[i] <= bound_ns and work[j] <= bound_ns,
+            "hand-over work above the bound": all(
+                work[x] <= bound_ns or host.overlaps(int(t_all[x]), int(t_all[x] + work[x]))
+                for x in (i, j)),
             "a run while queued not refused up front": not refusal.ok
             and REFUSAL in refusal.reason and refused_s <= REFUSAL_S,
         }
         failures += [f"round {k}: {what}" for what, ok in checks.items() if not ok]
+    # Overruns while a plan or a hand-over is in flight, against the rest of the same run.
+    own = _own_overruns(c, run_rows, period_ns, host)
+    n_in, n_out = int(own[in_window].sum()), int(own[~in_window].sum())
+    steps_in, steps_out = int(in_window.sum()), int((~in_window).sum())
+    allowed = 1 + steps_in * max(OWN_OVERRUN_RATE_FLOOR,
+                                 OWN_OVERRUN_RATE_FACTOR * n_out / max(steps_out, 1))
+    if n_in > allowed:
+        failures.append(f"overruns while planning or handing over: {n_in} in {steps_in} cycles"
+                        f" (at most {allowed:.1f}), {n_out} in the other {steps_out}")
     sentinel = (f"{len(host.stalls)} host stalls over {host.wakes} wake-ups of the sentinels "
                 f"(longest {np.ptp(host.stalls, axis=1).max() / 1e6:.1f} ms)"
                 if host.stalls.size else
@@ -297,6 +351,7 @@ def test_a_run_planned_and_handed_over_with_the_loop_live_delays_no_cycle(
         f"\nnetns rig hand-over: the run's work median {median_ns / 1e3:.0f} us, p99 "
         f"{np.percentile(run_work, 99) / 1e3:.0f} us, max {run_work.max() / 1e3:.0f} us over "
         f"{run_work.size} cycles, max step {np.diff(t_all[run_rows]).max() / 1e6:.2f} ms; "
-        f"{sentinel}")
+        f"overruns no stall of the host overlaps: {n_in} in the {steps_in} cycles of the windows"
+        f" (at most {allowed:.1f}), {n_out} in the other {steps_out}; {sentinel}")
     print(text)
     assert not failures, "\n".join(failures) + "\n" + text

@@ -22,6 +22,9 @@ import re
 import select
 import subprocess
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 
 import pytest
 
@@ -61,19 +64,27 @@ def netns_bus(io_timeout_s: float):
         bus.close()
 
 
-@pytest.fixture(scope="module")
-def rig(netns_bus: NetnsBus, io_timeout_s: float, tmp_path_factory):
-    workdir = tmp_path_factory.mktemp("netns")
+@contextmanager
+def running_rig(netns_bus: NetnsBus, io_timeout_s: float, workdir: Path, name: str,
+                daemon_overrides: dict | None = None) -> Iterator[Rig]:
+    """Daemon and plant started in `netns_bus`, their pace measured; closed on exit."""
     r = Rig(channel=GROUP, timing=RigTiming.netns(), io_timeout_s=io_timeout_s,
-            workdir=workdir, log_dir=log_root(workdir) / "netns",
-            prefix=f"softarm/netns-{os.getpid()}", netns=netns_bus)
+            workdir=workdir, log_dir=log_root(workdir) / name,
+            prefix=f"softarm/{name}-{os.getpid()}", netns=netns_bus,
+            daemon_overrides=daemon_overrides or {})
     try:
         r.start()
         r.measure_pace()
-        print(f"netns rig: {r.pace.describe()}")
+        print(f"{name} rig: {r.pace.describe()}")
         yield r
     finally:
         r.close()
+
+
+@pytest.fixture(scope="module")
+def rig(netns_bus: NetnsBus, io_timeout_s: float, tmp_path_factory):
+    with running_rig(netns_bus, io_timeout_s, tmp_path_factory.mktemp("netns"), "netns") as r:
+        yield r
 
 
 def require_pace(rig: Rig) -> None:
