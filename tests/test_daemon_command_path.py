@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 
 import pytest
 from support import free_port, wait_until
@@ -27,8 +28,12 @@ FLOOD_S = 2.0  # of the flood client bench_command_path.FLOOD (one script for bo
 @pytest.fixture(scope="module")
 def live():
     port = free_port()
-    # The bench's set-up (widened plant-side limits), so that both measure the same daemon.
+    # The bench's set-up (widened plant-side limits), so that both measure the same daemon;
+    # here also the overrun limit. The core shares this test's interpreter and the plant's: in
+    # CI beside other work it faulted on 11 consecutive overruns before a case's run was planned.
+    # These cases are about commands; the loop's timing is bench_loop's and the netns rig's.
     cfg = live_config(port, f"test-cmd-path-{port}")
+    cfg = replace(cfg, loop=replace(cfg.loop, max_consecutive_overruns=1_000_000))
     daemon, plant = start_live(cfg)
     ep = f"tcp/127.0.0.1:{port}"
     sessions = [open_session(connect=[ep], mode="client") for _ in range(2)]

@@ -223,6 +223,7 @@ def render_telemetry(t: dict[str, Any], prefix: str, n: int, last_event: str) ->
         f"loop {_num(t.get('loop_rate_hz'), '{:7.1f}')} Hz   "
         f"wake {_num(t.get('wake_latency_us'), '{:6.0f}')} us   "
         f"work {_num(t.get('work_time_us'), '{:6.0f}')} us   "
+        f"mocap->CAN {_num(t.get('mocap_to_can_ms'), '{:5.1f}')} ms   "
         f"overruns {t.get('overruns', '-')}",
         f"faults {', '.join(map(str, faults)) if faults else 'none'}",
         f"event  {last_event or '-'}",

@@ -421,6 +421,7 @@ class CoreProxy:
         sc, x, xd, q, p, pm = t
         err = float(sc[c.T_ERR])
         traj_t = float(sc[c.T_TRAJ_T])
+        e2e = float(sc[c.T_MOCAP_MS])
         active = math.isfinite(traj_t)
         return {
             "t": float(sc[c.T_T]), "state": State(int(sc[c.T_STATE])).name,
@@ -429,6 +430,7 @@ class CoreProxy:
             "x": x.tolist(), "x_d": xd.tolist(), "q": q.tolist(),
             "p_cmd_bar": p.tolist(), "p_meas_bar": pm.tolist(),
             "wake_latency_us": float(sc[c.T_WAKE_US]), "work_time_us": float(sc[c.T_WORK_US]),
+            "mocap_to_can_ms": e2e if math.isfinite(e2e) else None,
             "window_cycles": int(sc[c.T_WINDOW]), "overruns": int(sc[c.T_OVERRUNS]),
             "faults": fault_names(int(sc[c.T_FAULTS])), "cycle": int(sc[c.T_CYCLE]),
             "trajectory": self.trajectory_name if active else None,

@@ -78,8 +78,8 @@ C_BEAT, C_STOP = 0, 1
 N_COMPANION = 4
 # Telemetry scalars (float64 in the telemetry seqlock).
 (T_T, T_ERR, T_WAKE_US, T_WORK_US, T_WINDOW, T_TRAJ_T, T_CYCLE, T_OVERRUNS, T_STATE, T_CTRL,
- T_FAULTS) = range(11)
-N_TELE = 11
+ T_FAULTS, T_MOCAP_MS) = range(12)
+N_TELE = 12
 MOCAP_FIELDS = ("pos", "quat", "t_ns", "seq", "rx")
 TELE_FIELDS = ("scal", "x", "x_d", "q", "p_cmd", "p_meas")
 
@@ -344,8 +344,11 @@ class CoreLoop(ControlLoop):
         sc[T_STATE] = int(self.state)
         sc[T_CTRL] = CONTROLLER_CODES[self.controller_name]
         sc[T_FAULTS] = int(self.faults)
+        e2e = self.window_mocap_to_can_ns
+        sc[T_MOCAP_MS] = e2e * 1e-6 if e2e >= 0 else np.nan
         self.tele_shm.write((sc, self.x_w, self.xd_w, self.q, p, self.valves.measured_bar))
         self.window_wake_max_ns = self.window_work_max_ns = self.window_cycles = 0
+        self.window_mocap_to_can_ns = -1
 
     def _publish_state(self) -> None:
         """What commands change: state, faults, controller, whether a trajectory runs."""

@@ -121,6 +121,7 @@ class ControlLoop:
         self.tele: dict = {}
         self.window_wake_max_ns = 0
         self.window_work_max_ns = 0
+        self.window_mocap_to_can_ns = -1  # -1: no new mocap frame in the window
         self.window_cycles = 0
         self.tele_every = max(1, int(cfg.loop.rate_hz / cfg.telemetry.rate_hz))
         self.watchdog_every = max(1, int(cfg.loop.rate_hz / 4))
@@ -208,7 +209,10 @@ class ControlLoop:
         if self._fresh:  # the frame that answers this mocap sample just went out
             k = self.e2e_count & (E2E_RING - 1)
             src = self.mocap.last_frame_t_ns
-            self.e2e_ns[k] = self.wall_clock() - src
+            e2e = self.wall_clock() - src
+            self.e2e_ns[k] = e2e
+            if e2e > self.window_mocap_to_can_ns:
+                self.window_mocap_to_can_ns = e2e
             self.rx_to_can_ns[k] = self.clock() - self.mocap.last_frame_rx_mono_ns
             self.e2e_src_ns[k] = src
             self.e2e_count += 1
@@ -375,6 +379,8 @@ class ControlLoop:
             "p_cmd_bar": p.tolist(), "p_meas_bar": self.valves.measured_bar.tolist(),
             "wake_latency_us": self.window_wake_max_ns * 1e-3,
             "work_time_us": self.window_work_max_ns * 1e-3,
+            "mocap_to_can_ms": (self.window_mocap_to_can_ns * 1e-6
+                                if self.window_mocap_to_can_ns >= 0 else None),
             "window_cycles": self.window_cycles, "overruns": self.overruns,
             "faults": fault_names(int(self.faults)), "cycle": self.cycle,
             "trajectory": self.trajectory_name if self.trajectory is not None else None,
@@ -384,6 +390,7 @@ class ControlLoop:
         with self.tele_lock:
             self.tele = snap
         self.window_wake_max_ns = self.window_work_max_ns = self.window_cycles = 0
+        self.window_mocap_to_can_ns = -1
 
     # -- the loop -------------------------------------------------------------------------------
     def run(self, stop: Event, sleeper: DeadlineSleeper | None = None,

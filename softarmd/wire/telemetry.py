@@ -39,6 +39,8 @@ TELEMETRY_FIELDS: dict[str, tuple[str, str]] = {
     "loop_rate_hz": ("float", "Hz, control-loop rate measured over the telemetry window"),
     "wake_latency_us": ("float", "us, worst wake-up latency over the telemetry window"),
     "work_time_us": ("float", "us, worst compute time of one cycle over the window"),
+    "mocap_to_can_ms": ("float|null", "ms, worst over the window of a mocap frame's capture "
+                        "stamp to the CAN frame answering it (wall clock); null: no new frame"),
     "overruns": ("int", "cycles that missed their deadline since start"),
     "faults": ("list[str]", "active fault codes (empty when healthy)"),
 }
