@@ -12,8 +12,15 @@ from sim_bus.experiments.latency_margin import hold_at_latency, main
 HOLD_S, WINDOW_S = 9.0, 3.0
 
 
-def test_a_hold_at_the_mocaps_usual_latency_is_stable_and_recovers_from_the_payload() -> None:
-    row = hold_at_latency(0.008, hold_s=HOLD_S, change_after_s=WINDOW_S)
+@pytest.fixture(scope="module")
+def usual() -> dict:
+    """The hold at the mocap's usual latency (8 ms), run once for the module."""
+    return hold_at_latency(0.008, hold_s=HOLD_S, change_after_s=WINDOW_S)
+
+
+def test_a_hold_at_the_mocaps_usual_latency_is_stable_and_recovers_from_the_payload(
+        usual: dict) -> None:
+    row = usual
     assert not row["oscillating"], row
     assert row["end_state"] == "ARMED" and row["faults"] == [], row
     # the payload disturbs the hold, and the AC takes it back out
@@ -21,11 +28,10 @@ def test_a_hold_at_the_mocaps_usual_latency_is_stable_and_recovers_from_the_payl
     assert row["last"]["mean_cm"] < 1.5 * row["before"]["mean_cm"] + 0.05, row
 
 
-def test_three_times_that_latency_makes_the_hold_oscillate() -> None:
+def test_three_times_that_latency_makes_the_hold_oscillate(usual: dict) -> None:
     row = hold_at_latency(0.030, hold_s=HOLD_S, change_after_s=WINDOW_S)
     assert row["oscillating"], row
-    assert row["last"]["mean_cm"] > 3 * hold_at_latency(
-        0.008, hold_s=HOLD_S, change_after_s=WINDOW_S)["last"]["mean_cm"], row
+    assert row["last"]["mean_cm"] > 3 * usual["last"]["mean_cm"], row
 
 
 @pytest.mark.parametrize("kwargs, match", [

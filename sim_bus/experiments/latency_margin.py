@@ -13,7 +13,6 @@ an oscillation from a merely larger error. One JSON row per latency.
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 
 import numpy as np
 
@@ -46,7 +45,7 @@ def hold_at_latency(latency_s: float, plant: str = "pcc", hold_s: float = 16.0,
     traj = waypoints(np.array([p, p]), np.array([0.0, hold_s]))
     t_change = traj.path_start_s + change_after_s
     log = run(Scenario(traj, controller=controller, plant=plant,
-                       mocap=replace(MocapConfig(), latency_s=latency_s),
+                       mocap=MocapConfig(latency_s=latency_s),
                        payload_change=(t_change, load_g / 1000)))
     t = log.t - log.path_start_s
     err = np.linalg.norm(log.x - log.x_d, axis=1) * 100.0

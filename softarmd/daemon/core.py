@@ -347,8 +347,7 @@ class CoreLoop(ControlLoop):
         e2e = self.window_mocap_to_can_ns
         sc[T_MOCAP_MS] = e2e * 1e-6 if e2e >= 0 else np.nan
         self.tele_shm.write((sc, self.x_w, self.xd_w, self.q, p, self.valves.measured_bar))
-        self.window_wake_max_ns = self.window_work_max_ns = self.window_cycles = 0
-        self.window_mocap_to_can_ns = -1
+        self._new_window()
 
     def _publish_state(self) -> None:
         """What commands change: state, faults, controller, whether a trajectory runs."""

@@ -119,10 +119,7 @@ class ControlLoop:
         # Telemetry snapshot, refreshed by the loop, read by the telemetry thread.
         self.tele_lock = Lock()
         self.tele: dict = {}
-        self.window_wake_max_ns = 0
-        self.window_work_max_ns = 0
-        self.window_mocap_to_can_ns = -1  # -1: no new mocap frame in the window
-        self.window_cycles = 0
+        self._new_window()
         self.tele_every = max(1, int(cfg.loop.rate_hz / cfg.telemetry.rate_hz))
         self.watchdog_every = max(1, int(cfg.loop.rate_hz / 4))
 
@@ -389,8 +386,12 @@ class ControlLoop:
         }
         with self.tele_lock:
             self.tele = snap
+        self._new_window()
+
+    def _new_window(self) -> None:
+        """Start the next telemetry window's worst-of figures."""
         self.window_wake_max_ns = self.window_work_max_ns = self.window_cycles = 0
-        self.window_mocap_to_can_ns = -1
+        self.window_mocap_to_can_ns = -1  # -1: no new mocap frame in the window
 
     # -- the loop -------------------------------------------------------------------------------
     def run(self, stop: Event, sleeper: DeadlineSleeper | None = None,

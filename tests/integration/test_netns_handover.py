@@ -189,13 +189,18 @@ def _window(c: dict, t0_ns: int, t1_ns: int) -> slice:
     return slice(i0, int(np.searchsorted(t, t1_ns, side="right")))
 
 
+def _excused(t: np.ndarray, k: int, period_ns: int, host: Sentinel) -> bool:
+    """Whether the host stalled during the step t[k] -> t[k + 1]. A step ending in an overrun
+    began one period earlier than the cycle that overran."""
+    return host.overlaps(int(t[k]) - period_ns, int(t[k + 1]))
+
+
 def _own_overruns(c: dict, w: slice, period_ns: int, host: Sentinel) -> np.ndarray:
     """Per step between the rows `w`: the overruns that no stall of the host overlaps."""
     t = c["t_mono_ns"][w].astype(np.int64)
     added = np.diff(c["overrun_count"][w].astype(np.int64))
     for k in np.flatnonzero(added > 0):
-        # A step ending in an overrun began one period earlier than the cycle that overran.
-        if host.overlaps(int(t[k]) - period_ns, int(t[k + 1])):
+        if _excused(t, k, period_ns, host):
             added[k] = 0
     return added
 
@@ -208,7 +213,7 @@ def _health(c: dict, w: slice, period_ns: int, host: Sentinel) -> dict:
     steps = np.diff(t)
     late = {"late": 0, "overruns": 0, "excused_late": 0, "excused_overruns": 0}
     for k in np.flatnonzero((steps > 2 * period_ns + GAP_TOL_NS) | (np.diff(ov) > 0)):
-        own = "excused_" if host.overlaps(int(t[k]) - period_ns, int(t[k + 1])) else ""
+        own = "excused_" if _excused(t, k, period_ns, host) else ""
         late[own + "overruns"] += int(ov[k + 1] - ov[k])
         late[own + "late"] += int(steps[k] > 2 * period_ns + GAP_TOL_NS)
     return {"cycles": int(t.size), "contiguous": contiguous(c["cycle"][w]),
@@ -299,14 +304,15 @@ def test_a_run_planned_and_handed_over_with_the_loop_live_delays_no_cycle(
         # 2. queued: the first cycle past the first hold's end, RUNNING from the send on
         j = int(np.flatnonzero(t_all - t_first > first.data["duration_s"] * 1e9)[0])
         # its planning (send to reply), then the swap itself (the end +- HANDOVER_AFTER_S)
-        h2p = _health(c, _window(c, queued.t_send, queued.t_reply + after_ns), period_ns, host)
+        w2p = _window(c, queued.t_send, queued.t_reply + after_ns)
+        h2p = _health(c, w2p, period_ns, host)
         w2 = _window(c, int(t_all[j]) - after_ns, int(t_all[j]) + after_ns)
         h2 = _health(c, w2, period_ns, host)
         swap = [e for e in swaps if queued.t_send <= e["t_mono_ns"] <= int(t_all[j]) + after_ns]
         # 3. the maximal plan, from its send to its reply
         w3 = _window(c, maximal.t_send, maximal.t_reply + after_ns)
         h3 = _health(c, w3, period_ns, host)
-        for w in (w1, _window(c, queued.t_send, queued.t_reply + after_ns), w2, w3):
+        for w in (w1, w2p, w2, w3):
             in_window[w.start - run_rows.start:w.stop - run_rows.start - 1] = True
         refused_s, refusal = queued.refused
         report.append(
