@@ -214,7 +214,8 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
     daemon = Daemon(cfg)
     plant = subprocess.Popen(plant_argv, cwd=ROOT, stdin=subprocess.DEVNULL,
                              preexec_fn=_off_cpu(cpu),
-                             stdout=subprocess.DEVNULL, stderr=(tmp / "plant.err").open("w"))
+                             stdout=(tmp / "plant.out").open("w"),
+                             stderr=(tmp / "plant.err").open("w"))
     h = daemon.handler
 
     def call(cmd):
@@ -280,7 +281,21 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
             "transit_pub_ns": e2e[found] - delay - rx_to_can[found],
             "cpu_share": lp.cpu_share, "cycles": len(cyc["cycle"]), "faults": faults,
             "plans": plans, "late_plans": late, "notes": daemon.rt_notes, "flood": flood_counts,
-            "tx_frames": counters["tx_ok"], "rx_frames": counters["rx_frames"]}
+            "tx_frames": counters["tx_ok"], "rx_frames": counters["rx_frames"],
+            "plant": _plant_exit_stats(tmp / "plant.out")}
+
+
+def _plant_exit_stats(path: Path) -> dict | None:
+    """The plant's own figures (`sim_bus.main`'s exit line: its loop's CPU share, its late
+    steps): the plant shares the companion's CPU here, as no lab's hardware does."""
+    for line in reversed(path.read_text().splitlines()):
+        try:
+            event = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(event, dict) and event.get("event") == "exit":
+            return event
+    return None
 
 
 def publication_delay(src_ns: np.ndarray, log: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -427,6 +442,10 @@ def main() -> int:
     print(f"  core CPU share {100 * d['cpu_share']:.1f} % of one core; {d['cycles']} cycles "
           f"recorded; {d['plans']} plans meanwhile ({d['late_plans']} due while one still "
           f"planned); faults: {d['faults'] or 'none'}")
+    if (ps := d["plant"]) is not None:
+        print(f"  plant        its loop {100 * ps['loop_cpu_share']:.1f} % of one core (process "
+              f"{100 * ps['process_cpu_share']:.1f} %), {ps['overruns']} late steps, the latest "
+              f"{ps['max_late_ms']:.1f} ms, {ps['resyncs']} resyncs")
     if d["flood"] is not None:
         print(f"  status flood {a.status_flood_hz:.0f}/s for the daemon's run: {d['flood']}")
     bare_s = a.bare_duration_s or a.duration_s

@@ -181,6 +181,14 @@ def test_valves_dead_time_then_first_order_lag() -> None:
         ValveBank(1, tau_s=0.0)
 
 
+def test_valves_pass_a_nan_setpoint_on_its_channel_only() -> None:
+    v = ValveBank(2, tau_s=0.03, dead_time_s=0.0, dt=0.002)
+    for _ in range(50):
+        p = v.step(np.array([np.nan, 0.8]))
+    assert np.isnan(p[0]) and 0.5 < p[1] < 0.8
+    assert v.peak_bar == p[1]  # the peak follows the channels that have a value
+
+
 def test_make_plant_pcc_is_the_arm_plant_unchanged() -> None:
     from sim_bus.plant import make_plant
 

@@ -23,6 +23,7 @@ import numpy as np
 from softarmd.model import pcc
 from softarmd.model.codegen import CompiledLibrary, FastCall
 from softarmd.model.dynamics import ArmExpressions
+from softarmd.model.native import InPlaceCall
 from softarmd.model.params import ArmParams
 
 
@@ -104,12 +105,18 @@ class ArmPlant:
                                        lambda: _build(params, mass_at, inertia))
         self.q = np.zeros(self.nq)
         self.dq = np.zeros(self.nq)
-        self._q_next, self._dq_next = np.zeros(self.nq), np.zeros(self.nq)
+        # The next state in one buffer, so one finiteness test covers q and dq.
+        self._next = np.zeros(2 * self.nq)
+        self._q_next, self._dq_next = self._next[:self.nq], self._next[self.nq:]
         self.p = np.zeros(params.n_chambers)
         self._mp = np.array([params.payload_mass])
         self._h = np.array([dt])
-        self._step = FastCall(self.library["rk4"], [self.q, self.dq, self.p, self._mp, self._h],
-                              [self._q_next, self._dq_next])
+        # One foreign call per step: the RK4 step, its finiteness test and the commit.
+        self._step = InPlaceCall(self.library, "rk4",
+                                 [self.q, self.dq, self.p, self._mp, self._h],
+                                 [self._q_next, self._dq_next],
+                                 commit=[(self._q_next, self.q), (self._dq_next, self.dq)],
+                                 finite=self._next)
         self._frames = np.zeros((4, 4 * (self.n + 1)), order="F")
         self._frames_call = FastCall(self.library["frames"], [self.q], [self._frames])
         self.t = 0.0
@@ -135,12 +142,9 @@ class ArmPlant:
         """Hold the chamber pressures for `duration_s` (a whole number of dt)."""
         np.copyto(self.p, pressures_bar)
         for _ in range(max(1, round(duration_s / self.dt))):
-            self._step()
-            np.copyto(self.q, self._q_next)
-            np.copyto(self.dq, self._dq_next)
+            if self._step() != 1:  # the state stays the last finite one
+                raise FloatingPointError("plant state became non-finite")
         self.t += duration_s
-        if not (np.isfinite(self.q).all() and np.isfinite(self.dq).all()):
-            raise FloatingPointError("plant state became non-finite")
 
     def frames_base(self) -> np.ndarray:
         """(n+1, 4, 4) true transforms of base and segment tips in the base frame."""

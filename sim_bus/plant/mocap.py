@@ -7,7 +7,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from softarmd.estimate.rotations import quat_from_matrix, rotvec_to_matrix
+from softarmd.estimate.rotations import quat_from_rotvec, quat_multiply, quat_tuple_from_matrix
+
+
+def _positive_w(q: tuple[float, ...]) -> tuple[float, ...]:
+    return q if q[0] >= 0 else tuple(-v for v in q)
 
 
 @dataclass(frozen=True)
@@ -54,16 +58,15 @@ class MocapModel:
             self.next_capture_ns = t_ns + self.period_ns
         if self.silent or self.rng.random() < self.dropout_prob:
             return
-        nb = frames_base.shape[0]
-        pos = np.empty((nb, 3))
-        quat = np.empty((nb, 4))
         c = self.cfg
-        for b in range(nb):
-            R = self.R_wb @ frames_base[b, :3, :3]
-            R = rotvec_to_matrix(self.rng.normal(0.0, c.rotation_noise_rad, 3)) @ R
-            pos[b] = self.R_wb @ frames_base[b, :3, 3] + self.p_wb
-            pos[b] += self.rng.normal(0.0, c.position_noise_m, 3)
-            quat[b] = quat_from_matrix(R)
+        # One draw for every body, per body its rotation noise then its position noise: the
+        # same stream as one draw of each per body. The noise rotation is applied as a
+        # quaternion (fewer small-array operations than composing matrices).
+        z = self.rng.standard_normal((frames_base.shape[0], 6))
+        pos = frames_base[:, :3, 3] @ self.R_wb.T + self.p_wb + c.position_noise_m * z[:, 3:]
+        quat = np.array([_positive_w(quat_multiply(quat_from_rotvec(r), quat_tuple_from_matrix(R)))
+                         for r, R in zip((c.rotation_noise_rad * z[:, :3]).tolist(),
+                                         self.R_wb @ frames_base[:, :3, :3], strict=True)])
         frame = MocapFrame(t_ns, t_ns + int(c.latency_s * 1e9), pos, quat)
         if self.frozen is not None:
             frame = MocapFrame(t_ns, frame.t_deliver_ns, self.frozen.positions,

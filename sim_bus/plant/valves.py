@@ -19,19 +19,25 @@ class ValveBank:
         self._queue = np.zeros((self.delay, n))
         self._head = 0
         self.pressure_bar = np.zeros(n)
-        self._k = 1.0 - np.exp(-dt / tau_s)
+        self._k = float(1.0 - np.exp(-dt / tau_s))
         self.supply_bar = supply_bar  # a valve can never exceed its supply, whatever it is told
         self.peak_bar = 0.0
 
     def step(self, setpoint_bar: np.ndarray) -> np.ndarray:
         """Advance one dt with the latest setpoint; returns the chamber pressures."""
         self._queue[self._head] = setpoint_bar
-        self._head = (self._head + 1) % self.delay
-        delayed = self._queue[self._head]  # the setpoint from `delay - 1` steps ago
-        self.pressure_bar += self._k * (np.clip(delayed, 0.0, self.supply_bar) - self.pressure_bar)
-        peak = float(self.pressure_bar.max())
-        if peak > self.peak_bar:
-            self.peak_bar = peak
+        self._head = head = (self._head + 1) % self.delay
+        # The setpoint from `delay - 1` steps ago, clipped to what the supply can give (NaN
+        # passes, as through np.clip). Scalar arithmetic on six channels: a third of the cost
+        # of the same few numpy calls, every plant step.
+        k, hi, p, peak = self._k, self.supply_bar, self.pressure_bar.tolist(), self.peak_bar
+        for i, s in enumerate(self._queue[head].tolist()):
+            s = 0.0 if s < 0.0 else (hi if s > hi else s)
+            v = p[i] = p[i] + k * (s - p[i])
+            if v > peak:
+                peak = v
+        self.peak_bar = peak
+        self.pressure_bar[:] = p
         return self.pressure_bar
 
     def vent(self) -> None:
