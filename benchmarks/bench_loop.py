@@ -56,6 +56,7 @@ HOG = "while True: pass"
 # A command's reply comes within milliseconds; 120 s only bounds a wedged daemon. Plans are
 # not waited on: a star plans in about 3 s, but in a slow phase of a shared host it took 30 s.
 REPLY_WAIT_S = 120.0
+SENTINEL_ABOVE_CORE = 10  # --sentinels: their SCHED_FIFO priority above the core's
 
 
 def _in_private_netns() -> bool:
@@ -185,7 +186,8 @@ def _off_cpu(cpu: int):
 
 def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_every_s: float,
                tmp: Path, flood_hz: float = 0.0, cpu: int = -1, idle: str = "sleep",
-               mocap_wire: str = "frame") -> dict:
+               mocap_wire: str = "frame", sentinels: bool = False) -> dict:
+    from sim_bus.experiments.host_stalls import HostSentinels
     from sim_bus.main import PLANT_FIFO_PRIORITY
     from softarmd.daemon.config import DaemonConfig
     from softarmd.daemon.daemon import Daemon
@@ -225,6 +227,7 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
     plans = late = 0  # plans finished; plans due while the last was still planning
     planning = None
     flood = None
+    host = HostSentinels(cfg.loop.priority + SENTINEL_ABOVE_CORE) if sentinels else None
     try:
         daemon.start()
         t_end = time.monotonic() + 60
@@ -266,15 +269,23 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
         daemon.stop()
         plant.terminate()
         plant.wait(10)
+        if host is not None:
+            host.stop()
     cyc = read_cycles(rec)
     mask = cyc["fault_mask"].astype(np.int64)
     new = np.flatnonzero(mask[1:] & ~mask[:-1])
     faults = [", ".join(fault_names(int(mask[i + 1] & ~mask[i]))) for i in new]
+    publications = np.load(pub_log)
+    attribution: dict | str | None = None  # a str: why no sentinel ran
+    if host is not None:
+        attribution = attribute(cyc, new + 1, faults, host, publications, round(1e9 / rate_hz),
+                                round(cfg.limits.mocap_stale_s * 1e9)) \
+            if host.running else host.why_not
     lp = daemon.loop
     counters = lp.interface_counters()["valve_counters"]
     k = min(lp.e2e_count, len(lp.e2e_ns))
     e2e, rx_to_can = lp.e2e_ns[:k].copy(), lp.rx_to_can_ns[:k].copy()
-    found, delay = publication_delay(lp.e2e_src_ns[:k], np.load(pub_log))
+    found, delay = publication_delay(lp.e2e_src_ns[:k], publications)
     return {"wake_ns": cyc["wake_latency_ns"], "work_ns": cyc["work_ns"],
             "overruns": int(lp.overruns), "e2e_ns": e2e, "rx_to_can_ns": rx_to_can,
             "e2e_pub_ns": e2e[found] - delay,
@@ -282,7 +293,41 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
             "cpu_share": lp.cpu_share, "cycles": len(cyc["cycle"]), "faults": faults,
             "plans": plans, "late_plans": late, "notes": daemon.rt_notes, "flood": flood_counts,
             "tx_frames": counters["tx_ok"], "rx_frames": counters["rx_frames"],
-            "plant": _plant_exit_stats(tmp / "plant.out")}
+            "plant": _plant_exit_stats(tmp / "plant.out"), "host": attribution}
+
+
+def attribute(cyc: dict, fault_rows: np.ndarray, faults: list[str], host, publications:
+              np.ndarray, period_ns: int, stale_ns: int) -> dict:
+    """Whose each fault and overrun was: the host's where a stall of a CPU (the sentinels')
+    overlaps it. For a fault, also how old the freshest frame the plant had published by then
+    was: beyond the staleness limit, the plant (this host's stand-in for a mocap system) had
+    sent nothing fresh, and no daemon could have kept its limit."""
+    from sim_bus.experiments.host_stalls import PERIOD_NS
+
+    t = cyc["t_mono_ns"].astype(np.int64)
+    wall = time.time_ns() - time.monotonic_ns()  # the plant's log is on the wall clock
+    order = np.argsort(publications[:, 1], kind="stable")
+    published, stamps = publications[order, 1], publications[order, 0]
+    freshest = np.maximum.accumulate(stamps) if stamps.size else stamps
+    per_fault = []
+    for row, name in zip(fault_rows, faults, strict=True):
+        t_f = int(t[row])
+        k = int(np.searchsorted(published, t_f + wall, side="right")) - 1
+        age_ms = (t_f + wall - int(freshest[k])) / 1e6 if k >= 0 else float("inf")
+        stall_ms = host.longest_within(t_f - stale_ns - 10 * period_ns, t_f) / 1e6
+        per_fault.append({"fault": name, "stall_ms": stall_ms, "plant_freshest_age_ms": age_ms})
+    steps = np.diff(cyc["overrun_count"].astype(np.int64))
+    rows = np.flatnonzero(steps > 0) + 1
+    host_overruns = sum(int(steps[i - 1]) for i in rows if host.overlaps(
+        int(t[i]) - (int(steps[i - 1]) + 1) * period_ns, int(t[i]) + int(cyc["work_ns"][i])))
+    lengths = host.stalls[:, 1] - host.stalls[:, 0] - PERIOD_NS  # beyond the period
+    return {"stalls": len(host.stalls), "wakes": host.wakes,
+            "longest_ms": float(lengths.max()) / 1e6 if lengths.size else 0.0,
+            "stalled_ms": float(lengths.sum()) / 1e6,
+            "per_cpu": {int(c): f"{int((host.cpus == c).sum())}, the longest "
+                        f"{lengths[host.cpus == c].max() / 1e6:.1f} ms"
+                        for c in np.unique(host.cpus)},
+            "faults": per_fault, "overruns": int(steps.sum()), "host_overruns": host_overruns}
 
 
 def _plant_exit_stats(path: Path) -> dict | None:
@@ -380,6 +425,10 @@ def main() -> int:
     ap.add_argument("--mocap-wire", choices=("frame", "bodies"), default="frame",
                     help="the plant publishes each capture as one sample (mocap/frame) or one "
                          "sample per body (mocap/{body})")
+    ap.add_argument("--sentinels", action="store_true",
+                    help="record the host's stalls during the daemon's run (a deadline loop on "
+                         "each CPU above the core's priority; needs SCHED_FIFO) and tell the "
+                         "faults and overruns that coincide with one")
     a = ap.parse_args()
     if a.idle == "poll" and a.cpu < 0:
         ap.error("--idle poll needs --cpu (the core polls up to 3/4 of its CPU)")
@@ -408,7 +457,7 @@ def main() -> int:
         print(f"  bare loop    wake-up {stats_us(bare['wake_ns'])}, missed {bare['missed']}"
               f"{steal_note(steal0, steal1)}")
         d = daemon_run(a.duration_s, a.rate_hz, a.port, a.fifo, a.plan_every_s, tmp,
-                       a.status_flood_hz, a.cpu, a.idle, a.mocap_wire)
+                       a.status_flood_hz, a.cpu, a.idle, a.mocap_wire, a.sentinels)
         d["steal"] = steal_note(steal1, steal_ms())
         transport, frames = transport_cost(a.rate_hz, a.cpu, a.fifo, a.idle, tmp)  # same load
     finally:
@@ -446,6 +495,16 @@ def main() -> int:
         print(f"  plant        its loop {100 * ps['loop_cpu_share']:.1f} % of one core (process "
               f"{100 * ps['process_cpu_share']:.1f} %), {ps['overruns']} late steps, the latest "
               f"{ps['max_late_ms']:.1f} ms, {ps['resyncs']} resyncs")
+    if isinstance(h := d["host"], str):
+        print(f"  host stalls  not recorded: no SCHED_FIFO for the sentinels here ({h})")
+    elif h is not None:
+        print(f"  host stalls  {h['stalls']} seen by the sentinels (per CPU {h['per_cpu']}), "
+              f"the longest {h['longest_ms']:.1f} ms beyond the period, {h['stalled_ms']:.0f} ms "
+              f"in all; overruns during one: {h['host_overruns']} of {h['overruns']}")
+        for f in h["faults"]:
+            print(f"    fault {f['fault']}: longest host stall in the limit before it "
+                  f"{f['stall_ms']:.1f} ms, the plant's freshest published frame then "
+                  f"{f['plant_freshest_age_ms']:.1f} ms old")
     if d["flood"] is not None:
         print(f"  status flood {a.status_flood_hz:.0f}/s for the daemon's run: {d['flood']}")
     bare_s = a.bare_duration_s or a.duration_s

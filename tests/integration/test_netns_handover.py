@@ -30,29 +30,26 @@ companion's priority, as `chrt` alone leaves the core in the tracking rig, the c
 them: in one run 4 steps of 5+ ms with no stall of either CPU.
 
 The host itself sometimes stops every real-time task of the rig at once (this 2-core VM: 110-140
-ms, core and companion alike, with no plan in flight). A sentinel process above the rig's
-priority (`_SENTINEL`, one pinned to each CPU: a VM's CPUs also stall one at a time, when the
-hypervisor runs something else on one) records such stalls; a late step or overrun of the core
-that overlaps one is the host's, reported and excused. No process of the rig can delay the
-sentinels, so a delay the daemon causes itself (a plan, a table copy, a hand-over) is excused
-only where it coincides with a stall of the host. A few overruns remain that no sentinel saw a
-stall behind (cycles of up to 1 ms work at p99 on this host, plus stalls shorter than the
-sentinels' threshold); they come as often with no plan in flight, hence the rate comparison.
+ms, core and companion alike, with no plan in flight). Sentinel processes above the rig's
+priority (`sim_bus.experiments.host_stalls`, one pinned to each CPU: a VM's CPUs also stall one
+at a time, when the hypervisor runs something else on one) record such stalls; a late step or
+overrun of the core that overlaps one is the host's, reported and excused. No process of the rig
+can delay the sentinels, so a delay the daemon causes itself (a plan, a table copy, a hand-over)
+is excused only where it coincides with a stall of the host. A few overruns remain that no
+sentinel saw a stall behind (cycles of up to 1 ms work at p99 on this host, plus stalls shorter
+than the sentinels' threshold); they come as often with no plan in flight, hence the rate
+comparison.
 """
 
 from __future__ import annotations
 
-import json
-import os
-import shutil
-import subprocess
-import sys
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
+from sim_bus.experiments.host_stalls import HostSentinels
 from softarmd.wire.commands import Reply
 
 from .netns_bus import RIG_CORE_PRIORITY, RT_PRIORITY
@@ -82,83 +79,7 @@ OWN_OVERRUN_RATE_FLOOR = 1e-3
 OWN_OVERRUN_RATE_FACTOR = 2.0
 REFUSAL_S = 1.0  # a refusal up front is answered at once: no planning behind it
 REFUSAL = "already queued"
-SENTINEL_PERIOD_NS = 1_000_000
-# Wake-ups this much further apart than the period are a stall of the host. The stall lies
-# between the two wake-ups, so that interval is what is recorded: a stall can begin anywhere in
-# the period before the late wake-up, and the lateness alone (due -> woke) misses stalls up to
-# a period longer than its threshold, long enough for a core overrun (work p99 0.7-0.9 ms).
-SENTINEL_LATE_NS = 300_000
 SENTINEL_PRIORITY = RT_PRIORITY + 10  # above every process of the rig
-SENTINEL_MAX_S = 900.0
-
-# Stdlib only (starts at once, next to no work per wake-up): wakes every period on absolute
-# deadlines until its stdin closes or the time is up; prints the stalls [last wake-up, wake-up]
-# (those further apart than period + late) as JSON.
-_SENTINEL = r"""
-import json, os, select, sys, time
-period, late, max_s = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
-os.sched_setaffinity(0, {int(sys.argv[4])})
-stalls, wakes = [], 0
-start = deadline = last = time.monotonic_ns()
-end = start + int(max_s * 1e9)
-print("sentinel ready", flush=True)
-while deadline < end:
-    wait = (deadline - time.monotonic_ns()) / 1e9
-    if select.select([sys.stdin], [], [], max(0.0, wait))[0]:
-        break
-    now = time.monotonic_ns()
-    wakes += 1
-    if now - last > period + late and len(stalls) < 100000:
-        stalls.append((last, now))
-    last = now
-    deadline += period
-    if deadline < now:
-        deadline = now - (now - deadline) % period + period
-print(json.dumps({"wakes": wakes, "stalls": stalls}), flush=True)
-"""
-
-
-class Sentinel:
-    """The host's stalls, as seen by deadline loops no process of the rig can preempt: one
-    pinned to each CPU, since a virtual machine's CPUs stall one at a time (the hypervisor
-    runs something else on one of them) and a loop sees only its own CPU's stalls."""
-
-    def __init__(self) -> None:
-        self.stalls = np.zeros((0, 2), np.int64)
-        self.wakes = 0
-        self.procs: list[subprocess.Popen] = []
-        if shutil.which("chrt") is None or subprocess.run(
-                ["chrt", "-f", str(SENTINEL_PRIORITY), "true"], capture_output=True).returncode:
-            return  # no real-time priority here: nothing is excused
-        for cpu in sorted(os.sched_getaffinity(0)):
-            proc = subprocess.Popen(
-                ["chrt", "-f", str(SENTINEL_PRIORITY), sys.executable, "-S", "-c", _SENTINEL,
-                 str(SENTINEL_PERIOD_NS), str(SENTINEL_LATE_NS), str(SENTINEL_MAX_S),
-                 str(cpu)],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                text=True)
-            self.procs.append(proc)
-            assert proc.stdout.readline().strip() == "sentinel ready", proc.stderr.read()
-
-    def stop(self, timeout_s: float) -> None:
-        stalls = [self.stalls]
-        for proc in self.procs:
-            try:
-                out, err = proc.communicate(input="", timeout=timeout_s)
-            finally:
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.wait()
-            assert proc.returncode == 0, err
-            got = json.loads(out)
-            self.wakes += got["wakes"]
-            stalls.append(np.asarray(got["stalls"], np.int64).reshape(-1, 2))
-        self.stalls = np.concatenate(stalls)
-
-    def overlaps(self, t0_ns: int, t1_ns: int) -> bool:
-        """Whether the host stalled at some instant of [t0, t1]."""
-        s = self.stalls
-        return bool(np.any((s[:, 0] <= t1_ns) & (s[:, 1] >= t0_ns)))
 
 
 @dataclass
@@ -189,13 +110,13 @@ def _window(c: dict, t0_ns: int, t1_ns: int) -> slice:
     return slice(i0, int(np.searchsorted(t, t1_ns, side="right")))
 
 
-def _excused(t: np.ndarray, k: int, period_ns: int, host: Sentinel) -> bool:
+def _excused(t: np.ndarray, k: int, period_ns: int, host: HostSentinels) -> bool:
     """Whether the host stalled during the step t[k] -> t[k + 1]. A step ending in an overrun
     began one period earlier than the cycle that overran."""
     return host.overlaps(int(t[k]) - period_ns, int(t[k + 1]))
 
 
-def _own_overruns(c: dict, w: slice, period_ns: int, host: Sentinel) -> np.ndarray:
+def _own_overruns(c: dict, w: slice, period_ns: int, host: HostSentinels) -> np.ndarray:
     """Per step between the rows `w`: the overruns that no stall of the host overlaps."""
     t = c["t_mono_ns"][w].astype(np.int64)
     added = np.diff(c["overrun_count"][w].astype(np.int64))
@@ -205,7 +126,7 @@ def _own_overruns(c: dict, w: slice, period_ns: int, host: Sentinel) -> np.ndarr
     return added
 
 
-def _health(c: dict, w: slice, period_ns: int, host: Sentinel) -> dict:
+def _health(c: dict, w: slice, period_ns: int, host: HostSentinels) -> dict:
     """Cycle counter, late steps, overruns and faults over the rows `w`; a late step or an
     overrun that overlaps a stall of the host is counted apart (excused)."""
     t = c["t_mono_ns"][w].astype(np.int64)
@@ -247,7 +168,7 @@ def test_a_run_planned_and_handed_over_with_the_loop_live_delays_no_cycle(
     rig.recover()
     rig.arm()
     windows: list[list[Window]] = []
-    host = Sentinel()
+    host = HostSentinels(SENTINEL_PRIORITY)
     try:
         for _ in range(ROUNDS):
             st = rig.wait_state("ARMED")
@@ -352,7 +273,7 @@ def test_a_run_planned_and_handed_over_with_the_loop_live_delays_no_cycle(
                 f"(longest {np.ptp(host.stalls, axis=1).max() / 1e6:.1f} ms)"
                 if host.stalls.size else
                 f"no host stall over {host.wakes} wake-ups of the sentinels"
-                if host.procs else "no sentinel (no SCHED_FIFO here): nothing excused")
+                if host.running else "no sentinel (no SCHED_FIFO here): nothing excused")
     text = "\n".join(f"netns rig hand-over {ln}" for ln in report) + (
         f"\nnetns rig hand-over: the run's work median {median_ns / 1e3:.0f} us, p99 "
         f"{np.percentile(run_work, 99) / 1e3:.0f} us, max {run_work.max() / 1e3:.0f} us over "
