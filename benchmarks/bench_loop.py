@@ -276,16 +276,18 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
     new = np.flatnonzero(mask[1:] & ~mask[:-1])
     faults = [", ".join(fault_names(int(mask[i + 1] & ~mask[i]))) for i in new]
     publications = np.load(pub_log)
-    attribution: dict | str | None = None  # a str: why no sentinel ran
-    if host is not None:
-        attribution = attribute(cyc, new + 1, faults, host, publications, round(1e9 / rate_hz),
-                                round(cfg.limits.mocap_stale_s * 1e9)) \
-            if host.running else host.why_not
     lp = daemon.loop
     counters = lp.interface_counters()["valve_counters"]
     k = min(lp.e2e_count, len(lp.e2e_ns))
     e2e, rx_to_can = lp.e2e_ns[:k].copy(), lp.rx_to_can_ns[:k].copy()
-    found, delay = publication_delay(lp.e2e_src_ns[:k], publications)
+    src = lp.e2e_src_ns[:k].copy()
+    found, delay = publication_delay(src, publications)
+    attribution: dict | str | None = None  # a str: why no sentinel ran
+    if host is not None:
+        attribution = attribute(cyc, new + 1, faults, host, publications, round(1e9 / rate_hz),
+                                round(cfg.limits.mocap_stale_s * 1e9),
+                                src[found] + delay, src[found] + e2e[found]) \
+            if host.running else host.why_not
     return {"wake_ns": cyc["wake_latency_ns"], "work_ns": cyc["work_ns"],
             "overruns": int(lp.overruns), "e2e_ns": e2e, "rx_to_can_ns": rx_to_can,
             "e2e_pub_ns": e2e[found] - delay,
@@ -297,11 +299,14 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
 
 
 def attribute(cyc: dict, fault_rows: np.ndarray, faults: list[str], host, publications:
-              np.ndarray, period_ns: int, stale_ns: int) -> dict:
+              np.ndarray, period_ns: int, stale_ns: int, pub_wall_ns: np.ndarray,
+              can_wall_ns: np.ndarray) -> dict:
     """Whose each fault and overrun was: the host's where a stall of a CPU (the sentinels')
     overlaps it. For a fault, also how old the freshest frame the plant had published by then
     was: beyond the staleness limit, the plant (this host's stand-in for a mocap system) had
-    sent nothing fresh, and no daemon could have kept its limit."""
+    sent nothing fresh, and no daemon could have kept its limit. For each answered frame
+    (published at `pub_wall_ns`, answered on CAN at `can_wall_ns`), whether a stall overlaps
+    its way."""
     from sim_bus.experiments.host_stalls import PERIOD_NS
 
     t = cyc["t_mono_ns"].astype(np.int64)
@@ -321,13 +326,24 @@ def attribute(cyc: dict, fault_rows: np.ndarray, faults: list[str], host, public
     host_overruns = sum(int(steps[i - 1]) for i in rows if host.overlaps(
         int(t[i]) - (int(steps[i - 1]) + 1) * period_ns, int(t[i]) + int(cyc["work_ns"][i])))
     lengths = host.stalls[:, 1] - host.stalls[:, 0] - PERIOD_NS  # beyond the period
+    # A frame's way [publication, CAN frame] overlaps a stall iff some stall that began
+    # before its end ended after its start: the running maximum of the ends, by start.
+    touched = np.zeros(len(pub_wall_ns), bool)
+    if len(host.stalls):
+        by_start = np.argsort(host.stalls[:, 0], kind="stable")
+        starts = host.stalls[by_start, 0]
+        ends = np.maximum.accumulate(host.stalls[by_start, 1])
+        j = np.searchsorted(starts, can_wall_ns - wall, side="right") - 1
+        touched = (j >= 0) & (ends[np.maximum(j, 0)] >= pub_wall_ns - wall)
     return {"stalls": len(host.stalls), "wakes": host.wakes,
             "longest_ms": float(lengths.max()) / 1e6 if lengths.size else 0.0,
             "stalled_ms": float(lengths.sum()) / 1e6,
             "per_cpu": {int(c): f"{int((host.cpus == c).sum())}, the longest "
                         f"{lengths[host.cpus == c].max() / 1e6:.1f} ms"
                         for c in np.unique(host.cpus)},
-            "faults": per_fault, "overruns": int(steps.sum()), "host_overruns": host_overruns}
+            "faults": per_fault, "overruns": int(steps.sum()), "host_overruns": host_overruns,
+            "e2e_clear_ns": (can_wall_ns - pub_wall_ns)[~touched],
+            "e2e_touched": int(touched.sum())}
 
 
 def _plant_exit_stats(path: Path) -> dict | None:
@@ -501,6 +517,9 @@ def main() -> int:
         print(f"  host stalls  {h['stalls']} seen by the sentinels (per CPU {h['per_cpu']}), "
               f"the longest {h['longest_ms']:.1f} ms beyond the period, {h['stalled_ms']:.0f} ms "
               f"in all; overruns during one: {h['host_overruns']} of {h['overruns']}")
+        if (clear := h["e2e_clear_ns"]).size:
+            print(f"    e2e of the frames no stall touched ({clear.size}; {h['e2e_touched']} "
+                  f"touched): {stats_us(clear)}")
         for f in h["faults"]:
             print(f"    fault {f['fault']}: longest host stall in the limit before it "
                   f"{f['stall_ms']:.1f} ms, the plant's freshest published frame then "
