@@ -84,8 +84,11 @@ class MessageIO:
 
     kind = "python-can"
 
-    def __init__(self, bus: can.BusABC) -> None:
+    def __init__(self, bus: can.BusABC, why: str = "") -> None:
         self.bus = bus
+        # Why this bus goes through python-can's Message API (a Message per frame, several
+        # times the cost of a raw path): said once, in the daemon's start-up notes.
+        self.note = f"{self.kind} Message API ({why or f'no raw path for {type(bus).__name__}'})"
 
     def tx_frame(self, can_id: int) -> TxFrame:
         # python-can serialises msg.data inside send() (socketcan packs it, virtual copies
@@ -133,6 +136,7 @@ class SocketcanIO:
     """A bound raw CAN socket (python-can's SocketcanBus.socket)."""
 
     kind = "socketcan raw"
+    note = "socketcan raw frames"
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
@@ -183,6 +187,7 @@ class UdpMulticastIO:
     """python-can's udp_multicast socket, with python-can's msgpack frame records."""
 
     kind = "udp_multicast raw"
+    note = "udp_multicast raw records"
 
     def __init__(self, sock: socket.socket, destination: tuple, max_bytes: int = 4096) -> None:
         self.sock = sock
@@ -323,11 +328,14 @@ def frame_io(bus: can.BusABC) -> MessageIO | SocketcanIO | UdpMulticastIO:
         mc = getattr(bus, "_multicast", None)
         sock = getattr(mc, "_socket", None)
         dest = getattr(mc, "_send_destination", None)
-        if isinstance(sock, socket.socket) and isinstance(dest, tuple):
-            io = UdpMulticastIO(sock, dest)
-            try:
-                io.record(0)  # python-can's record still has the layout expected
-            except ValueError:
-                return MessageIO(bus)
-            return io
+        if not (isinstance(sock, socket.socket) and isinstance(dest, tuple)):
+            return MessageIO(bus, "python-can's udp_multicast bus has no socket where this "
+                                  "driver looks for one (a python-can version it was not "
+                                  "written for)")
+        io = UdpMulticastIO(sock, dest)
+        try:
+            io.record(0)  # python-can's record still has the layout expected
+        except ValueError as e:
+            return MessageIO(bus, str(e))
+        return io
     return MessageIO(bus)

@@ -189,6 +189,7 @@ class ValveDriver:
         self._closed = False
         self._io = io = frame_io(bus)
         self.frame_io = io.kind  # how frames meet this bus (drivers/frame_io.py)
+        self.frame_io_note = io.note  # the same, and why where it is the slow path
         self._banks = [_TxStream(io.tx_frame(can_id), start, count)
                        for can_id, (start, count) in zip(self.ids.setpoint, spans, strict=True)]
         self._gripper = _TxStream(io.tx_frame(self.ids.gripper_setpoint), 0, 1)

@@ -86,6 +86,9 @@ def test_commands_reach_a_core_process_and_status_shows_their_effect() -> None:
     daemon = Daemon(_cfg("cmds"), core_in_thread=False)
     try:
         daemon.start()
+        # The core says how its frames meet the bus, and why where that is the slow path.
+        assert daemon.rt_notes[0] == "CAN frames: python-can Message API (no raw path for " \
+                                     "VirtualBus)", daemon.rt_notes
         h = daemon.handler
         reply = h(wc.SelectController("ID"))
         assert reply.ok and reply.data == {"controller": "ID"}, reply

@@ -376,8 +376,36 @@ def test_the_driver_counts_raw_frames_as_on_python_cans_api(
 
 def test_python_can_buses_get_the_io_they_can_take() -> None:
     bus = can.Bus(interface="virtual", channel=f"fio-{os.getpid()}")
-    assert isinstance(fio.frame_io(bus), fio.MessageIO)
+    io = fio.frame_io(bus)
+    assert isinstance(io, fio.MessageIO)
+    assert io.note == "python-can Message API (no raw path for VirtualBus)"
     bus.shutdown()
+
+
+def _udp_bus_shell(sock: object) -> can.BusABC:
+    """A UdpMulticastBus as frame_io sees one, without joining a group (no netns here)."""
+    from can.interfaces.udp_multicast import UdpMulticastBus
+
+    bus = object.__new__(UdpMulticastBus)
+    bus._multicast = SimpleNamespace(_socket=sock, _send_destination=("239.74.163.2", 43113))
+    return bus
+
+
+def test_a_udp_multicast_bus_it_cannot_read_raw_says_why_it_is_on_the_slow_path(
+        monkeypatch) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        assert fio.frame_io(_udp_bus_shell(sock)).note == "udp_multicast raw records"
+        io = fio.frame_io(_udp_bus_shell(None))
+        assert isinstance(io, fio.MessageIO) and "has no socket" in io.note
+
+        def moved(self, can_id):
+            raise ValueError("python-can's udp_multicast record layout is not the one expected")
+
+        monkeypatch.setattr(fio.UdpMulticastIO, "record", moved)
+        io = fio.frame_io(_udp_bus_shell(sock))
+        assert isinstance(io, fio.MessageIO)
+        assert io.note.endswith("(python-can's udp_multicast record layout is not the one "
+                                "expected)")
 
 
 _IN_NETNS = r"""

@@ -463,8 +463,9 @@ def core_main(cfg: DaemonConfig, conn, in_thread: bool = False, can_bus=None) ->
         if conn.recv()[0] != "go":
             return 0
         lc = cfg.loop
-        notes = apply_realtime(sched_fifo=lc.sched_fifo, priority=lc.priority, cpu=lc.cpu,
-                               mlockall=lc.mlockall)
+        notes = [f"CAN frames: {valves.frame_io_note}",
+                 *apply_realtime(sched_fifo=lc.sched_fifo, priority=lc.priority, cpu=lc.cpu,
+                                 mlockall=lc.mlockall)]
         conn.send(("rt", notes))
         if lc.freeze_gc:
             gc.collect()
