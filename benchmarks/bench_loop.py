@@ -184,10 +184,17 @@ def _off_cpu(cpu: int):
     return lambda: os.sched_setaffinity(0, others)
 
 
+def _sentinels():
+    """The host's stall sentinels, above the core's (and the bare loop's) priority."""
+    from sim_bus.experiments.host_stalls import HostSentinels
+    from softarmd.daemon.config import DaemonConfig
+
+    return HostSentinels(DaemonConfig.default().loop.priority + SENTINEL_ABOVE_CORE)
+
+
 def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_every_s: float,
                tmp: Path, flood_hz: float = 0.0, cpu: int = -1, idle: str = "sleep",
                mocap_wire: str = "frame", sentinels: bool = False) -> dict:
-    from sim_bus.experiments.host_stalls import HostSentinels
     from sim_bus.main import PLANT_FIFO_PRIORITY
     from softarmd.daemon.config import DaemonConfig
     from softarmd.daemon.daemon import Daemon
@@ -227,7 +234,7 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
     plans = late = 0  # plans finished; plans due while the last was still planning
     planning = None
     flood = None
-    host = HostSentinels(cfg.loop.priority + SENTINEL_ABOVE_CORE) if sentinels else None
+    host = _sentinels() if sentinels else None
     try:
         daemon.start()
         t_end = time.monotonic() + 60
@@ -307,8 +314,6 @@ def attribute(cyc: dict, fault_rows: np.ndarray, faults: list[str], host, public
     sent nothing fresh, and no daemon could have kept its limit. For each answered frame
     (published at `pub_wall_ns`, answered on CAN at `can_wall_ns`), whether a stall overlaps
     its way."""
-    from sim_bus.experiments.host_stalls import PERIOD_NS
-
     t = cyc["t_mono_ns"].astype(np.int64)
     wall = time.time_ns() - time.monotonic_ns()  # the plant's log is on the wall clock
     order = np.argsort(publications[:, 1], kind="stable")
@@ -325,7 +330,6 @@ def attribute(cyc: dict, fault_rows: np.ndarray, faults: list[str], host, public
     rows = np.flatnonzero(steps > 0) + 1
     host_overruns = sum(int(steps[i - 1]) for i in rows if host.overlaps(
         int(t[i]) - (int(steps[i - 1]) + 1) * period_ns, int(t[i]) + int(cyc["work_ns"][i])))
-    lengths = host.stalls[:, 1] - host.stalls[:, 0] - PERIOD_NS  # beyond the period
     # A frame's way [publication, CAN frame] overlaps a stall iff some stall that began
     # before its end ended after its start: the running maximum of the ends, by start.
     touched = np.zeros(len(pub_wall_ns), bool)
@@ -335,15 +339,27 @@ def attribute(cyc: dict, fault_rows: np.ndarray, faults: list[str], host, public
         ends = np.maximum.accumulate(host.stalls[by_start, 1])
         j = np.searchsorted(starts, can_wall_ns - wall, side="right") - 1
         touched = (j >= 0) & (ends[np.maximum(j, 0)] >= pub_wall_ns - wall)
+    return {**stall_summary(host), "faults": per_fault, "overruns": int(steps.sum()),
+            "host_overruns": host_overruns, "e2e_clear_ns": (can_wall_ns - pub_wall_ns)[~touched],
+            "e2e_touched": int(touched.sum())}
+
+
+def stall_summary(host) -> dict:
+    """How often and how long the sentinels saw the host stall, per CPU and in all."""
+    from sim_bus.experiments.host_stalls import PERIOD_NS
+
+    lengths = host.stalls[:, 1] - host.stalls[:, 0] - PERIOD_NS  # beyond the period
     return {"stalls": len(host.stalls), "wakes": host.wakes,
             "longest_ms": float(lengths.max()) / 1e6 if lengths.size else 0.0,
             "stalled_ms": float(lengths.sum()) / 1e6,
             "per_cpu": {int(c): f"{int((host.cpus == c).sum())}, the longest "
                         f"{lengths[host.cpus == c].max() / 1e6:.1f} ms"
-                        for c in np.unique(host.cpus)},
-            "faults": per_fault, "overruns": int(steps.sum()), "host_overruns": host_overruns,
-            "e2e_clear_ns": (can_wall_ns - pub_wall_ns)[~touched],
-            "e2e_touched": int(touched.sum())}
+                        for c in np.unique(host.cpus)}}
+
+
+def stall_line(h: dict) -> str:
+    return (f"{h['stalls']} seen by the sentinels (per CPU {h['per_cpu']}), the longest "
+            f"{h['longest_ms']:.1f} ms beyond the period, {h['stalled_ms']:.0f} ms in all")
 
 
 def _plant_exit_stats(path: Path) -> dict | None:
@@ -467,11 +483,17 @@ def main() -> int:
             else "one sample per body (mocap/{body})"
         print(f"  mocap on the wire: {wire}")
         steal0 = steal_ms()
+        # The same sentinels watch the bare loop: how often the host stalls with the rig idle.
+        host = _sentinels() if a.sentinels else None
         bare = bare_loop(a.bare_duration_s or a.duration_s, a.rate_hz, a.fifo, tmp, a.cpu,
                          a.idle)
+        if host is not None:
+            host.stop()
         steal1 = steal_ms()
         print(f"  bare loop    wake-up {stats_us(bare['wake_ns'])}, missed {bare['missed']}"
               f"{steal_note(steal0, steal1)}")
+        if host is not None and host.running:
+            print(f"  host stalls  during the bare loop: {stall_line(stall_summary(host))}")
         d = daemon_run(a.duration_s, a.rate_hz, a.port, a.fifo, a.plan_every_s, tmp,
                        a.status_flood_hz, a.cpu, a.idle, a.mocap_wire, a.sentinels)
         d["steal"] = steal_note(steal1, steal_ms())
@@ -514,9 +536,8 @@ def main() -> int:
     if isinstance(h := d["host"], str):
         print(f"  host stalls  not recorded: no SCHED_FIFO for the sentinels here ({h})")
     elif h is not None:
-        print(f"  host stalls  {h['stalls']} seen by the sentinels (per CPU {h['per_cpu']}), "
-              f"the longest {h['longest_ms']:.1f} ms beyond the period, {h['stalled_ms']:.0f} ms "
-              f"in all; overruns during one: {h['host_overruns']} of {h['overruns']}")
+        print(f"  host stalls  {stall_line(h)}; overruns during one: {h['host_overruns']} of "
+              f"{h['overruns']}")
         if (clear := h["e2e_clear_ns"]).size:
             print(f"    e2e of the frames no stall touched ({clear.size}; {h['e2e_touched']} "
                   f"touched): {stats_us(clear)}")
