@@ -233,9 +233,10 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
 
     plans = late = 0  # plans finished; plans due while the last was still planning
     planning = None
-    flood = None
-    host = _sentinels() if sentinels else None
+    flood = host = None
     try:
+        if sentinels:  # inside the try: a sentinel that fails to start stops the plant too
+            host = _sentinels()
         daemon.start()
         t_end = time.monotonic() + 60
         while not call(wc.Arm()).ok and time.monotonic() < t_end:
@@ -330,15 +331,7 @@ def attribute(cyc: dict, fault_rows: np.ndarray, faults: list[str], host, public
     rows = np.flatnonzero(steps > 0) + 1
     host_overruns = sum(int(steps[i - 1]) for i in rows if host.overlaps(
         int(t[i]) - (int(steps[i - 1]) + 1) * period_ns, int(t[i]) + int(cyc["work_ns"][i])))
-    # A frame's way [publication, CAN frame] overlaps a stall iff some stall that began
-    # before its end ended after its start: the running maximum of the ends, by start.
-    touched = np.zeros(len(pub_wall_ns), bool)
-    if len(host.stalls):
-        by_start = np.argsort(host.stalls[:, 0], kind="stable")
-        starts = host.stalls[by_start, 0]
-        ends = np.maximum.accumulate(host.stalls[by_start, 1])
-        j = np.searchsorted(starts, can_wall_ns - wall, side="right") - 1
-        touched = (j >= 0) & (ends[np.maximum(j, 0)] >= pub_wall_ns - wall)
+    touched = host.overlapping(pub_wall_ns - wall, can_wall_ns - wall)
     return {**stall_summary(host), "faults": per_fault, "overruns": int(steps.sum()),
             "host_overruns": host_overruns, "e2e_clear_ns": (can_wall_ns - pub_wall_ns)[~touched],
             "e2e_touched": int(touched.sum())}
@@ -346,9 +339,7 @@ def attribute(cyc: dict, fault_rows: np.ndarray, faults: list[str], host, public
 
 def stall_summary(host) -> dict:
     """How often and how long the sentinels saw the host stall, per CPU and in all."""
-    from sim_bus.experiments.host_stalls import PERIOD_NS
-
-    lengths = host.stalls[:, 1] - host.stalls[:, 0] - PERIOD_NS  # beyond the period
+    lengths = host.lengths_ns
     return {"stalls": len(host.stalls), "wakes": host.wakes,
             "longest_ms": float(lengths.max()) / 1e6 if lengths.size else 0.0,
             "stalled_ms": float(lengths.sum()) / 1e6,

@@ -117,13 +117,32 @@ class HostSentinels:
             self._procs = []
         self.stalls, self.cpus = np.concatenate(stalls), np.concatenate(cpus)
 
+    @property
+    def lengths_ns(self) -> np.ndarray:
+        """Each stall's length beyond the sentinel's period (its two wake-ups' interval less
+        the period it would have slept anyway) [ns]."""
+        return self.stalls[:, 1] - self.stalls[:, 0] - PERIOD_NS
+
+    def _hits(self, t0_ns: int, t1_ns: int) -> np.ndarray:
+        s = self.stalls
+        return (s[:, 0] <= t1_ns) & (s[:, 1] >= t0_ns)
+
     def overlaps(self, t0_ns: int, t1_ns: int) -> bool:
         """Whether the host stalled at some instant of [t0, t1]."""
-        s = self.stalls
-        return bool(np.any((s[:, 0] <= t1_ns) & (s[:, 1] >= t0_ns)))
+        return bool(self._hits(t0_ns, t1_ns).any())
+
+    def overlapping(self, t0_ns: np.ndarray, t1_ns: np.ndarray) -> np.ndarray:
+        """`overlaps` for many intervals [t0[i], t1[i]] at once: some stall began before an
+        interval's end and ended after its start (the running maximum of the ends, by start)."""
+        t0_ns, t1_ns = np.asarray(t0_ns), np.asarray(t1_ns)
+        if not len(self.stalls):
+            return np.zeros(t0_ns.shape, bool)
+        by_start = np.argsort(self.stalls[:, 0], kind="stable")
+        ends = np.maximum.accumulate(self.stalls[by_start, 1])
+        j = np.searchsorted(self.stalls[by_start, 0], t1_ns, side="right") - 1
+        return (j >= 0) & (ends[np.maximum(j, 0)] >= t0_ns)
 
     def longest_within(self, t0_ns: int, t1_ns: int) -> int:
-        """The longest stall overlapping [t0, t1] [ns]; 0 for none."""
-        s = self.stalls
-        hit = (s[:, 0] <= t1_ns) & (s[:, 1] >= t0_ns)
-        return int((s[hit, 1] - s[hit, 0]).max()) if hit.any() else 0
+        """The longest stall overlapping [t0, t1], beyond the period [ns]; 0 for none."""
+        hit = self._hits(t0_ns, t1_ns)
+        return int(self.lengths_ns[hit].max()) if hit.any() else 0

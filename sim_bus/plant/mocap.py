@@ -7,11 +7,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from softarmd.estimate.rotations import quat_from_rotvec, quat_multiply, quat_tuple_from_matrix
-
-
-def _positive_w(q: tuple[float, ...]) -> tuple[float, ...]:
-    return q if q[0] >= 0 else tuple(-v for v in q)
+from softarmd.estimate.rotations import (
+    positive_w,
+    quat_from_rotvec,
+    quat_multiply,
+    quat_tuple_from_matrix,
+)
 
 
 @dataclass(frozen=True)
@@ -64,7 +65,7 @@ class MocapModel:
         # quaternion (fewer small-array operations than composing matrices).
         z = self.rng.standard_normal((frames_base.shape[0], 6))
         pos = frames_base[:, :3, 3] @ self.R_wb.T + self.p_wb + c.position_noise_m * z[:, 3:]
-        quat = np.array([_positive_w(quat_multiply(quat_from_rotvec(r), quat_tuple_from_matrix(R)))
+        quat = np.array([positive_w(quat_multiply(quat_from_rotvec(r), quat_tuple_from_matrix(R)))
                          for r, R in zip((c.rotation_noise_rad * z[:, :3]).tolist(),
                                          self.R_wb @ frames_base[:, :3, :3], strict=True)])
         frame = MocapFrame(t_ns, t_ns + int(c.latency_s * 1e9), pos, quat)

@@ -36,6 +36,11 @@ def quat_tuple_from_matrix(R: np.ndarray) -> tuple[float, float, float, float]:
     return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
 
 
+def positive_w(q: tuple[float, ...]) -> tuple[float, ...]:
+    """q or -q (one rotation), whichever has w >= 0: this module's convention."""
+    return q if q[0] >= 0 else tuple(-v for v in q)
+
+
 def quat_multiply(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, float]:
     """Hamilton product a b of two (w, x, y, z) quaternions: rotation b, then a."""
     aw, ax, ay, az = a
