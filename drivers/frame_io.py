@@ -70,12 +70,13 @@ _ACCEPT, _DROP = 0xFFFFFFFF, 0
 class TxFrame:
     """One outgoing frame's buffer: the encoder writes `data` (8 bytes) in place."""
 
-    __slots__ = ("buf", "can_id", "data", "msg")
+    __slots__ = ("at", "buf", "can_id", "data", "msg")
 
-    def __init__(self, can_id: int, buf: bytearray, data, msg: can.Message | None = None):
+    def __init__(self, can_id: int, buf: bytearray, at: int, msg: can.Message | None = None):
         self.can_id = can_id
         self.buf = buf  # what goes on the wire (MessageIO: msg.data)
-        self.data = data
+        self.at = at  # where the data bytes are in buf
+        self.data = memoryview(buf)[at:at + FRAME_BYTES]
         self.msg = msg
 
 
@@ -95,7 +96,7 @@ class MessageIO:
         # it), so one Message per ID is reused every cycle.
         msg = can.Message(arbitration_id=can_id, is_extended_id=False,
                           data=bytearray(FRAME_BYTES))
-        return TxFrame(can_id, msg.data, msg.data, msg)
+        return TxFrame(can_id, msg.data, 0, msg)
 
     def send(self, f: TxFrame) -> None:
         self.bus.send(f.msg, timeout=0.0)  # never block the control cycle
@@ -148,7 +149,7 @@ class SocketcanIO:
     def tx_frame(self, can_id: int) -> TxFrame:
         buf = bytearray(build_can_frame(can.Message(arbitration_id=can_id, is_extended_id=False,
                                                     data=bytes(FRAME_BYTES))))
-        return TxFrame(can_id, buf, memoryview(buf)[8:16])
+        return TxFrame(can_id, buf, 8)
 
     def send(self, f: TxFrame) -> None:
         if self.sock.send(f.buf, self._dontwait) != CAN_MTU:
@@ -233,7 +234,7 @@ class UdpMulticastIO:
         record, at, tag_at = self.record(can_id)
         self._echo[len(record)] = tag_at
         self.kernel_filter = attach_filter(self.sock, echo_filter(self._echo, self._tag_bytes))
-        return TxFrame(can_id, record, memoryview(record)[at:at + FRAME_BYTES])
+        return TxFrame(can_id, record, at)
 
     def send(self, f: TxFrame) -> None:
         self.sock.sendto(f.buf, self._dontwait, self.destination)

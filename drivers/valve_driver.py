@@ -27,7 +27,17 @@ from drivers.feedback_decoder import (
     pressure,
     pressures_into,
 )
-from drivers.frame_io import ECHO, ERROR, EXTENDED, GARBLED, ODD, TxFrame, frame_io
+from drivers.frame_io import (
+    ECHO,
+    ERROR,
+    EXTENDED,
+    GARBLED,
+    ODD,
+    SocketcanIO,
+    TxFrame,
+    UdpMulticastIO,
+    frame_io,
+)
 from drivers.protocol import (
     CHANNELS_PER_BANK,
     COUNTER_MASK,
@@ -276,6 +286,49 @@ class ValveDriver:
         self.counters["tx_ok"] += 1
         s.counter = (s.counter + 1) & COUNTER_MASK
         return True
+
+    # ---- the setpoint streams, for C code that sends them itself ---------------------
+    # softarmd/daemon/fast_cycle.py encodes and sends these frames in the core's quiet cycles
+    # with the same rules as `write`; it takes their state over and gives it back.
+
+    @property
+    def raw_io(self) -> SocketcanIO | UdpMulticastIO | None:
+        """The raw socket path of this bus (drivers/frame_io.py), None for the Message API."""
+        io = self._io
+        return io if isinstance(io, SocketcanIO | UdpMulticastIO) else None
+
+    @property
+    def setpoint_limits(self) -> tuple[float, int, float]:
+        """The encoder's (limit [bar], limit raw, bar per raw step)."""
+        e = self._encoder
+        return e.limit_bar, e.limit_raw, e.scale_bar
+
+    def tx_plan(self) -> list[tuple[TxFrame, int, int, int]]:
+        """(frame, first channel, channels, CRC seed) of the banks, then the gripper."""
+        return [(s.frame, s.start, s.count, s.seed) for s in self._tx]
+
+    def tx_state(self) -> tuple[list[int], int, int, float]:
+        """(each stream's next alive counter, writes until the gripper is due, forced gripper
+        frames left, the gripper value last sent)."""
+        return [s.counter for s in self._tx], self._grip_wait, self._grip_burst, self._grip_sent
+
+    def set_tx_state(self, counters: list[int], wait: int, burst: int, sent: float,
+                     sent_ok: int = 0) -> None:
+        """Take back what `tx_state` gave, after `sent_ok` frames were sent elsewhere."""
+        for s, k in zip(self._tx, counters, strict=True):
+            s.counter = k
+        self._grip_wait, self._grip_burst, self._grip_sent = wait, burst, sent
+        self.counters["tx_ok"] += sent_ok
+
+    def count_tx_failure(self, exc: BaseException) -> None:
+        """A send made elsewhere failed: counted as `write` counts its own."""
+        self.counters[tx_failure_counter(exc)] += 1
+        self.last_error = exc
+
+    def health_ns(self) -> tuple[int, int]:
+        """(the last valid heartbeat, the stalest bank's last feedback) on the poll clock;
+        -1 before the first."""
+        return self._heartbeat_ns, min(self._feedback_ns)
 
     # ---- receive --------------------------------------------------------------------
 

@@ -132,7 +132,7 @@ def test_every_c_source_ships_with_the_package() -> None:
     patterns = data["package-data"]["softarmd"]
     sources = sorted(p.relative_to(root / "softarmd").as_posix()
                      for p in (root / "softarmd").rglob("*.c"))
-    assert sources == ["daemon/cycle_step.c", "model/inplace_call.c"]
+    assert sources == ["daemon/cycle_step.c", "daemon/fast_cycle.c", "model/inplace_call.c"]
     for src in sources:
         assert any(fnmatch.fnmatch(src, pat) for pat in patterns), src
 

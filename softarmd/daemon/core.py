@@ -38,6 +38,14 @@ from drivers.protocol import gripper_every
 from drivers.valve_driver import COUNTER_NAMES, ValveBusConfig, ValveDriver
 from softarmd.control import Controller
 from softarmd.daemon.config import DaemonConfig
+from softarmd.daemon.fast_cycle import (
+    FC_DONE,
+    FC_NONFINITE,
+    FC_TRACK_BAD,
+    FC_TRACK_RESET,
+    FC_TX_FAILED,
+    FastCycle,
+)
 from softarmd.daemon.faults import Fault
 from softarmd.daemon.loop import CONTROLLER_CODES, E2E_RING, ControlLoop
 from softarmd.daemon.ops import Envelope, apply_envelope
@@ -52,7 +60,7 @@ from softarmd.daemon.shm import (
     add_record_ring,
     add_seqlock,
 )
-from softarmd.daemon.states import STATE_NAMES
+from softarmd.daemon.states import STATE_NAMES, State
 from softarmd.estimate import ConfigurationEstimator
 from softarmd.recording.layout import CycleLayout, blank_record, record_dtype
 from softarmd.trajectory import Trajectory
@@ -165,6 +173,12 @@ class ShmMocapSource:
         self.torn = 0
         self._last_seq = -2
 
+    @property
+    def last_seq(self) -> int:
+        """The sequence of the frame last read whole: an equal one in the segment means no
+        write since."""
+        return self._last_seq
+
     def read_into(self, out_pos: np.ndarray, out_quat: np.ndarray, out_t_ns: np.ndarray,
                   out_seq: np.ndarray, *, out_rx_mono_ns: np.ndarray | None = None) -> bool:
         """`out` must be the same arrays every call (MocapInput's): with no write since the
@@ -216,7 +230,10 @@ class _Stop:
 class CoreLoop(ControlLoop):
     def __init__(self, cfg: DaemonConfig, *, views: dict, valves: ValveBus,
                  controller: Controller, estimator: ConfigurationEstimator, blank,
-                 ppid: int | None, companion_timeout_s: float = COMPANION_TIMEOUT_S) -> None:
+                 ppid: int | None, companion_timeout_s: float = COMPANION_TIMEOUT_S,
+                 fast: bool = True) -> None:
+        self.fast_cycle: FastCycle | None = None  # set last: the loop's state must exist
+        self._fast_made = False  # this tick's cycle was made by the fast cycle
         self.out = MsgRing(views, "out")
         self.cmd = MsgRing(views, "cmd")
         self.shm_mocap = ShmMocapSource(views, controller.n + 1)  # its torn reads: status cell
@@ -243,6 +260,55 @@ class CoreLoop(ControlLoop):
         self.status[S_PID] = os.getpid()
         self.status[S_STARTED] = self.started_ns
         self.status[S_CTRL] = CONTROLLER_CODES[self.controller_name]
+        self.fast_note = "quiet cycles: in Python (not asked for)"
+        if fast:
+            try:
+                self.fast_cycle = FastCycle(self)
+                self.fast_note = "quiet cycles: compiled (fast_cycle.c)"
+            except ValueError as e:
+                self.fast_note = f"quiet cycles: in Python ({e})"
+
+    # -- the quiet cycle in C (fast_cycle.py) --------------------------------------------------
+    def cycle_once(self, now_ns: int) -> None:
+        fc = self.fast_cycle
+        if fc is not None:
+            if self.requests.empty():
+                rc = fc(now_ns, self.wall_clock(), self.cycle)
+                if rc == FC_DONE:
+                    self._fast_made = True
+                    return
+                if rc:
+                    self._fast_made = True
+                    self._fast_bits(fc, rc)
+                    return
+            fc.pull(self)
+        self._fast_made = False
+        super().cycle_once(now_ns)
+
+    def _fast_bits(self, fc: FastCycle, rc: int) -> None:
+        """What a fast cycle left the loop to report: counters, faults, the tracking count."""
+        try:
+            if rc & FC_TX_FAILED:
+                fc.tx.count_failures()
+            if rc & FC_NONFINITE:  # it sent nothing: vent as the loop's own cycle does
+                self.fault(Fault.NON_FINITE, "the controller produced a non-finite output")
+                fc.pull(self)
+                self._fast_made = False
+                self.valves.write(self.zero)
+            if rc & FC_TRACK_BAD:
+                self._check_tracking(float(self._step.worst[0]))
+                fc.c.tracking_bad = self.tracking_bad
+            if rc & FC_TRACK_RESET:
+                self.tracking_bad = 0
+        except Exception as e:
+            self.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} in the loop: {e}")
+
+    def transition(self, dst: State, why: str, now_ns: int | None = None) -> None:
+        super().transition(dst, why, now_ns)
+        fc = self.fast_cycle
+        if fc is not None:  # no fast cycle on the old state: this tick's push brings the new one
+            fc.c.ok = 0
+            self._fast_made = False
 
     # -- the cycle record: computed in place, published by one copy ---------------------------
     def _stage_record(self, blank) -> None:
@@ -366,6 +432,8 @@ class CoreLoop(ControlLoop):
 
     def publish_status(self, beat_ns: int, counters: bool = True) -> None:
         if counters:  # before the cycle cell: a reader that sees cycle k sees these of k or later
+            if self.fast_cycle is not None:
+                self.fast_cycle.pull(self)  # the frames it sent, counted
             cells, values = self.valve_cells, self.valves.counters
             for i, name in enumerate(COUNTER_NAMES):  # the cells' order; a bus may count fewer
                 cells[i] = values.get(name, 0)
@@ -384,6 +452,8 @@ class CoreLoop(ControlLoop):
         self.publish_status(end, counters=self.cycle % self.tele_every == 1)
         if self.gc_every and self.cycle % self.gc_every == 0:
             gc.collect(0)
+        if self.fast_cycle is not None and not self._fast_made:
+            self.fast_cycle.push(self)  # the state of the cycle the loop made itself
         return end
 
     def _watch_companion(self, now_ns: int) -> None:
@@ -413,6 +483,9 @@ class CoreLoop(ControlLoop):
     def vent(self) -> None:
         if self.companion_dead:  # the node's watchdog, as for a dead daemon (module docstring)
             return
+        if self.fast_cycle is not None:
+            self.fast_cycle.pull(self)
+            self._fast_made = False
         super().vent()
 
 
@@ -463,7 +536,7 @@ def core_main(cfg: DaemonConfig, conn, in_thread: bool = False, can_bus=None) ->
         if conn.recv()[0] != "go":
             return 0
         lc = cfg.loop
-        notes = [f"CAN frames: {valves.frame_io_note}",
+        notes = [f"CAN frames: {valves.frame_io_note}", loop.fast_note,
                  *apply_realtime(sched_fifo=lc.sched_fifo, priority=lc.priority, cpu=lc.cpu,
                                  mlockall=lc.mlockall)]
         conn.send(("rt", notes))

@@ -71,6 +71,7 @@ class ControlLoop:
         self.tol_bar = lim.pressure_tracking_tolerance_bar
         self.tol_cycles = max(1, int(lim.pressure_tracking_time_s * cfg.loop.rate_hz))
         self.max_overruns = cfg.loop.max_consecutive_overruns
+        self.node_grace_cycles = NODE_GRACE_CYCLES
         n = controller.n
         self.n_bodies = n + 1
         self.mocap = MocapInput(mocap_source, self.n_bodies)
@@ -302,7 +303,7 @@ class ControlLoop:
             # Before the vented-flag check: without feedback that flag is stale, not news.
             self.fault(Fault.VALVE_FEEDBACK, problem)
         if (self.state == State.RUNNING and self.valves.node_reports_vented
-                and self.cycle - self.state_since_cycle > NODE_GRACE_CYCLES):
+                and self.cycle - self.state_since_cycle > self.node_grace_cycles):
             self.fault(Fault.NODE_VENTED, "the valve node vented on its own (node watchdog or "
                                           f"rejected frames: {self.valves.node_vent_reason})")
 

@@ -172,6 +172,26 @@ class ConfigurationEstimator:
         """The one compiled call (replaced by `bind_outputs`): what `prepare` prepares."""
         return self._call
 
+    @property
+    def control_inputs(self) -> np.ndarray:
+        """The compiled call's control inputs, which `prepare` sets (C code sets them too:
+        softarmd/daemon/fast_cycle.c)."""
+        return self._ctl
+
+    def prediction_state(self) -> tuple[int, int | None, int | None, int | None, bool]:
+        """(samples, source time each filter last fused, the last evaluation's instant, and
+        whether nothing is pending and that evaluation held phi): what a prediction with
+        nothing new needs to know to set the control inputs as `prepare` would."""
+        return (self.samples, self._t_uv, self._t_tip, self._at,
+                not self._pending and self._held)
+
+    def predicted_at(self, t_ns: int) -> None:
+        """An evaluation prepared elsewhere (as `prepare` prepares one, with nothing pending)
+        was made for t_ns (-1: none)."""
+        if t_ns >= 0 and t_ns != self._at:
+            self._at = t_ns
+            self._held = True
+
     def prepare(self, t_ns: int) -> bool:
         """Set up the evaluation that `estimate_into(t_ns, ...)` would make, and say whether
         one is due (False before a first sample, or when the outputs are already those of

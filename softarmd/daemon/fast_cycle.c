@@ -1,0 +1,202 @@
+/* The real-time core's cycle when nothing arrived since the last one, in one foreign call
+ * (softarmd/daemon/fast_cycle.py): no command waiting, no CAN frame to read, no new mocap
+ * frame, every limit within bounds, the running trajectory not at its end. Then the cycle is
+ * the estimator's prediction to the cycle's instant, the compiled cycle step (cycle_step.c,
+ * passed in as a pointer), the setpoint frames encoded into their preallocated wire buffers
+ * and sent, and the pressure-tracking test. Anything else returns FC_SLOW before changing
+ * anything, and the interpreter makes the cycle as it always has: both paths are held to the
+ * same frames by the tests. Written for this project.
+ */
+#include <errno.h>
+#include <math.h>
+#include <poll.h>
+#include <stdint.h>
+#include <string.h>
+#include <sys/socket.h>
+
+typedef int (*softarm_step_fn)(void *cycle, int flags, double t);
+
+enum { FC_MAX_STREAMS = 9 };                  /* 8 banks (protocol.MAX_BANKS) + gripper */
+enum { FC_UDP = 1, FC_SOCKETCAN = 2 };        /* how frames meet the bus */
+enum { CHANNELS = 6, COUNTER_MASK = 0x0F, VENT_FLAG = 0x10, XOR_OUT = 0xFF, POLY = 0x2F };
+
+/* One setpoint stream: its wire buffer, where its 8 data bytes are, its CRC data-ID seed, the
+ * channels it carries and the alive counter its next frame carries. */
+typedef struct {
+  uint8_t *buf;
+  long long len, data, seed, start, count, counter;
+  long long err; /* out: 0 sent, errno of a failed send, -1 a short send */
+} fc_stream;
+
+typedef struct {
+  long long kind, fd;
+  uint8_t dest[128]; /* udp: the sockaddr sendto uses */
+  long long dest_len;
+  double limit_bar, scale_bar;
+  long long limit_raw, n_banks;
+  fc_stream s[FC_MAX_STREAMS]; /* the banks, then the gripper */
+  long long grip_every, grip_wait, grip_burst;
+  double grip_sent;        /* the gripper value of its last frame sent (NaN: none) */
+  long long node_vented;   /* the latest feedback's Vented flag */
+  long long sent_ok;       /* frames sent since the interpreter last counted them */
+} fc_tx;
+
+typedef struct {
+  softarm_step_fn step;
+  void *step_arg;
+  fc_tx *tx;
+  const int64_t *cmd_head, *cmd_tail; /* the command ring's cells */
+  const int64_t *mocap_seq;           /* the mocap seqlock's sequence */
+  long long mocap_last_seq;           /* the sequence of the frame the loop holds */
+  long long ok;                       /* the interpreter found the loop fit for this path */
+  long long state, grace_cycle;       /* RUNNING: the node's Vented flag faults after it */
+  double stale_s, heartbeat_s, tol_bar;
+  long long mocap_frames, mocap_rx_ns, mocap_frozen;
+  long long heartbeat_ns, feedback_ns; /* -1: none yet (feedback: the stalest bank's) */
+  long long t0_ns;
+  double duration_s;
+  long long est_samples, t_uv, t_tip; /* -1: nothing fused yet */
+  double *est_ctl;                    /* the estimator's control inputs */
+  long long est_at;                   /* in/out: the instant of its last evaluation */
+  const double *p_cmd, *zero;
+  const double *worst;
+  long long tracking_bad;             /* nonzero: a good cycle resets the count (FC_TRACK_RESET) */
+} fc_cycle;
+
+enum { IDLE = 1, ARMED = 2, RUNNING = 3, FAULT = 4, ESTOP = 5 };          /* states.py */
+enum { TIP = 1, RUN = 2, ESTIMATE = 8, LAW = 16, COMMITTED = 1 };          /* cycle_step */
+enum { C_MODE_UV, C_DT_UV, C_MODE_TIP, C_DT_TIP, C_PRED_UV, C_PRED_TIP, C_HOLD }; /* estimator */
+enum { FC_SLOW = 0, FC_DONE = 1, FC_TX_FAILED = 2, FC_NONFINITE = 4, FC_TRACK_BAD = 8,
+       FC_TRACK_RESET = 16 };
+
+static uint8_t crc_table[256];
+
+static void crc_init(void) {
+  if (crc_table[1]) return;
+  for (int b = 0; b < 256; b++) {
+    unsigned c = (unsigned)b;
+    for (int k = 0; k < 8; k++) c = (c & 0x80) ? ((c << 1) ^ POLY) & 0xFF : (c << 1) & 0xFF;
+    crc_table[b] = (uint8_t)c;
+  }
+}
+
+/* SetpointEncoder.encode_into: NaN, inf, negative and -0.0 -> 0; at or above the limit -> the
+ * limit; else the nearest raw step (ties to even, as Python's round), never above the limit. */
+static void encode(const fc_tx *tx, fc_stream *s, const double *values, int vent) {
+  uint8_t *d = s->buf + s->data;
+  unsigned crc = (unsigned)s->seed;
+  for (long long i = 0; i < CHANNELS; i++) {
+    long long raw = 0;
+    if (i < s->count) {
+      double p = values[s->start + i];
+      if (p > 0.0 && p < INFINITY) {
+        if (p >= tx->limit_bar) {
+          raw = tx->limit_raw;
+        } else {
+          raw = (long long)nearbyint(p / tx->scale_bar);
+          if (raw > tx->limit_raw) raw = tx->limit_raw;
+        }
+      }
+    }
+    d[i] = (uint8_t)raw;
+    crc = crc_table[crc ^ (unsigned)raw];
+  }
+  unsigned b6 = (unsigned)(s->counter & COUNTER_MASK) | (vent ? VENT_FLAG : 0);
+  d[6] = (uint8_t)b6;
+  d[7] = (uint8_t)(crc_table[crc ^ b6] ^ XOR_OUT);
+}
+
+static int send_one(fc_tx *tx, fc_stream *s) {
+  long r;
+  if (tx->kind == FC_UDP)
+    r = (long)sendto((int)tx->fd, s->buf, (size_t)s->len, MSG_DONTWAIT | MSG_NOSIGNAL,
+                     (const struct sockaddr *)tx->dest, (socklen_t)tx->dest_len);
+  else
+    r = (long)send((int)tx->fd, s->buf, (size_t)s->len, MSG_DONTWAIT | MSG_NOSIGNAL);
+  if (r < 0 || (tx->kind == FC_SOCKETCAN && r != s->len)) {
+    s->err = r < 0 ? errno : -1;
+    return 0;
+  }
+  s->err = 0;
+  tx->sent_ok++;
+  s->counter = (s->counter + 1) & COUNTER_MASK;
+  return 1;
+}
+
+/* ValveDriver.write(values, gripper_bar): one frame per bank, and the gripper frame when it
+ * is due (docs/protocol.md, host rules). Returns whether every send succeeded. */
+int softarm_tx_write(fc_tx *tx, const double *values, double gripper_bar) {
+  crc_init();
+  fc_stream *g = &tx->s[tx->n_banks];
+  /* NaN is never equal to itself: a NaN gripper setpoint (sent as 0) goes out every write. */
+  int grip = tx->grip_wait <= 0 || tx->grip_burst > 0 || tx->node_vented ||
+             !(gripper_bar == tx->grip_sent);
+  for (long long b = 0; b < tx->n_banks; b++) encode(tx, &tx->s[b], values, 0);
+  if (grip) encode(tx, g, &gripper_bar, 0);
+  int ok = 1;
+  for (long long b = 0; b < tx->n_banks; b++) ok &= send_one(tx, &tx->s[b]);
+  g->err = 0;
+  if (!grip) {
+    tx->grip_wait--;
+  } else if (send_one(tx, g)) {
+    tx->grip_wait = tx->grip_every - 1;
+    tx->grip_sent = gripper_bar;
+    if (tx->grip_burst > 0) tx->grip_burst--;
+  } else {
+    ok = 0;
+  }
+  return ok;
+}
+
+static double age_s(long long now, long long then) {
+  return then < 0 ? INFINITY : (double)(now - then) * 1e-9;
+}
+
+/* The cycle at now (monotonic) and wall (CLOCK_REALTIME, the mocap's clock), the loop's
+ * cycle counter `cycle`: FC_SLOW with nothing changed, or FC_DONE with the bits of what the
+ * interpreter still has to report (a failed send, a non-finite law output, tracking). */
+int softarm_fast_cycle(fc_cycle *c, long long now, long long wall, long long cycle) {
+  if (!c->ok || *c->cmd_tail < *c->cmd_head || *c->mocap_seq != c->mocap_last_seq)
+    return FC_SLOW;
+  struct pollfd pfd = {(int)c->tx->fd, POLLIN, 0};
+  if (poll(&pfd, 1, 0) != 0) return FC_SLOW; /* a frame, an error, or a failed poll */
+  long long st = c->state;
+  double t = 0.0;
+  if (st == ARMED || st == RUNNING) {
+    if (age_s(now, c->mocap_frames ? c->mocap_rx_ns : -1) > c->stale_s || c->mocap_frozen)
+      return FC_SLOW;
+    if (age_s(now, c->heartbeat_ns) > c->heartbeat_s) return FC_SLOW;
+    if (!(age_s(now, c->feedback_ns) <= c->heartbeat_s)) return FC_SLOW;
+    if (st == RUNNING && c->tx->node_vented && cycle > c->grace_cycle) return FC_SLOW;
+    if (st == RUNNING) {
+      t = (double)(now - c->t0_ns) * 1e-9;
+      if (t > c->duration_s) return FC_SLOW;
+    }
+  } else if (st != IDLE && st != FAULT && st != ESTOP) {
+    return FC_SLOW;
+  }
+  /* From here on the cycle is made: ConfigurationEstimator.prepare with nothing pending. */
+  int flags = TIP;
+  if (c->est_samples > 0 && wall != c->est_at) {
+    double *ctl = c->est_ctl;
+    ctl[C_MODE_UV] = ctl[C_MODE_TIP] = 0.0; /* KEEP */
+    ctl[C_HOLD] = 1.0;
+    ctl[C_PRED_UV] = c->t_uv < 0 ? 0.0 : fmax(0.0, (double)(wall - c->t_uv) * 1e-9);
+    ctl[C_PRED_TIP] = c->t_tip < 0 ? 0.0 : fmax(0.0, (double)(wall - c->t_tip) * 1e-9);
+    c->est_at = wall;
+    flags |= ESTIMATE;
+  }
+  if (st != RUNNING) {
+    c->step(c->step_arg, flags, 0.0);
+    return softarm_tx_write(c->tx, c->zero, 0.0) ? FC_DONE : FC_DONE | FC_TX_FAILED;
+  }
+  if (!(c->step(c->step_arg, flags | RUN | LAW, t) & COMMITTED))
+    return FC_DONE | FC_NONFINITE; /* nothing sent: the interpreter faults and vents */
+  int rc = softarm_tx_write(c->tx, c->p_cmd, 0.0) ? FC_DONE : FC_DONE | FC_TX_FAILED;
+  if (!(c->worst[0] <= c->tol_bar)) return rc | FC_TRACK_BAD;
+  if (c->tracking_bad) {
+    c->tracking_bad = 0;
+    rc |= FC_TRACK_RESET;
+  }
+  return rc;
+}

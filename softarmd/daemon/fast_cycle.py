@@ -1,0 +1,260 @@
+"""The real-time core's quiet cycle in one foreign call (fast_cycle.c).
+
+Most cycles of the core find nothing new: no command, no CAN frame, no mocap frame (at 500 Hz
+a 120 Hz mocap brings one every 4 cycles, the node's 100 Hz feedback one every 5). Such a
+cycle is the estimator's prediction to the cycle's instant, the compiled cycle step, the
+setpoint frames and the tracking test, and the interpreter's part of it (reading the inputs
+only to find them unchanged, checking the limits, encoding and sending) cost most of the
+cycle's time. `softarm_fast_cycle` makes that cycle in C; any other cycle it leaves alone
+(FC_SLOW, nothing changed) and the loop makes it in Python as always.
+
+The C code reads the loop's state from a struct the loop fills in after every cycle it made
+itself (`push`), and keeps the state it changes (the setpoint streams' alive counters and the
+gripper's schedule, the frames sent, the estimator's last instant) in that struct until the
+loop needs them (`pull`, before any cycle or vent of its own). What it cannot report itself (a
+failed send, a non-finite law output, a pressure-tracking miss) it returns as bits, which the
+loop turns into its counters, faults and events.
+
+Only for the raw socket paths of drivers/frame_io.py (SocketCAN raw frames, udp_multicast
+records over IPv4) and with a C compiler; every other bus, and the core in a thread, keep the
+interpreter's cycle.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import socket
+import struct
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import can
+import numpy as np
+
+from drivers.frame_io import SocketcanIO, UdpMulticastIO
+from drivers.valve_driver import ValveDriver
+from softarmd.daemon.states import State
+from softarmd.model.codegen import c_function
+
+if TYPE_CHECKING:
+    from softarmd.daemon.core import CoreLoop
+
+_SOURCE = Path(__file__).with_name("fast_cycle.c")
+FC_SLOW, FC_DONE, FC_TX_FAILED, FC_NONFINITE, FC_TRACK_BAD, FC_TRACK_RESET = 0, 1, 2, 4, 8, 16
+FC_UDP, FC_SOCKETCAN = 1, 2
+MAX_STREAMS = 9
+SHORT_SEND = -1  # a SocketCAN send that took less than a frame
+_ll, _d, _p = ctypes.c_longlong, ctypes.c_double, ctypes.c_void_p
+
+
+class Stream(ctypes.Structure):
+    _fields_ = [("buf", _p), ("len", _ll), ("data", _ll), ("seed", _ll), ("start", _ll),
+                ("count", _ll), ("counter", _ll), ("err", _ll)]
+
+
+class Tx(ctypes.Structure):
+    _fields_ = [("kind", _ll), ("fd", _ll), ("dest", ctypes.c_uint8 * 128), ("dest_len", _ll),
+                ("limit_bar", _d), ("scale_bar", _d), ("limit_raw", _ll), ("n_banks", _ll),
+                ("s", Stream * MAX_STREAMS), ("grip_every", _ll), ("grip_wait", _ll),
+                ("grip_burst", _ll), ("grip_sent", _d), ("node_vented", _ll), ("sent_ok", _ll)]
+
+
+class Cycle(ctypes.Structure):
+    _fields_ = [("step", _p), ("step_arg", _p), ("tx", ctypes.POINTER(Tx)),
+                ("cmd_head", _p), ("cmd_tail", _p), ("mocap_seq", _p), ("mocap_last_seq", _ll),
+                ("ok", _ll), ("state", _ll), ("grace_cycle", _ll), ("stale_s", _d),
+                ("heartbeat_s", _d), ("tol_bar", _d), ("mocap_frames", _ll),
+                ("mocap_rx_ns", _ll), ("mocap_frozen", _ll), ("heartbeat_ns", _ll),
+                ("feedback_ns", _ll), ("t0_ns", _ll), ("duration_s", _d), ("est_samples", _ll),
+                ("t_uv", _ll), ("t_tip", _ll), ("est_ctl", _p), ("est_at", _ll),
+                ("p_cmd", _p), ("zero", _p), ("worst", _p), ("tracking_bad", _ll)]
+
+
+def _library():
+    fast = c_function("fast_cycle", _SOURCE, "softarm_fast_cycle",
+                      (_p, _ll, _ll, _ll), ctypes.c_int)
+    if fast is None:
+        return None
+    tx = c_function("fast_cycle", _SOURCE, "softarm_tx_write", (_p, _p, _d), ctypes.c_int)
+    return fast, tx
+
+
+def sockaddr(destination: tuple) -> bytes | None:
+    """The `struct sockaddr_in` of an IPv4 (host, port); None for any other address."""
+    if len(destination) != 2:
+        return None
+    try:
+        addr = socket.inet_aton(destination[0])
+    except (OSError, TypeError):
+        return None
+    return struct.pack("=H", socket.AF_INET) + struct.pack(">H", destination[1]) + addr + \
+        bytes(8)
+
+
+def why_not_raw(drv: ValveDriver) -> str | None:
+    """Why C code cannot send this driver's frames, or None."""
+    io = drv.raw_io
+    if io is None:
+        return f"the bus goes through python-can's Message API ({drv.frame_io})"
+    if isinstance(io, UdpMulticastIO) and sockaddr(io.destination) is None:
+        return f"the udp_multicast destination {io.destination!r} is not IPv4"
+    if len(drv.tx_plan()) > MAX_STREAMS:
+        return f"more than {MAX_STREAMS - 1} banks"
+    return None
+
+
+class SetpointTx:
+    """The driver's setpoint streams as fast_cycle.c sends them (`softarm_tx_write`), with
+    the state they carry taken from the driver (`push`) and given back (`pull`)."""
+
+    def __init__(self, drv: ValveDriver) -> None:
+        if (why := why_not_raw(drv)) is not None:
+            raise ValueError(f"no raw setpoint path: {why}")
+        lib = _library()
+        if lib is None:
+            raise ValueError("no C compiler")
+        self._write = lib[1]
+        self.drv = drv
+        io = drv.raw_io
+        t = self.t = Tx()
+        self._ptr = ctypes.addressof(t)
+        t.fd = io.sock.fileno()
+        if isinstance(io, UdpMulticastIO):
+            t.kind = FC_UDP
+            addr = sockaddr(io.destination)
+            t.dest[:len(addr)] = addr
+            t.dest_len = len(addr)
+        else:
+            assert isinstance(io, SocketcanIO)
+            t.kind = FC_SOCKETCAN
+        t.limit_bar, t.limit_raw, t.scale_bar = drv.setpoint_limits
+        plan = drv.tx_plan()
+        t.n_banks = len(plan) - 1
+        self._keep = []  # the wire buffers' ctypes views: alive as long as the struct
+        for s, (frame, start, count, seed) in zip(t.s, plan, strict=False):
+            view = (ctypes.c_char * len(frame.buf)).from_buffer(frame.buf)
+            self._keep.append(view)
+            s.buf, s.len, s.data = ctypes.addressof(view), len(frame.buf), frame.at
+            s.seed, s.start, s.count = seed, start, count
+        t.grip_every = drv.cfg.gripper_every
+        self.n_streams = len(plan)
+        self.live = False  # the struct holds newer stream state than the driver
+        self.push()
+
+    @property
+    def address(self) -> int:
+        return self._ptr
+
+    def push(self) -> None:
+        """The driver's stream state into the struct (after the driver wrote or vented), the
+        struct's own first where it is newer."""
+        self.pull()
+        counters, wait, burst, sent = self.drv.tx_state()
+        t = self.t
+        for s, k in zip(t.s, counters, strict=False):
+            s.counter = k
+        t.grip_wait, t.grip_burst, t.grip_sent = wait, burst, sent
+        t.node_vented = self.drv.node_reports_vented
+        self.live = False
+
+    def pull(self) -> None:
+        """The struct's stream state back into the driver, and the frames it sent counted."""
+        if not self.live:
+            return
+        t = self.t
+        self.drv.set_tx_state([t.s[i].counter for i in range(self.n_streams)], t.grip_wait,
+                              t.grip_burst, t.grip_sent, t.sent_ok)
+        t.sent_ok = 0
+        self.live = False
+
+    def count_failures(self) -> None:
+        """The failed sends of the last write, counted by the driver as its own."""
+        t = self.t
+        for i in range(self.n_streams):
+            err = t.s[i].err
+            if err == SHORT_SEND:
+                self.drv.count_tx_failure(can.CanOperationError("Transmit buffer full"))
+            elif err:
+                self.drv.count_tx_failure(OSError(err, os.strerror(err)))
+
+    def write(self, pressures_bar: np.ndarray, gripper_bar: float = 0.0) -> bool:
+        """`ValveDriver.write` in C (tests and benchmarks; the core's cycle calls it from C).
+        False if a send failed (counted)."""
+        p = np.ascontiguousarray(pressures_bar, dtype=np.float64)
+        if p.shape != (self.drv.cfg.n_chambers,):
+            raise ValueError(f"pressures_bar has shape {p.shape}")
+        self.live = True
+        ok = bool(self._write(self._ptr, p.ctypes.data, gripper_bar))
+        if not ok:
+            self.count_failures()
+        return ok
+
+
+class FastCycle:
+    """`softarm_fast_cycle` on a CoreLoop's buffers and state (module docstring)."""
+
+    def __init__(self, loop: CoreLoop) -> None:
+        lib = _library()
+        step = loop._step
+        if lib is None or not step.compiled:
+            raise ValueError("no C compiler")
+        self._fn = lib[0]
+        self.tx = SetpointTx(loop.valves)
+        c = self.c = Cycle()
+        self._ptr = ctypes.addressof(c)
+        c.step = ctypes.cast(step._fn, _p).value
+        c.step_arg = step._ptr
+        c.tx = ctypes.pointer(self.tx.t)
+        c.cmd_head, c.cmd_tail = loop.cmd.head.ctypes.data, loop.cmd.tail.ctypes.data
+        c.mocap_seq = loop.shm_mocap.lock.seq.ctypes.data
+        c.stale_s, c.heartbeat_s, c.tol_bar = loop.stale_s, loop.heartbeat_s, loop.tol_bar
+        c.est_ctl = loop.estimator.control_inputs.ctypes.data
+        c.p_cmd, c.zero = loop.p_cmd.ctypes.data, loop.zero.ctypes.data
+        c.worst = step.worst.ctypes.data
+        self._keep = (loop.cmd.head, loop.cmd.tail, loop.shm_mocap.lock.seq, loop.p_cmd,
+                      loop.zero, step.worst, loop.estimator.control_inputs)
+        self.cycles = 0  # cycles made here
+        self.push(loop)
+
+    def __call__(self, now_ns: int, wall_ns: int, cycle: int) -> int:
+        rc = self._fn(self._ptr, now_ns, wall_ns, cycle)
+        if rc:
+            self.tx.live = True
+            self.cycles += 1
+        return rc
+
+    def pull(self, loop: CoreLoop) -> None:
+        """What the C cycles changed, back into the loop's objects."""
+        if not self.tx.live:
+            return
+        self.tx.pull()
+        loop.estimator.predicted_at(self.c.est_at)
+
+    def push(self, loop: CoreLoop) -> None:
+        """The loop's state into the struct: after every cycle the loop made itself, and
+        whenever its state changed outside a cycle."""
+        self.pull(loop)
+        self.tx.push()
+        c, est, mocap = self.c, loop.estimator, loop.mocap
+        st = loop.state
+        c.state = int(st)
+        c.grace_cycle = loop.state_since_cycle + loop.node_grace_cycles
+        c.mocap_last_seq = loop.shm_mocap.last_seq
+        c.mocap_frames = mocap.frames
+        c.mocap_rx_ns = mocap.last_frame_rx_mono_ns
+        c.mocap_frozen = mocap.frozen
+        c.heartbeat_ns, c.feedback_ns = loop.valves.health_ns()
+        traj = loop.trajectory
+        c.t0_ns = loop.t0_ns
+        c.duration_s = traj.duration_s if traj is not None else 0.0
+        samples, t_uv, t_tip, at, settled = est.prediction_state()
+        c.est_samples = samples
+        c.t_uv = -1 if t_uv is None else t_uv
+        c.t_tip = -1 if t_tip is None else t_tip
+        c.est_at = -1 if at is None else at
+        c.tracking_bad = loop.tracking_bad
+        step = loop._step
+        running_ok = (traj is not None and step.trajectory is traj
+                      and step.law_name == loop.controller.law)
+        c.ok = settled and st != State.INIT and (st != State.RUNNING or running_ok)

@@ -1,0 +1,284 @@
+"""The core's quiet cycle in C (softarmd/daemon/fast_cycle.{c,py}) against the interpreter's.
+
+The setpoint frames it encodes and sends are the driver's own, byte for byte, for any
+pressures (NaN and inf included), gripper values and vents between writes, and never above
+the wire limit; a core that makes its quiet cycles in C records the same cycles and sends the
+same frames as one that makes all of them in Python, from the same inputs.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
+
+import can
+import numpy as np
+import pytest
+from can.interfaces.socketcan.socketcan import dissect_can_frame
+from can.interfaces.udp_multicast.utils import pack_message, unpack_message
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivers import frame_io as fio
+from drivers import protocol
+from drivers.valve_driver import ValveBusConfig, ValveDriver
+from softarmd.daemon.fast_cycle import SetpointTx, _library, sockaddr
+from softarmd.model.codegen import compiler
+
+pytestmark = pytest.mark.skipif(compiler() is None, reason="needs a C compiler")
+
+LIMIT = 1.2
+
+
+@contextmanager
+def _pair(kind: str) -> Iterator[tuple[socket.socket, socket.socket]]:
+    if kind == "socketcan":
+        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    else:
+        a, b = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+        for s in (a, b):
+            s.bind(("127.0.0.1", 0))
+    try:
+        yield a, b
+    finally:
+        a.close()
+        b.close()
+
+
+def _frames(kind: str, sock: socket.socket) -> list[tuple[int, bytes]]:
+    out = []
+    for _ in range(1000):
+        try:
+            w = sock.recv(4096, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            break
+        if kind == "socketcan":
+            can_id, _, _, data = dissect_can_frame(w)
+        else:
+            m = unpack_message(w, check=True)
+            can_id, data = m.arbitration_id, m.data
+        out.append((can_id, bytes(data)))
+    return out
+
+
+@contextmanager
+def _driver(kind: str, mp: pytest.MonkeyPatch, n_chambers: int, tag: str
+            ) -> Iterator[tuple[ValveDriver, socket.socket]]:
+    with _pair(kind) as (ours, peer):
+        io = fio.SocketcanIO(ours) if kind == "socketcan" else \
+            fio.UdpMulticastIO(ours, peer.getsockname())
+        with mp.context() as m:
+            m.setattr("drivers.valve_driver.frame_io", lambda bus: io)
+            drv = ValveDriver(ValveBusConfig(n_chambers=n_chambers, gripper_every=3),
+                              bus=can.Bus(interface="virtual", channel=f"fc-{tag}-{os.getpid()}"))
+        try:
+            yield drv, peer
+        finally:
+            drv._bus.shutdown()
+
+
+pressure = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
+                     st.floats(min_value=-0.1, max_value=1.5),
+                     st.sampled_from([0.0, -0.0, 1.2, 1.2000000001, 0.0025, 0.0075, 5e-324]))
+# One step: a write (pressures, gripper value, the node's Vented flag) or a vent.
+steps = st.lists(st.one_of(
+    st.tuples(st.just("write"), st.lists(pressure, min_size=12, max_size=12),
+              st.one_of(st.just(0.0), pressure), st.booleans()),
+    st.just(("vent",))), min_size=1, max_size=25)
+
+
+@pytest.mark.parametrize("kind", ["udp", "socketcan"])
+@settings(max_examples=150, deadline=None)
+@given(seq=steps, n_chambers=st.sampled_from([3, 6, 7, 12]))
+def test_the_compiled_write_sends_the_drivers_frames_and_never_above_the_limit(
+        kind: str, seq: list, n_chambers: int) -> None:
+    with pytest.MonkeyPatch.context() as mp, ExitStack() as stack:
+        py, py_peer = stack.enter_context(_driver(kind, mp, n_chambers, "py"))
+        cd, c_peer = stack.enter_context(_driver(kind, mp, n_chambers, "c"))
+        tx = SetpointTx(cd)
+        db = protocol.load_database()
+        for step in seq:
+            if step[0] == "vent":
+                py.vent()
+                tx.pull()
+                cd.vent()
+                tx.push()
+            else:
+                _, values, grip, vented = step
+                p = np.array(values[:n_chambers])
+                py.node_reports_vented = cd.node_reports_vented = vented
+                tx.push()  # the Vented flag, as the core's push after a poll brings it
+                py.write(p, grip)
+                assert tx.write(p, grip)
+            want, got = _frames(kind, py_peer), _frames(kind, c_peer)
+            assert got == want, step
+            for can_id, data in got:
+                decoded = db.get_message_by_frame_id(can_id).decode(data)
+                assert all(0.0 <= v <= LIMIT for k, v in decoded.items()
+                           if k == "Gripper" or k.startswith("P")), decoded
+                assert protocol.frame_crc(can_id, data) == data[7]
+        tx.pull()
+        assert cd.tx_state() == py.tx_state() or _same_nan(cd.tx_state(), py.tx_state())
+        assert cd.counters["tx_ok"] == py.counters["tx_ok"] > 0
+
+
+def _same_nan(a: tuple, b: tuple) -> bool:
+    return a[:3] == b[:3] and np.isnan(a[3]) and np.isnan(b[3])
+
+
+def test_a_failed_send_is_counted_as_the_driver_counts_its_own(monkeypatch) -> None:
+    with ExitStack() as stack:
+        py, py_peer = stack.enter_context(_driver("socketcan", monkeypatch, 6, "fail-py"))
+        cd, c_peer = stack.enter_context(_driver("socketcan", monkeypatch, 6, "fail-c"))
+        tx = SetpointTx(cd)
+        py_peer.close()
+        c_peer.close()  # every send now fails (EPIPE)
+        py.write(np.full(6, 0.5))
+        assert not tx.write(np.full(6, 0.5))
+        tx.pull()
+        assert cd.counters == py.counters and py.counters["tx_errors"] == 2  # bank, gripper
+        assert isinstance(cd.last_error, OSError) and cd.last_error.errno == py.last_error.errno
+        assert cd.tx_state()[0] == py.tx_state()[0] == [0, 0]  # no frame left: no counter moved
+
+
+def test_only_an_ipv4_destination_and_a_raw_path_are_taken() -> None:
+    assert sockaddr(("239.74.163.3", 43113))[:2] == socket.AF_INET.to_bytes(2, "little")
+    assert sockaddr(("ff15::1", 43113, 0, 0)) is None
+    drv = ValveDriver(ValveBusConfig(channel=f"fc-msg-{os.getpid()}"))
+    try:
+        with pytest.raises(ValueError, match="Message API"):
+            SetpointTx(drv)
+    finally:
+        drv.close()
+    assert _library() is not None
+
+
+# ---- the core's cycle, fast and not ---------------------------------------------------------
+
+class PeerBus:
+    """The node's side of a raw UDP pair as a python-can bus (ValveNode's send/recv), logging
+    every setpoint frame it receives."""
+
+    def __init__(self, peer: socket.socket, driver_addr: tuple) -> None:
+        self.peer, self.addr = peer, driver_addr
+        self.log: list[tuple[int, bytes]] = []
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.peer.sendto(pack_message(msg), self.addr)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        try:
+            w = self.peer.recv(4096, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return None
+        msg = unpack_message(w, check=True)
+        self.log.append((msg.arbitration_id, bytes(msg.data)))
+        return msg
+
+
+@contextmanager
+def _core(mp: pytest.MonkeyPatch, fast: bool, tag: str):
+    from sim_bus.valve_node import ValveNode
+    from softarmd.daemon.config import DaemonConfig
+    from softarmd.daemon.core import CoreLoop, CoreShape, build_layout, build_parts
+    from softarmd.daemon.shm import Segment
+    from softarmd.recording.layout import blank_record
+
+    cfg = DaemonConfig.default()
+    with _pair("udp") as (ours, peer):
+        io = fio.UdpMulticastIO(ours, peer.getsockname())
+        with mp.context() as m:
+            m.setattr("drivers.valve_driver.frame_io", lambda bus: io)
+            controller, estimator, valves = build_parts(
+                cfg, can.Bus(interface="virtual", channel=f"fc-core-{tag}-{os.getpid()}"))
+        shape = CoreShape(controller.n, controller.n_chambers, controller.r, 4096, 4096)
+        seg = Segment(build_layout(shape))
+        try:
+            loop = CoreLoop(cfg, views=seg.v, valves=valves, controller=controller,
+                            estimator=estimator, blank=blank_record(shape.cycle_layout())[()],
+                            ppid=None, fast=fast)
+            node = ValveNode(PeerBus(peer, ours.getsockname()), n_chambers=6)
+            yield loop, node
+        finally:
+            valves._bus.shutdown()
+            seg.unlink()
+
+
+def _pose(k: int, rng: np.random.Generator, loop) -> tuple[np.ndarray, np.ndarray]:
+    """Base and segment tips of a gently bending arm, with mocap noise."""
+    from softarmd.estimate.rotations import quat_from_rotvec, quat_multiply
+
+    nb = loop.n_bodies
+    base_q = tuple(loop.cfg.arm.base_to_world.quaternion_wxyz)
+    quat = np.zeros((nb, 4))
+    pos = np.zeros((nb, 3))
+    for b in range(nb):
+        bend = 0.2 * b * np.array([np.sin(0.01 * k), np.cos(0.013 * k), 0.0])
+        quat[b] = quat_multiply(base_q, quat_from_rotvec(bend + rng.normal(0, 1e-3, 3)))
+        pos[b] = loop.p_wb + loop.R_wb @ np.array([0.02 * b, 0.0, 0.13 * b])
+        pos[b] += rng.normal(0, 2e-4, 3)
+    return pos, quat
+
+
+def _drive(loop, node, cycles: int) -> list[np.void]:
+    """The same inputs every run: mocap every 4th cycle, the node stepped and reporting,
+    arm at cycle 40, a circle at 60; returns the cycle records."""
+    from softarmd.daemon.ops import Envelope
+    from softarmd.trajectory import circle
+
+    rng = np.random.default_rng(7)
+    period = loop.period_ns
+    mono0, wall0 = 10**12, 1_700_000_000 * 10**9
+    clock = [mono0]
+    loop.clock = lambda: clock[0]
+    loop.wall_clock = lambda: clock[0] - mono0 + wall0
+    loop.transition(loop.state.IDLE, "test")
+    nb = loop.n_bodies
+    seq = 0
+    records: list[np.void] = []
+    traj = circle("low")
+    for k in range(cycles):
+        now = mono0 + k * period
+        clock[0] = now
+        if k % 4 == 0:
+            pos, quat = _pose(k, rng, loop)
+            seq += 1
+            stamp = now - mono0 + wall0 - 4_000_000
+            loop.shm_mocap.lock.write((pos, quat, np.full(nb, stamp), np.full(nb, seq),
+                                       np.full(nb, now)))
+        node.step(now)
+        node.send_feedback(np.clip(node.setpoints_bar * 0.98, 0, None), now)
+        if k == 40:
+            loop.submit_envelope(Envelope(("arm",)))
+        if k == 60:
+            loop.submit_envelope(Envelope(("run", traj, traj.name, {})))
+        loop.tick(now, 0)
+        loop.recorder.ring.drain(lambda r: records.append(r.copy()))
+    return records
+
+
+def test_a_core_with_the_fast_cycle_records_and_sends_what_the_interpreter_does(
+        monkeypatch) -> None:
+    runs = {}
+    for fast in (False, True):
+        with _core(monkeypatch, fast, str(fast)) as (loop, node):
+            assert (loop.fast_cycle is not None) == fast, loop.fast_note
+            records = _drive(loop, node, 800)
+            loop.publish_status(0)  # the transport counters, as the status cells get them
+            runs[fast] = (records, node._bus.log, loop.state.name,
+                          loop.fast_cycle.cycles if fast else 0, dict(loop.valves.counters))
+    (r0, log0, st0, _, c0), (r1, log1, st1, fast_cycles, c1) = runs[False], runs[True]
+    assert st0 == st1 == "RUNNING"
+    assert fast_cycles > 400  # most of the 800 cycles found nothing new
+    assert log1 == log0 and len(log0) > 800
+    assert c1 == c0
+    assert len(r1) == len(r0) == 800
+    for a, b in zip(r0, r1, strict=True):
+        for name in a.dtype.names:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=f"{name} at {a['cycle']}")
+    states = {int(r["state"]) for r in r1}
+    assert states == {1, 2, 3}  # IDLE, ARMED and RUNNING cycles all compared
+    p = np.array([r["pressure_cmd_bar"] for r in r1])
+    assert p.max() > 0.0 and np.all(p <= LIMIT)
