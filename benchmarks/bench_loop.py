@@ -301,6 +301,7 @@ def daemon_run(duration_s: float, rate_hz: float, port: int, fifo: bool, plan_ev
             "e2e_pub_ns": e2e[found] - delay,
             "transit_pub_ns": e2e[found] - delay - rx_to_can[found],
             "cpu_share": lp.cpu_share, "cycles": len(cyc["cycle"]), "faults": faults,
+            "fast_cycles": getattr(lp, "fast_cycles", 0),
             "plans": plans, "late_plans": late, "notes": daemon.rt_notes, "flood": flood_counts,
             "tx_frames": counters["tx_ok"], "rx_frames": counters["rx_frames"],
             "plant": _plant_exit_stats(tmp / "plant.out"), "host": attribution}
@@ -517,8 +518,10 @@ def main() -> int:
               f"{stats_us(d['rx_to_can_ns'])}")
         print(f"    (from the capture stamp, adding the plant's wake-up and capture: "
               f"{stats_us(d['e2e_ns'])})")
+    fast = d["fast_cycles"]
     print(f"  core CPU share {100 * d['cpu_share']:.1f} % of one core; {d['cycles']} cycles "
-          f"recorded; {d['plans']} plans meanwhile ({d['late_plans']} due while one still "
+          f"recorded, {fast} ({100 * fast / max(1, d['cycles']):.0f} %) made by the compiled "
+          f"quiet cycle; {d['plans']} plans meanwhile ({d['late_plans']} due while one still "
           f"planned); faults: {d['faults'] or 'none'}")
     if (ps := d["plant"]) is not None:
         print(f"  plant        its loop {100 * ps['loop_cpu_share']:.1f} % of one core (process "

@@ -496,3 +496,8 @@ class CoreProxy:
     @property
     def cpu_share(self) -> float:
         return int(self.link.status[c.S_CPU_PPM]) * 1e-6
+
+    @property
+    def fast_cycles(self) -> int:
+        """Cycles the core made in C (softarmd/daemon/fast_cycle.py)."""
+        return int(self.link.status[c.S_FAST])

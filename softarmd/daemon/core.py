@@ -78,8 +78,8 @@ START_TIMEOUT_S = 300.0  # the first start compiles the model (systemd's Timeout
 
 # Status cells (written by the core only).
 (S_PID, S_STATE, S_FAULTS, S_CYCLE, S_OVERRUNS, S_CTRL, S_TRAJ, S_BEAT, S_STARTED, S_E2E,
- S_CPU_PPM, S_SLOT, S_DONE, S_LOST_CYCLE, S_TORN, S_RUNS, S_QUEUED) = range(17)
-N_STATUS = 17
+ S_CPU_PPM, S_SLOT, S_DONE, S_LOST_CYCLE, S_TORN, S_RUNS, S_QUEUED, S_FAST) = range(18)
+N_STATUS = 18
 RUN_INDEX = "run_index"  # in a run's reply: the S_RUNS value while it runs (companion only)
 # Companion cells (written by the companion only).
 C_BEAT, C_STOP = 0, 1
@@ -443,6 +443,8 @@ class CoreLoop(ControlLoop):
         st[S_OVERRUNS] = self.overruns
         st[S_E2E] = self.e2e_count
         st[S_TORN] = self.shm_mocap.torn
+        if self.fast_cycle is not None:
+            st[S_FAST] = self.fast_cycle.cycles
         st[S_BEAT] = beat_ns
 
     def tick(self, now: int, wake: int) -> int:
