@@ -222,9 +222,10 @@ def _pose(k: int, rng: np.random.Generator, loop) -> tuple[np.ndarray, np.ndarra
     return pos, quat
 
 
-def _drive(loop, node, cycles: int) -> list[np.void]:
+def _drive(loop, node, cycles: int, stuck_from: int | None = None) -> list[np.void]:
     """The same inputs every run: mocap every 4th cycle, the node stepped and reporting,
-    arm at cycle 40, a circle at 60; returns the cycle records."""
+    arm at cycle 40, a circle at 60, and from `stuck_from` on the node reporting 1.2 bar
+    whatever it is told; returns the cycle records."""
     from softarmd.daemon.ops import Envelope
     from softarmd.trajectory import circle
 
@@ -249,7 +250,10 @@ def _drive(loop, node, cycles: int) -> list[np.void]:
             loop.shm_mocap.lock.write((pos, quat, np.full(nb, stamp), np.full(nb, seq),
                                        np.full(nb, now)))
         node.step(now)
-        node.send_feedback(np.clip(node.setpoints_bar * 0.98, 0, None), now)
+        measured = np.clip(node.setpoints_bar * 0.98, 0, None)
+        if stuck_from is not None and k >= stuck_from:
+            measured = np.full(6, 1.2)
+        node.send_feedback(measured, now)
         if k == 40:
             loop.submit_envelope(Envelope(("arm",)))
         if k == 60:
@@ -259,19 +263,29 @@ def _drive(loop, node, cycles: int) -> list[np.void]:
     return records
 
 
+@pytest.mark.parametrize("stuck_from", [None, 300])
 def test_a_core_with_the_fast_cycle_records_and_sends_what_the_interpreter_does(
-        monkeypatch) -> None:
+        monkeypatch, stuck_from: int | None) -> None:
+    """Tracking all along, and a node whose pressures stick from cycle 300 on: the tracking
+    misses counted in C cycles, then the fault and its vented cycles."""
     runs = {}
     for fast in (False, True):
         with _core(monkeypatch, fast, str(fast)) as (loop, node):
             assert (loop.fast_cycle is not None) == fast, loop.fast_note
-            records = _drive(loop, node, 800)
+            records = _drive(loop, node, 800, stuck_from)
             loop.publish_status(0)  # the transport counters, as the status cells get them
+            k = loop.e2e_count
+            latencies = (loop.e2e_ns[:k].copy(), loop.rx_to_can_ns[:k].copy(),
+                         loop.e2e_src_ns[:k].copy())
             runs[fast] = (records, node._bus.log, loop.state.name,
-                          loop.fast_cycle.cycles if fast else 0, dict(loop.valves.counters))
-    (r0, log0, st0, _, c0), (r1, log1, st1, fast_cycles, c1) = runs[False], runs[True]
-    assert st0 == st1 == "RUNNING"
-    assert fast_cycles > 400  # most of the 800 cycles found nothing new
+                          loop.fast_cycle.cycles if fast else 0, dict(loop.valves.counters),
+                          latencies)
+    (r0, log0, st0, _, c0, lat0), (r1, log1, st1, fast_cycles, c1, lat1) = runs[False], runs[True]
+    assert len(lat0[0]) == 200  # every mocap frame answered
+    for a, b in zip(lat0, lat1, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert st0 == st1 == ("RUNNING" if stuck_from is None else "FAULT")
+    assert fast_cycles > 600  # most of the 800 cycles found nothing new but mocap
     assert log1 == log0 and len(log0) > 800
     assert c1 == c0
     assert len(r1) == len(r0) == 800
@@ -279,6 +293,6 @@ def test_a_core_with_the_fast_cycle_records_and_sends_what_the_interpreter_does(
         for name in a.dtype.names:
             np.testing.assert_array_equal(a[name], b[name], err_msg=f"{name} at {a['cycle']}")
     states = {int(r["state"]) for r in r1}
-    assert states == {1, 2, 3}  # IDLE, ARMED and RUNNING cycles all compared
+    assert states == ({1, 2, 3} if stuck_from is None else {1, 2, 3, 4})  # all compared
     p = np.array([r["pressure_cmd_bar"] for r in r1])
     assert p.max() > 0.0 and np.all(p <= LIMIT)

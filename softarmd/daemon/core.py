@@ -40,6 +40,7 @@ from softarmd.control import Controller
 from softarmd.daemon.config import DaemonConfig
 from softarmd.daemon.fast_cycle import (
     FC_DONE,
+    FC_MOCAP,
     FC_NONFINITE,
     FC_TRACK_BAD,
     FC_TRACK_RESET,
@@ -271,19 +272,26 @@ class CoreLoop(ControlLoop):
     # -- the quiet cycle in C (fast_cycle.py) --------------------------------------------------
     def cycle_once(self, now_ns: int) -> None:
         fc = self.fast_cycle
+        fresh = False
         if fc is not None:
             if self.requests.empty():
                 rc = fc(now_ns, self.wall_clock(), self.cycle)
-                if rc == FC_DONE:
+                if rc == FC_MOCAP:  # the only news: a mocap frame, read here, then the rest
+                    fresh = self._read_mocap()
+                    fc.push_mocap(self)
+                    rc = fc(now_ns, self.wall_clock(), self.cycle, 1)
+                if rc & FC_DONE:
                     self._fast_made = True
-                    return
-                if rc:
-                    self._fast_made = True
-                    self._fast_bits(fc, rc)
+                    if rc != FC_DONE:
+                        self._fast_bits(fc, rc)
+                    if fresh:
+                        self._answered()
                     return
             fc.pull(self)
         self._fast_made = False
         super().cycle_once(now_ns)
+        if fresh and not self._fresh:  # the frame read above was not new to it
+            self._answered()
 
     def _fast_bits(self, fc: FastCycle, rc: int) -> None:
         """What a fast cycle left the loop to report: counters, faults, the tracking count."""

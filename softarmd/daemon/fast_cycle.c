@@ -58,6 +58,7 @@ typedef struct {
   long long est_samples, t_uv, t_tip; /* -1: nothing fused yet */
   double *est_ctl;                    /* the estimator's control inputs */
   long long est_at;                   /* in/out: the instant of its last evaluation */
+  long long est_pending, est_held;    /* in/out: a sample waits; that evaluation held phi */
   const double *p_cmd, *zero;
   const double *worst;
   long long tracking_bad;             /* nonzero: a good cycle resets the count (FC_TRACK_RESET) */
@@ -67,7 +68,7 @@ enum { IDLE = 1, ARMED = 2, RUNNING = 3, FAULT = 4, ESTOP = 5 };          /* sta
 enum { TIP = 1, RUN = 2, ESTIMATE = 8, LAW = 16, COMMITTED = 1 };          /* cycle_step */
 enum { C_MODE_UV, C_DT_UV, C_MODE_TIP, C_DT_TIP, C_PRED_UV, C_PRED_TIP, C_HOLD }; /* estimator */
 enum { FC_SLOW = 0, FC_DONE = 1, FC_TX_FAILED = 2, FC_NONFINITE = 4, FC_TRACK_BAD = 8,
-       FC_TRACK_RESET = 16 };
+       FC_TRACK_RESET = 16, FC_MOCAP = 32 };
 
 static uint8_t crc_table[256];
 
@@ -153,13 +154,19 @@ static double age_s(long long now, long long then) {
 }
 
 /* The cycle at now (monotonic) and wall (CLOCK_REALTIME, the mocap's clock), the loop's
- * cycle counter `cycle`: FC_SLOW with nothing changed, or FC_DONE with the bits of what the
- * interpreter still has to report (a failed send, a non-finite law output, tracking). */
-int softarm_fast_cycle(fc_cycle *c, long long now, long long wall, long long cycle) {
-  if (!c->ok || *c->cmd_tail < *c->cmd_head || *c->mocap_seq != c->mocap_last_seq)
-    return FC_SLOW;
-  struct pollfd pfd = {(int)c->tx->fd, POLLIN, 0};
-  if (poll(&pfd, 1, 0) != 0) return FC_SLOW; /* a frame, an error, or a failed poll */
+ * cycle counter `cycle`: FC_SLOW with nothing changed, FC_MOCAP with nothing changed when the
+ * only news is a mocap frame (the interpreter reads it, then calls again with inputs_read),
+ * or FC_DONE with the bits of what the interpreter still has to report (a failed send, a
+ * non-finite law output, tracking). */
+int softarm_fast_cycle(fc_cycle *c, long long now, long long wall, long long cycle,
+                       int inputs_read) {
+  if (!c->ok) return FC_SLOW;
+  if (!inputs_read) {
+    if (*c->cmd_tail < *c->cmd_head) return FC_SLOW;
+    struct pollfd pfd = {(int)c->tx->fd, POLLIN, 0};
+    if (poll(&pfd, 1, 0) != 0) return FC_SLOW; /* a frame, an error, or a failed poll */
+    if (*c->mocap_seq != c->mocap_last_seq) return FC_MOCAP;
+  }
   long long st = c->state;
   double t = 0.0;
   if (st == ARMED || st == RUNNING) {
@@ -175,15 +182,17 @@ int softarm_fast_cycle(fc_cycle *c, long long now, long long wall, long long cyc
   } else if (st != IDLE && st != FAULT && st != ESTOP) {
     return FC_SLOW;
   }
-  /* From here on the cycle is made: ConfigurationEstimator.prepare with nothing pending. */
+  /* From here on the cycle is made: ConfigurationEstimator.prepare. */
   int flags = TIP;
-  if (c->est_samples > 0 && wall != c->est_at) {
+  if (c->est_samples > 0 && (c->est_pending || wall != c->est_at || !c->est_held)) {
     double *ctl = c->est_ctl;
-    ctl[C_MODE_UV] = ctl[C_MODE_TIP] = 0.0; /* KEEP */
+    if (!c->est_pending) ctl[C_MODE_UV] = ctl[C_MODE_TIP] = 0.0; /* KEEP: nothing new */
     ctl[C_HOLD] = 1.0;
     ctl[C_PRED_UV] = c->t_uv < 0 ? 0.0 : fmax(0.0, (double)(wall - c->t_uv) * 1e-9);
     ctl[C_PRED_TIP] = c->t_tip < 0 ? 0.0 : fmax(0.0, (double)(wall - c->t_tip) * 1e-9);
     c->est_at = wall;
+    c->est_pending = 0;
+    c->est_held = 1;
     flags |= ESTIMATE;
   }
   if (st != RUNNING) {

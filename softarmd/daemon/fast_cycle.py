@@ -41,7 +41,8 @@ if TYPE_CHECKING:
     from softarmd.daemon.core import CoreLoop
 
 _SOURCE = Path(__file__).with_name("fast_cycle.c")
-FC_SLOW, FC_DONE, FC_TX_FAILED, FC_NONFINITE, FC_TRACK_BAD, FC_TRACK_RESET = 0, 1, 2, 4, 8, 16
+FC_SLOW, FC_DONE, FC_TX_FAILED, FC_NONFINITE, FC_TRACK_BAD, FC_TRACK_RESET, FC_MOCAP = (
+    0, 1, 2, 4, 8, 16, 32)
 FC_UDP, FC_SOCKETCAN = 1, 2
 MAX_STREAMS = 9
 SHORT_SEND = -1  # a SocketCAN send that took less than a frame
@@ -68,12 +69,13 @@ class Cycle(ctypes.Structure):
                 ("mocap_rx_ns", _ll), ("mocap_frozen", _ll), ("heartbeat_ns", _ll),
                 ("feedback_ns", _ll), ("t0_ns", _ll), ("duration_s", _d), ("est_samples", _ll),
                 ("t_uv", _ll), ("t_tip", _ll), ("est_ctl", _p), ("est_at", _ll),
+                ("est_pending", _ll), ("est_held", _ll),
                 ("p_cmd", _p), ("zero", _p), ("worst", _p), ("tracking_bad", _ll)]
 
 
 def _library():
     fast = c_function("fast_cycle", _SOURCE, "softarm_fast_cycle",
-                      (_p, _ll, _ll, _ll), ctypes.c_int)
+                      (_p, _ll, _ll, _ll, ctypes.c_int), ctypes.c_int)
     if fast is None:
         return None
     tx = c_function("fast_cycle", _SOURCE, "softarm_tx_write", (_p, _p, _d), ctypes.c_int)
@@ -217,9 +219,11 @@ class FastCycle:
         self.cycles = 0  # cycles made here
         self.push(loop)
 
-    def __call__(self, now_ns: int, wall_ns: int, cycle: int) -> int:
-        rc = self._fn(self._ptr, now_ns, wall_ns, cycle)
-        if rc:
+    def __call__(self, now_ns: int, wall_ns: int, cycle: int, inputs_read: int = 0) -> int:
+        """FC_SLOW or FC_MOCAP (nothing changed) or FC_DONE and its bits. With inputs_read
+        the loop has just read the mocap frame that FC_MOCAP announced (and pushed it)."""
+        rc = self._fn(self._ptr, now_ns, wall_ns, cycle, inputs_read)
+        if rc & FC_DONE:
             self.tx.live = True
             self.cycles += 1
         return rc
@@ -229,32 +233,40 @@ class FastCycle:
         if not self.tx.live:
             return
         self.tx.pull()
-        loop.estimator.predicted_at(self.c.est_at)
+        c = self.c
+        loop.estimator.set_prepared(None if c.est_at < 0 else c.est_at, bool(c.est_pending),
+                                    bool(c.est_held))
 
     def push(self, loop: CoreLoop) -> None:
         """The loop's state into the struct: after every cycle the loop made itself, and
         whenever its state changed outside a cycle."""
         self.pull(loop)
         self.tx.push()
-        c, est, mocap = self.c, loop.estimator, loop.mocap
+        c = self.c
         st = loop.state
         c.state = int(st)
         c.grace_cycle = loop.state_since_cycle + loop.node_grace_cycles
-        c.mocap_last_seq = loop.shm_mocap.last_seq
-        c.mocap_frames = mocap.frames
-        c.mocap_rx_ns = mocap.last_frame_rx_mono_ns
-        c.mocap_frozen = mocap.frozen
+        self.push_mocap(loop)
         c.heartbeat_ns, c.feedback_ns = loop.valves.health_ns()
         traj = loop.trajectory
         c.t0_ns = loop.t0_ns
         c.duration_s = traj.duration_s if traj is not None else 0.0
-        samples, t_uv, t_tip, at, settled = est.prediction_state()
-        c.est_samples = samples
-        c.t_uv = -1 if t_uv is None else t_uv
-        c.t_tip = -1 if t_tip is None else t_tip
-        c.est_at = -1 if at is None else at
         c.tracking_bad = loop.tracking_bad
         step = loop._step
         running_ok = (traj is not None and step.trajectory is traj
                       and step.law_name == loop.controller.law)
-        c.ok = settled and st != State.INIT and (st != State.RUNNING or running_ok)
+        c.ok = st != State.INIT and (st != State.RUNNING or running_ok)
+
+    def push_mocap(self, loop: CoreLoop) -> None:
+        """What reading a mocap frame changed: the frame held, and the estimator's sample."""
+        c, mocap = self.c, loop.mocap
+        c.mocap_last_seq = loop.shm_mocap.last_seq
+        c.mocap_frames = mocap.frames
+        c.mocap_rx_ns = mocap.last_frame_rx_mono_ns
+        c.mocap_frozen = mocap.frozen
+        samples, t_uv, t_tip, at, pending, held = loop.estimator.prediction_state()
+        c.est_samples = samples
+        c.t_uv = -1 if t_uv is None else t_uv
+        c.t_tip = -1 if t_tip is None else t_tip
+        c.est_at = -1 if at is None else at
+        c.est_pending, c.est_held = pending, held

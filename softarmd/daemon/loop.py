@@ -205,15 +205,7 @@ class ControlLoop:
             p = self.zero
         self.valves.write(p)  # write: one transmission per cycle
         if self._fresh:  # the frame that answers this mocap sample just went out
-            k = self.e2e_count & (E2E_RING - 1)
-            src = self.mocap.last_frame_t_ns
-            e2e = self.wall_clock() - src
-            self.e2e_ns[k] = e2e
-            if e2e > self.window_mocap_to_can_ns:
-                self.window_mocap_to_can_ns = e2e
-            self.rx_to_can_ns[k] = self.clock() - self.mocap.last_frame_rx_mono_ns
-            self.e2e_src_ns[k] = src
-            self.e2e_count += 1
+            self._answered()
         # A tracking fault takes effect from the next cycle, as it did when checked before
         # the write.
         if self._tracking:
@@ -223,13 +215,30 @@ class ControlLoop:
             except Exception as e:
                 self.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} in the loop: {e}")
 
+    def _answered(self) -> None:
+        """The CAN frame answering the latest mocap frame just went out: its latencies."""
+        k = self.e2e_count & (E2E_RING - 1)
+        src = self.mocap.last_frame_t_ns
+        e2e = self.wall_clock() - src
+        self.e2e_ns[k] = e2e
+        if e2e > self.window_mocap_to_can_ns:
+            self.window_mocap_to_can_ns = e2e
+        self.rx_to_can_ns[k] = self.clock() - self.mocap.last_frame_rx_mono_ns
+        self.e2e_src_ns[k] = src
+        self.e2e_count += 1
+
+    def _read_mocap(self) -> bool:
+        """The latest complete mocap frame, to the estimator if new; whether it was."""
+        fresh = self.mocap.read()
+        if fresh:
+            self.estimator.add_sample(self.mocap.quat, self.mocap.last_frame_t_ns,
+                                      self.mocap.pos)
+        return fresh
+
     def _read_update(self, now_ns: int) -> np.ndarray:
         # read
         self.valves.poll(now_ns)
-        self._fresh = self.mocap.read()
-        if self._fresh:
-            self.estimator.add_sample(self.mocap.quat, self.mocap.last_frame_t_ns,
-                                      self.mocap.pos)
+        self._fresh = self._read_mocap()
         # Until a first frame the estimator leaves its outputs as they were (arming needs
         # live mocap); its evaluation is made in the cycle step, below.
         flags = ESTIMATE if self.estimator.prepare(self.wall_clock()) else 0

@@ -178,19 +178,14 @@ class ConfigurationEstimator:
         softarmd/daemon/fast_cycle.c)."""
         return self._ctl
 
-    def prediction_state(self) -> tuple[int, int | None, int | None, int | None, bool]:
-        """(samples, source time each filter last fused, the last evaluation's instant, and
-        whether nothing is pending and that evaluation held phi): what a prediction with
-        nothing new needs to know to set the control inputs as `prepare` would."""
-        return (self.samples, self._t_uv, self._t_tip, self._at,
-                not self._pending and self._held)
+    def prediction_state(self) -> tuple[int, int | None, int | None, int | None, bool, bool]:
+        """(samples, the source time each filter last fused, the last evaluation's instant,
+        whether a sample waits, whether that evaluation held phi): what `prepare` reads."""
+        return self.samples, self._t_uv, self._t_tip, self._at, self._pending, self._held
 
-    def predicted_at(self, t_ns: int) -> None:
-        """An evaluation prepared elsewhere (as `prepare` prepares one, with nothing pending)
-        was made for t_ns (-1: none)."""
-        if t_ns >= 0 and t_ns != self._at:
-            self._at = t_ns
-            self._held = True
+    def set_prepared(self, at: int | None, pending: bool, held: bool) -> None:
+        """What `prepare` leaves, where C code prepared (softarmd/daemon/fast_cycle.c)."""
+        self._at, self._pending, self._held = at, pending, held
 
     def prepare(self, t_ns: int) -> bool:
         """Set up the evaluation that `estimate_into(t_ns, ...)` would make, and say whether
