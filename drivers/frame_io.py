@@ -230,6 +230,17 @@ class UdpMulticastIO:
                  (at + FRAME_BYTES, bytes(record[at + FRAME_BYTES:])))
         self._expected.setdefault(len(record), []).append((can_id, fixed, at))
 
+    def expected_records(self) -> list[tuple[int, bytes, int, int]]:
+        """(can_id, its record with zeros where the timestamp's value and the data are, where
+        they are) of each expected frame: `recv` reads any datagram equal to it elsewhere as
+        that frame."""
+        out = []
+        for per_length in self._expected.values():
+            for can_id, ((_, f0), (a1, f1), (a2, f2)), data_at in per_length:
+                out.append((can_id, f0 + bytes(a1 - len(f0)) + f1 + bytes(a2 - a1 - len(f1))
+                            + f2, len(f0), data_at))
+        return out
+
     def tx_frame(self, can_id: int) -> TxFrame:
         record, at, tag_at = self.record(can_id)
         self._echo[len(record)] = tag_at

@@ -325,10 +325,34 @@ class ValveDriver:
         self.counters[tx_failure_counter(exc)] += 1
         self.last_error = exc
 
-    def health_ns(self) -> tuple[int, int]:
-        """(the last valid heartbeat, the stalest bank's last feedback) on the poll clock;
-        -1 before the first."""
-        return self._heartbeat_ns, min(self._feedback_ns)
+    def rx_plan(self) -> list[tuple[int, int, int, int, int, int]]:
+        """(can_id, kind, CRC seed, bank, first channel, channels) of each expected stream;
+        kinds: 0 a bank's feedback, 1 the gripper's, 2 NodeStatus."""
+        return [(can_id, s.kind, s.seed, s.bank, s.start, s.count) for can_id, s in
+                self._rx.items()]
+
+    def rx_state(self) -> tuple[list[int], list[int], int, float]:
+        """(each expected stream's last alive counter, each bank's last feedback, the last
+        heartbeat, the gripper's measured pressure): what `poll` keeps between frames."""
+        return ([s.last_counter for s in self._rx.values()], list(self._feedback_ns),
+                self._heartbeat_ns, self.measured_gripper_bar)
+
+    def set_rx_state(self, last_counters: list[int], feedback_ns: list[int], heartbeat_ns: int,
+                     gripper_bar: float, vented: bool, status: bytes | None,
+                     counted: dict[str, int]) -> None:
+        """Take back what `rx_state` gave, after frames were read elsewhere with `_handle`'s
+        rules: the node's Vented flag, its latest status frame (None: no new one) and the
+        counters of those frames."""
+        for s, k in zip(self._rx.values(), last_counters, strict=True):
+            s.last_counter = k
+        self._feedback_ns[:] = feedback_ns
+        self._heartbeat_ns = heartbeat_ns
+        self.measured_gripper_bar = gripper_bar
+        self.node_reports_vented = vented
+        if status is not None:
+            self._status = decode_status(status)
+        for name, n in counted.items():
+            self.counters[name] += n
 
     # ---- receive --------------------------------------------------------------------
 

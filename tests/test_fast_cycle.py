@@ -16,7 +16,7 @@ from contextlib import ExitStack, contextmanager
 import can
 import numpy as np
 import pytest
-from can.interfaces.socketcan.socketcan import dissect_can_frame
+from can.interfaces.socketcan.socketcan import build_can_frame, dissect_can_frame
 from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -158,28 +158,35 @@ def test_only_an_ipv4_destination_and_a_raw_path_are_taken() -> None:
 # ---- the core's cycle, fast and not ---------------------------------------------------------
 
 class PeerBus:
-    """The node's side of a raw UDP pair as a python-can bus (ValveNode's send/recv), logging
-    every setpoint frame it receives."""
+    """The node's side of a raw socket pair as a python-can bus (ValveNode's send/recv),
+    logging every setpoint frame it receives."""
 
-    def __init__(self, peer: socket.socket, driver_addr: tuple) -> None:
-        self.peer, self.addr = peer, driver_addr
+    def __init__(self, kind: str, peer: socket.socket, driver_addr: tuple | None) -> None:
+        self.kind, self.peer, self.addr = kind, peer, driver_addr
         self.log: list[tuple[int, bytes]] = []
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.peer.sendto(pack_message(msg), self.addr)
+        if self.kind == "socketcan":
+            self.peer.send(build_can_frame(msg))
+        else:
+            self.peer.sendto(pack_message(msg), self.addr)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         try:
             w = self.peer.recv(4096, socket.MSG_DONTWAIT)
         except BlockingIOError:
             return None
-        msg = unpack_message(w, check=True)
+        if self.kind == "socketcan":
+            can_id, dlc, _, data = dissect_can_frame(w)
+            msg = can.Message(arbitration_id=can_id, is_extended_id=False, dlc=dlc, data=data)
+        else:
+            msg = unpack_message(w, check=True)
         self.log.append((msg.arbitration_id, bytes(msg.data)))
         return msg
 
 
 @contextmanager
-def _core(mp: pytest.MonkeyPatch, fast: bool, tag: str):
+def _core(mp: pytest.MonkeyPatch, fast: bool, tag: str, kind: str = "udp"):
     from sim_bus.valve_node import ValveNode
     from softarmd.daemon.config import DaemonConfig
     from softarmd.daemon.core import CoreLoop, CoreShape, build_layout, build_parts
@@ -187,8 +194,9 @@ def _core(mp: pytest.MonkeyPatch, fast: bool, tag: str):
     from softarmd.recording.layout import blank_record
 
     cfg = DaemonConfig.default()
-    with _pair("udp") as (ours, peer):
-        io = fio.UdpMulticastIO(ours, peer.getsockname())
+    with _pair(kind) as (ours, peer):
+        io = fio.SocketcanIO(ours) if kind == "socketcan" else \
+            fio.UdpMulticastIO(ours, peer.getsockname())
         with mp.context() as m:
             m.setattr("drivers.valve_driver.frame_io", lambda bus: io)
             controller, estimator, valves = build_parts(
@@ -199,7 +207,8 @@ def _core(mp: pytest.MonkeyPatch, fast: bool, tag: str):
             loop = CoreLoop(cfg, views=seg.v, valves=valves, controller=controller,
                             estimator=estimator, blank=blank_record(shape.cycle_layout())[()],
                             ppid=None, fast=fast)
-            node = ValveNode(PeerBus(peer, ours.getsockname()), n_chambers=6)
+            node = ValveNode(PeerBus(kind, peer, None if kind == "socketcan"
+                                     else ours.getsockname()), n_chambers=6)
             yield loop, node
         finally:
             valves._bus.shutdown()
@@ -222,10 +231,28 @@ def _pose(k: int, rng: np.random.Generator, loop) -> tuple[np.ndarray, np.ndarra
     return pos, quat
 
 
-def _drive(loop, node, cycles: int, stuck_from: int | None = None) -> list[np.void]:
+def _junk(k: int, ids) -> can.Message | None:
+    """Now and then a frame the driver must count, not take: a feedback frame with a bad CRC,
+    an unknown ID, a status frame of another protocol version, an extended ID."""
+    data = bytearray(8)
+    if k % 37 == 5:
+        return can.Message(arbitration_id=ids.feedback[0], is_extended_id=False, data=data)
+    if k % 53 == 7:
+        return can.Message(arbitration_id=0x123, is_extended_id=False, data=data)
+    if k % 71 == 9:
+        data[6] = 0x70  # version 7
+        data[7] = protocol.frame_crc(ids.status, data)
+        return can.Message(arbitration_id=ids.status, is_extended_id=False, data=data)
+    if k % 97 == 11:
+        return can.Message(arbitration_id=ids.feedback[0], is_extended_id=True, data=data)
+    return None
+
+
+def _drive(loop, node, cycles: int, stuck_from: int | None = None,
+           junk: bool = False) -> list[np.void]:
     """The same inputs every run: mocap every 4th cycle, the node stepped and reporting,
-    arm at cycle 40, a circle at 60, and from `stuck_from` on the node reporting 1.2 bar
-    whatever it is told; returns the cycle records."""
+    arm at cycle 40, a circle at 60, from `stuck_from` on the node reporting 1.2 bar whatever
+    it is told, and with `junk` frames the driver counts and drops; returns the records."""
     from softarmd.daemon.ops import Envelope
     from softarmd.trajectory import circle
 
@@ -254,6 +281,8 @@ def _drive(loop, node, cycles: int, stuck_from: int | None = None) -> list[np.vo
         if stuck_from is not None and k >= stuck_from:
             measured = np.full(6, 1.2)
         node.send_feedback(measured, now)
+        if junk and (msg := _junk(k, node.ids)) is not None:
+            node._bus.send(msg)
         if k == 40:
             loop.submit_envelope(Envelope(("arm",)))
         if k == 60:
@@ -263,16 +292,18 @@ def _drive(loop, node, cycles: int, stuck_from: int | None = None) -> list[np.vo
     return records
 
 
-@pytest.mark.parametrize("stuck_from", [None, 300])
+@pytest.mark.parametrize(("kind", "stuck_from", "junk"), [
+    ("udp", None, False), ("udp", 300, False), ("udp", None, True), ("socketcan", None, True)])
 def test_a_core_with_the_fast_cycle_records_and_sends_what_the_interpreter_does(
-        monkeypatch, stuck_from: int | None) -> None:
-    """Tracking all along, and a node whose pressures stick from cycle 300 on: the tracking
-    misses counted in C cycles, then the fault and its vented cycles."""
+        monkeypatch, kind: str, stuck_from: int | None, junk: bool) -> None:
+    """Tracking all along; a node whose pressures stick from cycle 300 on (the tracking
+    misses counted in C cycles, then the fault and its vented cycles); frames among the
+    node's that the driver counts and drops (left to the interpreter's poll)."""
     runs = {}
     for fast in (False, True):
-        with _core(monkeypatch, fast, str(fast)) as (loop, node):
+        with _core(monkeypatch, fast, str(fast), kind) as (loop, node):
             assert (loop.fast_cycle is not None) == fast, loop.fast_note
-            records = _drive(loop, node, 800, stuck_from)
+            records = _drive(loop, node, 800, stuck_from, junk)
             loop.publish_status(0)  # the transport counters, as the status cells get them
             k = loop.e2e_count
             latencies = (loop.e2e_ns[:k].copy(), loop.rx_to_can_ns[:k].copy(),
@@ -285,7 +316,9 @@ def test_a_core_with_the_fast_cycle_records_and_sends_what_the_interpreter_does(
     for a, b in zip(lat0, lat1, strict=True):
         np.testing.assert_array_equal(a, b)
     assert st0 == st1 == ("RUNNING" if stuck_from is None else "FAULT")
-    assert fast_cycles > 600  # most of the 800 cycles found nothing new but mocap
+    assert fast_cycles > (700 if junk else 790)  # most of the 800 cycles made in C
+    if junk:
+        assert c0["crc_errors"] > 0 and c0["unknown_frames"] > 0 and c0["version_mismatch"] > 0
     assert log1 == log0 and len(log0) > 800
     assert c1 == c0
     assert len(r1) == len(r0) == 800

@@ -276,7 +276,7 @@ class CoreLoop(ControlLoop):
         if fc is not None:
             if self.requests.empty():
                 rc = fc(now_ns, self.wall_clock(), self.cycle)
-                if rc == FC_MOCAP:  # the only news: a mocap frame, read here, then the rest
+                if rc & FC_MOCAP:  # the last news: a mocap frame, read here, then the rest
                     fresh = self._read_mocap()
                     fc.push_mocap(self)
                     rc = fc(now_ns, self.wall_clock(), self.cycle, 1)

@@ -1,11 +1,10 @@
-/* The real-time core's cycle when nothing arrived since the last one, in one foreign call
- * (softarmd/daemon/fast_cycle.py): no command waiting, no CAN frame to read, no new mocap
- * frame, every limit within bounds, the running trajectory not at its end. Then the cycle is
- * the estimator's prediction to the cycle's instant, the compiled cycle step (cycle_step.c,
- * passed in as a pointer), the setpoint frames encoded into their preallocated wire buffers
- * and sent, and the pressure-tracking test. Anything else returns FC_SLOW before changing
- * anything, and the interpreter makes the cycle as it always has: both paths are held to the
- * same frames by the tests. Written for this project.
+/* The real-time core's cycle where nothing unusual happened, in one foreign call
+ * (softarmd/daemon/fast_cycle.py): the node's expected frames read and decoded, the limits
+ * checked, the estimator's preparation and the compiled cycle step (cycle_step.c, passed in as
+ * a pointer), the setpoint frames encoded into their preallocated wire buffers and sent, and
+ * the pressure-tracking test. A command, any other datagram, a limit out of bounds or the
+ * trajectory's end return FC_SLOW and the interpreter makes the cycle as it always has: both
+ * paths are held to the same records and frames by the tests. Written for this project.
  */
 #include <errno.h>
 #include <math.h>
@@ -41,10 +40,40 @@ typedef struct {
   long long sent_ok;       /* frames sent since the interpreter last counted them */
 } fc_tx;
 
+/* One of the node's streams the driver expects: a bank's feedback, the gripper's feedback or
+ * the status heartbeat, and the record of such a frame (udp: every byte but the timestamp's
+ * 8 and the data's 8 is fixed, drivers/frame_io.py UdpMulticastIO.expect). */
+typedef struct {
+  long long can_id, kind, seed, bank, start, count, last_counter;
+  const uint8_t *record; /* udp: the record with zeros in the timestamp and the data */
+  long long record_len, stamp_at, data_at;
+} fc_rx_stream;
+
+enum { FC_MAX_RX = 10 };
+enum { RX_FEEDBACK = 0, RX_GRIPPER = 1, RX_STATUS = 2 }; /* valve_driver.py's kinds */
+
+typedef struct {
+  long long n;
+  fc_rx_stream s[FC_MAX_RX];
+  double *measured_bar;        /* the driver's array, written in place */
+  double measured_gripper_bar; /* in/out */
+  double scale_bar;
+  long long feedback_ns[8];    /* in/out, per bank; -1 none yet */
+  long long n_banks;
+  long long heartbeat_ns;      /* in/out */
+  uint8_t status[8];           /* out: the latest valid NodeStatus frame's data */
+  long long status_new;        /* out: one arrived since the interpreter last looked */
+  long long n_states, n_reasons, version;
+  long long rx_frames, feedback_frames, heartbeats, sequence_errors; /* counted here */
+  long long max_frames;
+  uint8_t buf[4096];
+} fc_rx;
+
 typedef struct {
   softarm_step_fn step;
   void *step_arg;
   fc_tx *tx;
+  fc_rx *rx;
   const int64_t *cmd_head, *cmd_tail; /* the command ring's cells */
   const int64_t *mocap_seq;           /* the mocap seqlock's sequence */
   long long mocap_last_seq;           /* the sequence of the frame the loop holds */
@@ -52,7 +81,6 @@ typedef struct {
   long long state, grace_cycle;       /* RUNNING: the node's Vented flag faults after it */
   double stale_s, heartbeat_s, tol_bar;
   long long mocap_frames, mocap_rx_ns, mocap_frozen;
-  long long heartbeat_ns, feedback_ns; /* -1: none yet (feedback: the stalest bank's) */
   long long t0_ns;
   double duration_s;
   long long est_samples, t_uv, t_tip; /* -1: nothing fused yet */
@@ -68,7 +96,7 @@ enum { IDLE = 1, ARMED = 2, RUNNING = 3, FAULT = 4, ESTOP = 5 };          /* sta
 enum { TIP = 1, RUN = 2, ESTIMATE = 8, LAW = 16, COMMITTED = 1 };          /* cycle_step */
 enum { C_MODE_UV, C_DT_UV, C_MODE_TIP, C_DT_TIP, C_PRED_UV, C_PRED_TIP, C_HOLD }; /* estimator */
 enum { FC_SLOW = 0, FC_DONE = 1, FC_TX_FAILED = 2, FC_NONFINITE = 4, FC_TRACK_BAD = 8,
-       FC_TRACK_RESET = 16, FC_MOCAP = 32 };
+       FC_TRACK_RESET = 16, FC_MOCAP = 32, FC_CHANGED = 64 };
 
 static uint8_t crc_table[256];
 
@@ -149,6 +177,87 @@ int softarm_tx_write(fc_tx *tx, const double *values, double gripper_bar) {
   return ok;
 }
 
+static int crc_ok(const uint8_t *d, long long seed) {
+  unsigned c = (unsigned)seed;
+  for (int i = 0; i < 7; i++) c = crc_table[c ^ d[i]];
+  return (uint8_t)(c ^ XOR_OUT) == d[7];
+}
+
+/* The stream whose frame this datagram is, and where its data is; NULL for any other (the
+ * interpreter reads those). */
+static fc_rx_stream *match(fc_rx *rx, long long kind, long long n, const uint8_t **data) {
+  const uint8_t *b = rx->buf;
+  for (long long i = 0; i < rx->n; i++) {
+    fc_rx_stream *s = &rx->s[i];
+    if (kind == FC_SOCKETCAN) {
+      uint32_t id = (uint32_t)b[0] | (uint32_t)b[1] << 8 | (uint32_t)b[2] << 16 |
+                    (uint32_t)b[3] << 24;
+      if (n != 16 || id != (uint32_t)s->can_id || b[4] != 8) continue;
+      *data = b + 8;
+      return s;
+    }
+    if (n != s->record_len) continue;
+    long long a = s->stamp_at, d = s->data_at;
+    if (memcmp(b, s->record, (size_t)a) || memcmp(b + a + 8, s->record + a + 8, (size_t)(d - a - 8)) ||
+        memcmp(b + d + 8, s->record + d + 8, (size_t)(n - d - 8)))
+      continue;
+    *data = b + d;
+    return s;
+  }
+  return NULL;
+}
+
+/* Whether ValveDriver._handle takes this frame without a complaint (its CRC and fields
+ * good); any other the interpreter reads and counts. */
+static int good(const fc_rx *rx, const fc_rx_stream *s, const uint8_t *d) {
+  if (!crc_ok(d, s->seed)) return 0;
+  return s->kind != RX_STATUS || ((d[0] & 0x0F) < rx->n_states && (d[0] >> 4) < rx->n_reasons &&
+                                  (d[6] >> 4) == rx->version);
+}
+
+/* ValveDriver._handle of a good frame. */
+static void take(fc_cycle *c, fc_rx_stream *s, const uint8_t *d, long long now) {
+  fc_rx *rx = c->rx;
+  if (s->kind == RX_STATUS) {
+    memcpy(rx->status, d, 8);
+    rx->status_new = 1;
+    rx->heartbeat_ns = now;
+    rx->heartbeats++;
+  } else if (s->kind == RX_FEEDBACK) {
+    for (long long i = 0; i < s->count; i++)
+      rx->measured_bar[s->start + i] = d[i] == 255 ? NAN : d[i] * rx->scale_bar;
+    rx->feedback_ns[s->bank] = now;
+    c->tx->node_vented = (d[6] & VENT_FLAG) != 0;
+    rx->feedback_frames++;
+  } else {
+    rx->measured_gripper_bar = d[0] == 255 ? NAN : d[0] * rx->scale_bar;
+    rx->feedback_frames++;
+  }
+  rx->rx_frames++;
+  long long counter = d[6] & COUNTER_MASK, last = s->last_counter;
+  if (last >= 0 && counter != ((last + 1) & COUNTER_MASK)) rx->sequence_errors++;
+  s->last_counter = counter;
+}
+
+/* ValveDriver.poll for the frames it takes: 1 when the queue is empty, 0 when a frame waits
+ * that only the interpreter reads (left in the queue), on an error, or after max_frames (the
+ * interpreter's poll counts a backlog). *took counts the frames taken. */
+static int drain(fc_cycle *c, long long now, long long *took) {
+  fc_rx *rx = c->rx;
+  int fd = (int)c->tx->fd;
+  for (long long k = 0; k < rx->max_frames; k++) {
+    long n = (long)recv(fd, rx->buf, sizeof rx->buf, MSG_PEEK | MSG_DONTWAIT);
+    if (n < 0) return errno == EAGAIN || errno == EWOULDBLOCK;
+    const uint8_t *d = NULL;
+    fc_rx_stream *s = match(rx, c->tx->kind, n, &d);
+    if (s == NULL || !good(rx, s, d)) return 0;
+    if (recv(fd, rx->buf, sizeof rx->buf, MSG_DONTWAIT) != n) return 0;
+    take(c, s, d, now);
+    (*took)++;
+  }
+  return 0;
+}
+
 static double age_s(long long now, long long then) {
   return then < 0 ? INFINITY : (double)(now - then) * 1e-9;
 }
@@ -161,26 +270,37 @@ static double age_s(long long now, long long then) {
 int softarm_fast_cycle(fc_cycle *c, long long now, long long wall, long long cycle,
                        int inputs_read) {
   if (!c->ok) return FC_SLOW;
+  int changed = 0;
   if (!inputs_read) {
     if (*c->cmd_tail < *c->cmd_head) return FC_SLOW;
     struct pollfd pfd = {(int)c->tx->fd, POLLIN, 0};
-    if (poll(&pfd, 1, 0) != 0) return FC_SLOW; /* a frame, an error, or a failed poll */
-    if (*c->mocap_seq != c->mocap_last_seq) return FC_MOCAP;
+    int ready = poll(&pfd, 1, 0);
+    if (ready != 0) {
+      if (ready < 0 || pfd.revents != POLLIN) return FC_SLOW; /* an error: the interpreter's */
+      long long took = 0;
+      int empty = drain(c, now, &took);
+      changed = took ? FC_CHANGED : 0;
+      if (!empty) return FC_SLOW | changed; /* the interpreter's poll reads on */
+    }
+    if (*c->mocap_seq != c->mocap_last_seq) return FC_MOCAP | changed;
   }
   long long st = c->state;
   double t = 0.0;
   if (st == ARMED || st == RUNNING) {
     if (age_s(now, c->mocap_frames ? c->mocap_rx_ns : -1) > c->stale_s || c->mocap_frozen)
-      return FC_SLOW;
-    if (age_s(now, c->heartbeat_ns) > c->heartbeat_s) return FC_SLOW;
-    if (!(age_s(now, c->feedback_ns) <= c->heartbeat_s)) return FC_SLOW;
-    if (st == RUNNING && c->tx->node_vented && cycle > c->grace_cycle) return FC_SLOW;
+      return FC_SLOW | changed;
+    if (age_s(now, c->rx->heartbeat_ns) > c->heartbeat_s) return FC_SLOW | changed;
+    long long oldest = c->rx->feedback_ns[0];
+    for (long long b = 1; b < c->rx->n_banks; b++)
+      if (c->rx->feedback_ns[b] < oldest) oldest = c->rx->feedback_ns[b];
+    if (!(age_s(now, oldest) <= c->heartbeat_s)) return FC_SLOW | changed;
+    if (st == RUNNING && c->tx->node_vented && cycle > c->grace_cycle) return FC_SLOW | changed;
     if (st == RUNNING) {
       t = (double)(now - c->t0_ns) * 1e-9;
-      if (t > c->duration_s) return FC_SLOW;
+      if (t > c->duration_s) return FC_SLOW | changed;
     }
   } else if (st != IDLE && st != FAULT && st != ESTOP) {
-    return FC_SLOW;
+    return FC_SLOW | changed;
   }
   /* From here on the cycle is made: ConfigurationEstimator.prepare. */
   int flags = TIP;
@@ -208,4 +328,11 @@ int softarm_fast_cycle(fc_cycle *c, long long now, long long wall, long long cyc
     rc |= FC_TRACK_RESET;
   }
   return rc;
+}
+
+/* The structs' sizes, which fast_cycle.py's ctypes mirrors must match. */
+void softarm_fast_cycle_sizes(long long out[3]) {
+  out[0] = (long long)sizeof(fc_cycle);
+  out[1] = (long long)sizeof(fc_tx);
+  out[2] = (long long)sizeof(fc_rx);
 }

@@ -1,19 +1,31 @@
-"""The real-time core's quiet cycle in one foreign call (fast_cycle.c).
+"""The real-time core's cycle in one foreign call (fast_cycle.c), where nothing unusual
+happened since the last one.
 
-Most cycles of the core find nothing new: no command, no CAN frame, no mocap frame (at 500 Hz
-a 120 Hz mocap brings one every 4 cycles, the node's 100 Hz feedback one every 5). Such a
-cycle is the estimator's prediction to the cycle's instant, the compiled cycle step, the
-setpoint frames and the tracking test, and the interpreter's part of it (reading the inputs
-only to find them unchanged, checking the limits, encoding and sending) cost most of the
-cycle's time. `softarm_fast_cycle` makes that cycle in C; any other cycle it leaves alone
-(FC_SLOW, nothing changed) and the loop makes it in Python as always.
+Most cycles of the core bring nothing but what the loop expects: the node's feedback and
+heartbeat frames (100 and 20 Hz), a mocap frame (120 Hz, one every 4 cycles at 500 Hz), or
+nothing at all. The interpreter's part of such a cycle (reading the inputs, checking the
+limits, encoding and sending) cost most of its time. `softarm_fast_cycle` makes it in C:
 
-The C code reads the loop's state from a struct the loop fills in after every cycle it made
-itself (`push`), and keeps the state it changes (the setpoint streams' alive counters and the
-gripper's schedule, the frames sent, the estimator's last instant) in that struct until the
-loop needs them (`pull`, before any cycle or vent of its own). What it cannot report itself (a
-failed send, a non-finite law output, a pressure-tracking miss) it returns as bits, which the
-loop turns into its counters, faults and events.
+  read    the node's frames that `ValveDriver._handle` takes without a complaint (good CRC and
+          fields, the records or raw frames the driver expects), decoded as it decodes them
+  mocap   a new frame is read by the interpreter (FC_MOCAP, nothing else done), which then
+          calls again for the rest
+  update  every limit of `ControlLoop._check_limits`, the trajectory's end, the estimator's
+          preparation and the compiled cycle step (law, commit)
+  write   the setpoint frames encoded into their wire buffers and sent, `ValveDriver.write`'s
+          rules, and the pressure-tracking test
+
+A command, any other datagram (left queued), a limit out of bounds or the trajectory's end
+return FC_SLOW, with nothing done or with the frames read so far (FC_CHANGED), and the loop
+makes the cycle in Python as always: the driver's poll reads on where the C code stopped.
+
+The C code reads the loop's state from structs the loop fills in after every cycle it made
+itself (`push`); the state the C code changes (the streams' alive counters, the gripper's
+schedule, the node's last frames and counters, the estimator's last instant) stays in those
+structs until the loop needs it (`pull`, before any cycle, vent or counter report of its
+own). What it cannot report itself (a failed send, a non-finite law output, a
+pressure-tracking miss) it returns as bits, which the loop turns into counters, faults and
+events. tests/test_fast_cycle.py holds a core with it to one without, cycle by cycle.
 
 Only for the raw socket paths of drivers/frame_io.py (SocketCAN raw frames, udp_multicast
 records over IPv4) and with a C compiler; every other bus, and the core in a thread, keep the
@@ -43,6 +55,9 @@ if TYPE_CHECKING:
 _SOURCE = Path(__file__).with_name("fast_cycle.c")
 FC_SLOW, FC_DONE, FC_TX_FAILED, FC_NONFINITE, FC_TRACK_BAD, FC_TRACK_RESET, FC_MOCAP = (
     0, 1, 2, 4, 8, 16, 32)
+FC_CHANGED = 64  # frames were read: the struct holds newer state than the driver
+MAX_RX, MAX_BANKS = 10, 8
+RX_COUNTERS = ("rx_frames", "feedback_frames", "heartbeats", "sequence_errors")
 FC_UDP, FC_SOCKETCAN = 1, 2
 MAX_STREAMS = 9
 SHORT_SEND = -1  # a SocketCAN send that took less than a frame
@@ -61,13 +76,29 @@ class Tx(ctypes.Structure):
                 ("grip_burst", _ll), ("grip_sent", _d), ("node_vented", _ll), ("sent_ok", _ll)]
 
 
+class RxStream(ctypes.Structure):
+    _fields_ = [("can_id", _ll), ("kind", _ll), ("seed", _ll), ("bank", _ll), ("start", _ll),
+                ("count", _ll), ("last_counter", _ll), ("record", _p), ("record_len", _ll),
+                ("stamp_at", _ll), ("data_at", _ll)]
+
+
+class Rx(ctypes.Structure):
+    _fields_ = [("n", _ll), ("s", RxStream * MAX_RX), ("measured_bar", _p),
+                ("measured_gripper_bar", _d), ("scale_bar", _d), ("feedback_ns", _ll * MAX_BANKS),
+                ("n_banks", _ll), ("heartbeat_ns", _ll), ("status", ctypes.c_uint8 * 8),
+                ("status_new", _ll), ("n_states", _ll), ("n_reasons", _ll), ("version", _ll),
+                *((name, _ll) for name in RX_COUNTERS), ("max_frames", _ll),
+                ("buf", ctypes.c_uint8 * 4096)]
+
+
 class Cycle(ctypes.Structure):
     _fields_ = [("step", _p), ("step_arg", _p), ("tx", ctypes.POINTER(Tx)),
+                ("rx", ctypes.POINTER(Rx)),
                 ("cmd_head", _p), ("cmd_tail", _p), ("mocap_seq", _p), ("mocap_last_seq", _ll),
                 ("ok", _ll), ("state", _ll), ("grace_cycle", _ll), ("stale_s", _d),
                 ("heartbeat_s", _d), ("tol_bar", _d), ("mocap_frames", _ll),
-                ("mocap_rx_ns", _ll), ("mocap_frozen", _ll), ("heartbeat_ns", _ll),
-                ("feedback_ns", _ll), ("t0_ns", _ll), ("duration_s", _d), ("est_samples", _ll),
+                ("mocap_rx_ns", _ll), ("mocap_frozen", _ll), ("t0_ns", _ll), ("duration_s", _d),
+                ("est_samples", _ll),
                 ("t_uv", _ll), ("t_tip", _ll), ("est_ctl", _p), ("est_at", _ll),
                 ("est_pending", _ll), ("est_held", _ll),
                 ("p_cmd", _p), ("zero", _p), ("worst", _p), ("tracking_bad", _ll)]
@@ -79,6 +110,13 @@ def _library():
     if fast is None:
         return None
     tx = c_function("fast_cycle", _SOURCE, "softarm_tx_write", (_p, _p, _d), ctypes.c_int)
+    sizes = c_function("fast_cycle", _SOURCE, "softarm_fast_cycle_sizes", (_p,), None)
+    got = (_ll * 3)()
+    sizes(got)
+    want = (ctypes.sizeof(Cycle), ctypes.sizeof(Tx), ctypes.sizeof(Rx))
+    if tuple(got) != want:  # a field added on one side only: never call it
+        raise RuntimeError(f"fast_cycle.c's structs are {tuple(got)} bytes, their mirrors "
+                           f"{want}")
     return fast, tx
 
 
@@ -193,6 +231,74 @@ class SetpointTx:
         return ok
 
 
+class FeedbackRx:
+    """The node's frames the driver expects, as fast_cycle.c reads them: a bank's or the
+    gripper's feedback and NodeStatus whose CRC and fields are good (`ValveDriver._handle`'s
+    rules); any other datagram stays queued for the driver's own poll. The state they change
+    is taken from the driver (`push`) and given back (`pull`)."""
+
+    def __init__(self, drv: ValveDriver) -> None:
+        from drivers.protocol import PROTOCOL_VERSION, NodeState, VentReason
+        from drivers.valve_driver import MAX_FRAMES_PER_POLL
+
+        self.drv = drv
+        io = drv.raw_io
+        r = self.r = Rx()
+        plan = drv.rx_plan()
+        if len(plan) > MAX_RX:
+            raise ValueError(f"more than {MAX_RX} expected streams")
+        records = {} if not isinstance(io, UdpMulticastIO) else \
+            {can_id: rest for can_id, *rest in io.expected_records()}
+        self._keep = []
+        for s, (can_id, kind, seed, bank, start, count) in zip(r.s, plan, strict=False):
+            s.can_id, s.kind, s.seed, s.bank, s.start, s.count = (can_id, kind, seed, bank,
+                                                                  start, count)
+            if isinstance(io, UdpMulticastIO):
+                if can_id not in records:  # python-can's record of it has its own layout
+                    raise ValueError(f"no record layout for frames on {can_id:#x}")
+                record, stamp_at, data_at = records[can_id]
+                buf = ctypes.create_string_buffer(record, len(record))
+                self._keep.append(buf)
+                s.record, s.record_len = ctypes.addressof(buf), len(record)
+                s.stamp_at, s.data_at = stamp_at, data_at
+        r.n = len(plan)
+        self._measured = drv.measured_bar  # written in place by the C code
+        r.measured_bar = self._measured.ctypes.data
+        r.scale_bar = drv.setpoint_limits[2]
+        r.n_banks = len(drv.rx_state()[1])
+        r.n_states, r.n_reasons, r.version = len(NodeState), len(VentReason), PROTOCOL_VERSION
+        r.max_frames = MAX_FRAMES_PER_POLL
+        self.live = False
+        self.push()
+
+    def push(self) -> None:
+        self.pull()
+        last, feedback, heartbeat, gripper = self.drv.rx_state()
+        r = self.r
+        for s, k in zip(r.s, last, strict=False):
+            s.last_counter = k
+        r.feedback_ns[:len(feedback)] = feedback
+        r.heartbeat_ns, r.measured_gripper_bar = heartbeat, gripper
+        self.live = False
+
+    def pull(self, vented: bool | None = None) -> None:
+        """Back into the driver; `vented`: the node's Vented flag as the C code left it."""
+        if not self.live:
+            return
+        r = self.r
+        counted = {name: getattr(r, name) for name in RX_COUNTERS}
+        for name in RX_COUNTERS:
+            setattr(r, name, 0)
+        status = bytes(r.status) if r.status_new else None
+        r.status_new = 0
+        self.drv.set_rx_state([r.s[i].last_counter for i in range(r.n)],
+                              list(r.feedback_ns[:r.n_banks]), r.heartbeat_ns,
+                              r.measured_gripper_bar,
+                              self.drv.node_reports_vented if vented is None else vented,
+                              status, counted)
+        self.live = False
+
+
 class FastCycle:
     """`softarm_fast_cycle` on a CoreLoop's buffers and state (module docstring)."""
 
@@ -203,11 +309,13 @@ class FastCycle:
             raise ValueError("no C compiler")
         self._fn = lib[0]
         self.tx = SetpointTx(loop.valves)
+        self.rx = FeedbackRx(loop.valves)
         c = self.c = Cycle()
         self._ptr = ctypes.addressof(c)
         c.step = ctypes.cast(step._fn, _p).value
         c.step_arg = step._ptr
         c.tx = ctypes.pointer(self.tx.t)
+        c.rx = ctypes.pointer(self.rx.r)
         c.cmd_head, c.cmd_tail = loop.cmd.head.ctypes.data, loop.cmd.tail.ctypes.data
         c.mocap_seq = loop.shm_mocap.lock.seq.ctypes.data
         c.stale_s, c.heartbeat_s, c.tol_bar = loop.stale_s, loop.heartbeat_s, loop.tol_bar
@@ -223,15 +331,17 @@ class FastCycle:
         """FC_SLOW or FC_MOCAP (nothing changed) or FC_DONE and its bits. With inputs_read
         the loop has just read the mocap frame that FC_MOCAP announced (and pushed it)."""
         rc = self._fn(self._ptr, now_ns, wall_ns, cycle, inputs_read)
-        if rc & FC_DONE:
-            self.tx.live = True
-            self.cycles += 1
+        if rc & (FC_DONE | FC_CHANGED):
+            self.tx.live = self.rx.live = True
+            if rc & FC_DONE:
+                self.cycles += 1
         return rc
 
     def pull(self, loop: CoreLoop) -> None:
         """What the C cycles changed, back into the loop's objects."""
         if not self.tx.live:
             return
+        self.rx.pull(bool(self.tx.t.node_vented))  # the C code keeps the flag with the tx's
         self.tx.pull()
         c = self.c
         loop.estimator.set_prepared(None if c.est_at < 0 else c.est_at, bool(c.est_pending),
@@ -241,13 +351,13 @@ class FastCycle:
         """The loop's state into the struct: after every cycle the loop made itself, and
         whenever its state changed outside a cycle."""
         self.pull(loop)
+        self.rx.push()
         self.tx.push()
         c = self.c
         st = loop.state
         c.state = int(st)
         c.grace_cycle = loop.state_since_cycle + loop.node_grace_cycles
         self.push_mocap(loop)
-        c.heartbeat_ns, c.feedback_ns = loop.valves.health_ns()
         traj = loop.trajectory
         c.t0_ns = loop.t0_ns
         c.duration_s = traj.duration_s if traj is not None else 0.0
