@@ -64,14 +64,15 @@ def _frames(kind: str, sock: socket.socket) -> list[tuple[int, bytes]]:
 
 
 @contextmanager
-def _driver(kind: str, mp: pytest.MonkeyPatch, n_chambers: int, tag: str
-            ) -> Iterator[tuple[ValveDriver, socket.socket]]:
+def _driver(kind: str, mp: pytest.MonkeyPatch, n_chambers: int, tag: str,
+            limit_bar: float = LIMIT) -> Iterator[tuple[ValveDriver, socket.socket]]:
     with _pair(kind) as (ours, peer):
         io = fio.SocketcanIO(ours) if kind == "socketcan" else \
             fio.UdpMulticastIO(ours, peer.getsockname())
         with mp.context() as m:
             m.setattr("drivers.valve_driver.frame_io", lambda bus: io)
-            drv = ValveDriver(ValveBusConfig(n_chambers=n_chambers, gripper_every=3),
+            drv = ValveDriver(ValveBusConfig(n_chambers=n_chambers, gripper_every=3,
+                                             limit_bar=limit_bar),
                               bus=can.Bus(interface="virtual", channel=f"fc-{tag}-{os.getpid()}"))
         try:
             yield drv, peer
@@ -91,12 +92,12 @@ steps = st.lists(st.one_of(
 
 @pytest.mark.parametrize("kind", ["udp", "socketcan"])
 @settings(max_examples=150, deadline=None)
-@given(seq=steps, n_chambers=st.sampled_from([3, 6, 7, 12]))
+@given(seq=steps, n_chambers=st.sampled_from([3, 6, 7, 12]), limit=st.sampled_from([0.5, LIMIT]))
 def test_the_compiled_write_sends_the_drivers_frames_and_never_above_the_limit(
-        kind: str, seq: list, n_chambers: int) -> None:
+        kind: str, seq: list, n_chambers: int, limit: float) -> None:
     with pytest.MonkeyPatch.context() as mp, ExitStack() as stack:
-        py, py_peer = stack.enter_context(_driver(kind, mp, n_chambers, "py"))
-        cd, c_peer = stack.enter_context(_driver(kind, mp, n_chambers, "c"))
+        py, py_peer = stack.enter_context(_driver(kind, mp, n_chambers, "py", limit))
+        cd, c_peer = stack.enter_context(_driver(kind, mp, n_chambers, "c", limit))
         tx = SetpointTx(cd)
         db = protocol.load_database()
         for step in seq:
@@ -116,7 +117,7 @@ def test_the_compiled_write_sends_the_drivers_frames_and_never_above_the_limit(
             assert got == want, step
             for can_id, data in got:
                 decoded = db.get_message_by_frame_id(can_id).decode(data)
-                assert all(0.0 <= v <= LIMIT for k, v in decoded.items()
+                assert all(0.0 <= v <= limit <= LIMIT for k, v in decoded.items()
                            if k == "Gripper" or k.startswith("P")), decoded
                 assert protocol.frame_crc(can_id, data) == data[7]
         tx.pull()
@@ -249,7 +250,7 @@ def _junk(k: int, ids) -> can.Message | None:
 
 
 def _drive(loop, node, cycles: int, stuck_from: int | None = None,
-           junk: bool = False) -> list[np.void]:
+           junk: bool = False, poison_at: int | None = None) -> list[np.void]:
     """The same inputs every run: mocap every 4th cycle, the node stepped and reporting,
     arm at cycle 40, a circle at 60, from `stuck_from` on the node reporting 1.2 bar whatever
     it is told, and with `junk` frames the driver counts and drops; returns the records."""
@@ -287,6 +288,8 @@ def _drive(loop, node, cycles: int, stuck_from: int | None = None,
             loop.submit_envelope(Envelope(("arm",)))
         if k == 60:
             loop.submit_envelope(Envelope(("run", traj, traj.name, {})))
+        if k == poison_at:  # the adapted parameters turn NaN: the law's output is not finite
+            loop.controller.a_hat[:] = np.nan
         loop.tick(now, 0)
         loop.recorder.ring.drain(lambda r: records.append(r.copy()))
     return records
@@ -329,3 +332,23 @@ def test_a_core_with_the_fast_cycle_records_and_sends_what_the_interpreter_does(
     assert states == ({1, 2, 3} if stuck_from is None else {1, 2, 3, 4})  # all compared
     p = np.array([r["pressure_cmd_bar"] for r in r1])
     assert p.max() > 0.0 and np.all(p <= LIMIT)
+
+
+def test_a_non_finite_law_output_in_a_fast_cycle_faults_and_sends_only_zero(monkeypatch) -> None:
+    from softarmd.daemon.faults import Fault
+
+    with _core(monkeypatch, True, "nan") as (loop, node):
+        records = _drive(loop, node, 400, poison_at=300)
+        fast_before = loop.fast_cycle.cycles
+        assert loop.state.name == "FAULT" and loop.faults & Fault.NON_FINITE
+        first = next(r for r in records if r["fault_mask"])
+        assert first["cycle"] == 300  # the cycle the law turned non-finite
+        sent = [p for p in records if p["cycle"] >= 300]
+        assert all(np.all(r["pressure_cmd_bar"] == 0.0) for r in sent)
+        # what reached the node from then on: every setpoint 0
+        db = protocol.load_database()
+        tail = node._bus.log[-50:]
+        for can_id, data in tail:
+            decoded = db.get_message_by_frame_id(can_id).decode(data)
+            assert all(v == 0.0 for k, v in decoded.items() if k == "Gripper" or k.startswith("P"))
+        assert fast_before > 300  # the FAULT cycles ran in C too
