@@ -187,14 +187,15 @@ class PeerBus:
 
 
 @contextmanager
-def _core(mp: pytest.MonkeyPatch, fast: bool, tag: str, kind: str = "udp"):
+def _core(mp: pytest.MonkeyPatch, fast: bool | None, tag: str, kind: str = "udp",
+          cfg=None):
     from sim_bus.valve_node import ValveNode
     from softarmd.daemon.config import DaemonConfig
     from softarmd.daemon.core import CoreLoop, CoreShape, build_layout, build_parts
     from softarmd.daemon.shm import Segment
     from softarmd.recording.layout import blank_record
 
-    cfg = DaemonConfig.default()
+    cfg = cfg or DaemonConfig.default()
     with _pair(kind) as (ours, peer):
         io = fio.SocketcanIO(ours) if kind == "socketcan" else \
             fio.UdpMulticastIO(ours, peer.getsockname())
@@ -352,3 +353,13 @@ def test_a_non_finite_law_output_in_a_fast_cycle_faults_and_sends_only_zero(monk
             decoded = db.get_message_by_frame_id(can_id).decode(data)
             assert all(v == 0.0 for k, v in decoded.items() if k == "Gripper" or k.startswith("P"))
         assert fast_before > 300  # the FAULT cycles ran in C too
+
+
+def test_the_configuration_turns_the_compiled_cycle_off_and_the_note_says_so(monkeypatch) -> None:
+    from softarmd.daemon.config import DaemonConfig
+
+    off = DaemonConfig.default().with_overrides({"loop": {"compiled_cycle": False}})
+    with _core(monkeypatch, None, "cfg-off", cfg=off) as (loop, _):
+        assert loop.fast_cycle is None and "compiled_cycle = false" in loop.fast_note
+    with _core(monkeypatch, None, "cfg-on") as (loop, _):
+        assert loop.fast_cycle is not None and "compiled (fast_cycle.c)" in loop.fast_note

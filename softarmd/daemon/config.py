@@ -382,6 +382,7 @@ class LoopConfig(Table):
     idle: one_of(("sleep", "poll")) = "sleep"
     mlockall: Flag = False
     freeze_gc: Flag = True
+    compiled_cycle: Flag = True
     max_consecutive_overruns: _count(1, 1_000_000) = 10
 
     @property

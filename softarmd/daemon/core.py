@@ -232,7 +232,7 @@ class CoreLoop(ControlLoop):
     def __init__(self, cfg: DaemonConfig, *, views: dict, valves: ValveBus,
                  controller: Controller, estimator: ConfigurationEstimator, blank,
                  ppid: int | None, companion_timeout_s: float = COMPANION_TIMEOUT_S,
-                 fast: bool = True) -> None:
+                 fast: bool | None = None) -> None:
         self.fast_cycle: FastCycle | None = None  # set last: the loop's state must exist
         self._fast_made = False  # this tick's cycle was made by the fast cycle
         self.out = MsgRing(views, "out")
@@ -261,13 +261,13 @@ class CoreLoop(ControlLoop):
         self.status[S_PID] = os.getpid()
         self.status[S_STARTED] = self.started_ns
         self.status[S_CTRL] = CONTROLLER_CODES[self.controller_name]
-        self.fast_note = "quiet cycles: in Python (not asked for)"
-        if fast:
+        self.fast_note = "ordinary cycles: in Python (loop.compiled_cycle = false)"
+        if cfg.loop.compiled_cycle if fast is None else fast:
             try:
                 self.fast_cycle = FastCycle(self)
-                self.fast_note = "quiet cycles: compiled (fast_cycle.c)"
+                self.fast_note = "ordinary cycles: compiled (fast_cycle.c)"
             except ValueError as e:
-                self.fast_note = f"quiet cycles: in Python ({e})"
+                self.fast_note = f"ordinary cycles: in Python ({e})"
 
     # -- the quiet cycle in C (fast_cycle.py) --------------------------------------------------
     def cycle_once(self, now_ns: int) -> None:
