@@ -251,7 +251,8 @@ def _junk(k: int, ids) -> can.Message | None:
 
 
 def _drive(loop, node, cycles: int, stuck_from: int | None = None,
-           junk: bool = False, poison_at: int | None = None) -> list[np.void]:
+           junk: bool = False, poison_at: int | None = None,
+           hooks: dict | None = None) -> list[np.void]:
     """The same inputs every run: mocap every 4th cycle, the node stepped and reporting,
     arm at cycle 40, a circle at 60, from `stuck_from` on the node reporting 1.2 bar whatever
     it is told, and with `junk` frames the driver counts and drops; returns the records."""
@@ -291,6 +292,8 @@ def _drive(loop, node, cycles: int, stuck_from: int | None = None,
             loop.submit_envelope(Envelope(("run", traj, traj.name, {})))
         if k == poison_at:  # the adapted parameters turn NaN: the law's output is not finite
             loop.controller.a_hat[:] = np.nan
+        if hooks and k in hooks:
+            hooks[k]()
         loop.tick(now, 0)
         loop.recorder.ring.drain(lambda r: records.append(r.copy()))
     return records
@@ -363,3 +366,21 @@ def test_the_configuration_turns_the_compiled_cycle_off_and_the_note_says_so(mon
         assert loop.fast_cycle is None and "compiled_cycle = false" in loop.fast_note
     with _core(monkeypatch, None, "cfg-on") as (loop, _):
         assert loop.fast_cycle is not None and "compiled (fast_cycle.c)" in loop.fast_note
+
+
+def test_an_exception_reading_mocap_in_a_fast_cycle_faults_and_vents(monkeypatch) -> None:
+    from softarmd.daemon.faults import Fault
+
+    def broken() -> bool:
+        raise RuntimeError("torn beyond repair")
+
+    with _core(monkeypatch, True, "exc") as (loop, node):
+        states = []
+        records = _drive(loop, node, 212, hooks={
+            199: lambda: states.append(loop.state.name),
+            200: lambda: monkeypatch.setattr(loop, "_read_mocap", broken)})
+        assert states == ["RUNNING"]
+        assert loop.state.name == "FAULT" and loop.faults & Fault.EXCEPTION
+        assert records[200]["fault_mask"] & Fault.EXCEPTION  # the first mocap cycle after
+        assert all(np.all(r["pressure_cmd_bar"] == 0.0) for r in records[200:])
+        assert node.setpoints_bar.max() == 0.0

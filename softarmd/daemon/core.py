@@ -269,17 +269,24 @@ class CoreLoop(ControlLoop):
             except ValueError as e:
                 self.fast_note = f"ordinary cycles: in Python ({e})"
 
-    # -- the quiet cycle in C (fast_cycle.py) --------------------------------------------------
+    # -- the ordinary cycle in C (fast_cycle.py) -----------------------------------------------
     def cycle_once(self, now_ns: int) -> None:
         fc = self.fast_cycle
         fresh = False
         if fc is not None:
             if self.requests.empty():
-                rc = fc(now_ns, self.wall_clock(), self.cycle)
-                if rc & FC_MOCAP:  # the last news: a mocap frame, read here, then the rest
-                    fresh = self._read_mocap()
-                    fc.push_mocap(self)
-                    rc = fc(now_ns, self.wall_clock(), self.cycle, 1)
+                try:
+                    rc = fc(now_ns, self.wall_clock(), self.cycle)
+                    if rc & FC_MOCAP:  # the last news: a mocap frame, read here, then the rest
+                        fresh = self._read_mocap()
+                        fc.push_mocap(self)
+                        rc = fc(now_ns, self.wall_clock(), self.cycle, 1)
+                except Exception as e:  # as in the loop's own cycle: fault, vented setpoints
+                    fc.pull(self)
+                    self._fast_made = False
+                    self.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} in the loop: {e}")
+                    self.valves.write(self.zero)
+                    return
                 if rc & FC_DONE:
                     self._fast_made = True
                     if rc != FC_DONE:
