@@ -14,7 +14,7 @@ import time
 def main() -> int:
     from sim_bus.plant import ArmPlant, true_params
     from softarmd.control import Controller
-    from softarmd.daemon import cycle_step
+    from softarmd.daemon import cycle_step, fast_cycle
     from softarmd.estimate.estimator import ConfigurationEstimator
     from softarmd.model import ArmModel, ArmParams, native
 
@@ -29,7 +29,8 @@ def main() -> int:
     ]
     for lib in built:
         print(f"  {lib.path.name}: {'compiled' if lib.compiled else 'interpreted'}")
-    helpers = {"inplace_call": native._call_helper(), "cycle_step": cycle_step._compiled()}
+    helpers = {"inplace_call": native._call_helper(), "cycle_step": cycle_step._compiled(),
+               "fast_cycle": fast_cycle._library()}
     for name, fn in helpers.items():
         print(f"  {name}: {'compiled' if fn is not None else 'Python (no C compiler)'}")
     print(f"prebuild: {len(built) + len(helpers)} libraries ready in "
