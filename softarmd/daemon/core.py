@@ -265,6 +265,7 @@ class CoreLoop(ControlLoop):
         if cfg.loop.compiled_cycle if fast is None else fast:
             try:
                 self.fast_cycle = FastCycle(self)
+                self._fc_call, self._fc_at = self.fast_cycle.call, self.fast_cycle.address
                 self.fast_note = "ordinary cycles: compiled (fast_cycle.c)"
             except ValueError as e:
                 self.fast_note = f"ordinary cycles: in Python ({e})"
@@ -276,7 +277,10 @@ class CoreLoop(ControlLoop):
         if fc is not None:
             if self.requests.empty():
                 try:
-                    rc = fc(now_ns, self.wall_clock(), self.cycle)
+                    rc = self._fc_call(self._fc_at, now_ns, self.wall_clock(), self.cycle, 0)
+                    if rc == FC_DONE:  # the usual cycle: nothing more to do here
+                        self._fast_made = True
+                        return
                     if rc & FC_MOCAP:  # the last news: a mocap frame, read here, then the rest
                         fresh = self._read_mocap()
                         fc.push_mocap(self)

@@ -90,6 +90,8 @@ typedef struct {
   const double *p_cmd, *zero;
   const double *worst;
   long long tracking_bad;             /* nonzero: a good cycle resets the count (FC_TRACK_RESET) */
+  long long live;                     /* out: the structs hold newer state than the loop */
+  long long cycles;                   /* out: cycles made here */
 } fc_cycle;
 
 enum { IDLE = 1, ARMED = 2, RUNNING = 3, FAULT = 4, ESTOP = 5 };          /* states.py */
@@ -267,8 +269,8 @@ static double age_s(long long now, long long then) {
  * only news is a mocap frame (the interpreter reads it, then calls again with inputs_read),
  * or FC_DONE with the bits of what the interpreter still has to report (a failed send, a
  * non-finite law output, tracking). */
-int softarm_fast_cycle(fc_cycle *c, long long now, long long wall, long long cycle,
-                       int inputs_read) {
+static int cycle_body(fc_cycle *c, long long now, long long wall, long long cycle,
+                      int inputs_read) {
   if (!c->ok) return FC_SLOW;
   int changed = 0;
   if (!inputs_read) {
@@ -327,6 +329,14 @@ int softarm_fast_cycle(fc_cycle *c, long long now, long long wall, long long cyc
     c->tracking_bad = 0;
     rc |= FC_TRACK_RESET;
   }
+  return rc;
+}
+
+int softarm_fast_cycle(fc_cycle *c, long long now, long long wall, long long cycle,
+                       int inputs_read) {
+  int rc = cycle_body(c, now, wall, cycle, inputs_read);
+  if (rc & (FC_DONE | FC_CHANGED)) c->live = 1;
+  if (rc & FC_DONE) c->cycles++;
   return rc;
 }
 

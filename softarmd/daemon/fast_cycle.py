@@ -101,7 +101,8 @@ class Cycle(ctypes.Structure):
                 ("est_samples", _ll),
                 ("t_uv", _ll), ("t_tip", _ll), ("est_ctl", _p), ("est_at", _ll),
                 ("est_pending", _ll), ("est_held", _ll),
-                ("p_cmd", _p), ("zero", _p), ("worst", _p), ("tracking_bad", _ll)]
+                ("p_cmd", _p), ("zero", _p), ("worst", _p), ("tracking_bad", _ll),
+                ("live", _ll), ("cycles", _ll)]
 
 
 def _library():
@@ -324,26 +325,37 @@ class FastCycle:
         c.worst = step.worst.ctypes.data
         self._keep = (loop.cmd.head, loop.cmd.tail, loop.shm_mocap.lock.seq, loop.p_cmd,
                       loop.zero, step.worst, loop.estimator.control_inputs)
-        self.cycles = 0  # cycles made here
         self.push(loop)
 
+    @property
+    def call(self):
+        """`call(address, now_ns, wall_ns, cycle, inputs_read)`: the C function itself, for
+        the loop's cycle (no Python frame between): FC_SLOW or FC_MOCAP (nothing changed, or
+        FC_CHANGED: frames read), or FC_DONE and its bits. With inputs_read the loop has just
+        read the mocap frame that FC_MOCAP announced (and pushed it)."""
+        return self._fn
+
+    @property
+    def address(self) -> int:
+        return self._ptr
+
     def __call__(self, now_ns: int, wall_ns: int, cycle: int, inputs_read: int = 0) -> int:
-        """FC_SLOW or FC_MOCAP (nothing changed) or FC_DONE and its bits. With inputs_read
-        the loop has just read the mocap frame that FC_MOCAP announced (and pushed it)."""
-        rc = self._fn(self._ptr, now_ns, wall_ns, cycle, inputs_read)
-        if rc & (FC_DONE | FC_CHANGED):
-            self.tx.live = self.rx.live = True
-            if rc & FC_DONE:
-                self.cycles += 1
-        return rc
+        return self._fn(self._ptr, now_ns, wall_ns, cycle, inputs_read)
+
+    @property
+    def cycles(self) -> int:
+        """Cycles made in C."""
+        return self.c.cycles
 
     def pull(self, loop: CoreLoop) -> None:
         """What the C cycles changed, back into the loop's objects."""
-        if not self.tx.live:
+        c = self.c
+        if not c.live:
             return
+        c.live = 0
+        self.tx.live = self.rx.live = True
         self.rx.pull(bool(self.tx.t.node_vented))  # the C code keeps the flag with the tx's
         self.tx.pull()
-        c = self.c
         loop.estimator.set_prepared(None if c.est_at < 0 else c.est_at, bool(c.est_pending),
                                     bool(c.est_held))
 
