@@ -8,6 +8,7 @@ same frames as one that makes all of them in Python, from the same inputs.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import socket
 from collections.abc import Iterator
@@ -273,12 +274,20 @@ def _drive(loop, node, cycles: int, stuck_from: int | None = None,
     for k in range(cycles):
         now = mono0 + k * period
         clock[0] = now
+        writing = None
         if k % 4 == 0:
             pos, quat = _pose(k, rng, loop)
             seq += 1
             stamp = now - mono0 + wall0 - 4_000_000
-            loop.shm_mocap.lock.write((pos, quat, np.full(nb, stamp), np.full(nb, seq),
-                                       np.full(nb, now)))
+            frame = (pos, quat, np.full(nb, stamp), np.full(nb, seq), np.full(nb, now))
+            if junk and k % 92 == 8:  # a writer caught mid-write when the cycle reads
+                writing = loop.shm_mocap.lock.write_steps(frame)
+                next(writing)
+            elif junk and k % 36 == 12:  # one body of a later capture: a partial frame
+                frame[2][-1] += 1_000_000
+                loop.shm_mocap.lock.write(frame)
+            else:
+                loop.shm_mocap.lock.write(frame)
         node.step(now)
         measured = np.clip(node.setpoints_bar * 0.98, 0, None)
         if stuck_from is not None and k >= stuck_from:
@@ -295,6 +304,9 @@ def _drive(loop, node, cycles: int, stuck_from: int | None = None,
         if hooks and k in hooks:
             hooks[k]()
         loop.tick(now, 0)
+        if writing is not None:
+            for _ in writing:  # the write completes after the cycle
+                pass
         loop.recorder.ring.drain(lambda r: records.append(r.copy()))
     return records
 
@@ -315,17 +327,25 @@ def test_a_core_with_the_fast_cycle_records_and_sends_what_the_interpreter_does(
             k = loop.e2e_count
             latencies = (loop.e2e_ns[:k].copy(), loop.rx_to_can_ns[:k].copy(),
                          loop.e2e_src_ns[:k].copy())
+            kept = (loop.mocap.state(), loop.estimator.sample_state(), loop.shm_mocap.last_seq,
+                    loop.shm_mocap.torn, loop.valves.rx_state(), loop.valves.tx_state(),
+                    loop.valves.node_reports_vented, loop.valves.node_state, loop.tracking_bad)
             runs[fast] = (records, node._bus.log, loop.state.name,
                           loop.fast_cycle.cycles if fast else 0, dict(loop.valves.counters),
-                          latencies)
-    (r0, log0, st0, _, c0, lat0), (r1, log1, st1, fast_cycles, c1, lat1) = runs[False], runs[True]
-    assert len(lat0[0]) == 200  # every mocap frame answered
+                          latencies, kept)
+    (r0, log0, st0, _, c0, lat0, kept0) = runs[False]
+    (r1, log1, st1, fast_cycles, c1, lat1, kept1) = runs[True]
+    assert repr(kept1) == repr(kept0)  # what the loop keeps between cycles (repr: NaN equal)
+    answered = len(lat0[0])  # every complete frame, once
+    assert answered == 200 if not junk else 150 < answered < 200
     for a, b in zip(lat0, lat1, strict=True):
         np.testing.assert_array_equal(a, b)
     assert st0 == st1 == ("RUNNING" if stuck_from is None else "FAULT")
     assert fast_cycles > (700 if junk else 790)  # most of the 800 cycles made in C
     if junk:
         assert c0["crc_errors"] > 0 and c0["unknown_frames"] > 0 and c0["version_mismatch"] > 0
+        partial, torn = kept0[0][3], kept0[3]
+        assert partial > 0 and torn > 0
     assert log1 == log0 and len(log0) > 800
     assert c1 == c0
     assert len(r1) == len(r0) == 800
@@ -368,19 +388,19 @@ def test_the_configuration_turns_the_compiled_cycle_off_and_the_note_says_so(mon
         assert loop.fast_cycle is not None and "compiled (fast_cycle.c)" in loop.fast_note
 
 
-def test_an_exception_reading_mocap_in_a_fast_cycle_faults_and_vents(monkeypatch) -> None:
+def test_an_exception_in_the_fast_cycles_call_faults_and_vents(monkeypatch) -> None:
     from softarmd.daemon.faults import Fault
 
-    def broken() -> bool:
-        raise RuntimeError("torn beyond repair")
+    def broken(*args) -> int:
+        raise ctypes.ArgumentError("argument 2: wrong type")
 
     with _core(monkeypatch, True, "exc") as (loop, node):
         states = []
         records = _drive(loop, node, 212, hooks={
             199: lambda: states.append(loop.state.name),
-            200: lambda: monkeypatch.setattr(loop, "_read_mocap", broken)})
+            200: lambda: monkeypatch.setattr(loop, "_fc_call", broken)})
         assert states == ["RUNNING"]
         assert loop.state.name == "FAULT" and loop.faults & Fault.EXCEPTION
-        assert records[200]["fault_mask"] & Fault.EXCEPTION  # the first mocap cycle after
+        assert records[200]["fault_mask"] & Fault.EXCEPTION  # the cycle it first raised in
         assert all(np.all(r["pressure_cmd_bar"] == 0.0) for r in records[200:])
         assert node.setpoints_bar.max() == 0.0

@@ -39,6 +39,8 @@ from drivers.valve_driver import COUNTER_NAMES, ValveBusConfig, ValveDriver
 from softarmd.control import Controller
 from softarmd.daemon.config import DaemonConfig
 from softarmd.daemon.fast_cycle import (
+    FC_ANSWERED,
+    FC_CHANGED,
     FC_DONE,
     FC_MOCAP,
     FC_NONFINITE,
@@ -180,6 +182,15 @@ class ShmMocapSource:
         write since."""
         return self._last_seq
 
+    @last_seq.setter
+    def last_seq(self, seq: int) -> None:  # C code read it (softarmd/daemon/fast_cycle.c)
+        self._last_seq = seq
+
+    @property
+    def buffers(self) -> tuple[np.ndarray, np.ndarray]:
+        """(scratch, good): the frame's bytes as read, and the last consistent frame."""
+        return self._scratch, self._good_buf
+
     def read_into(self, out_pos: np.ndarray, out_quat: np.ndarray, out_t_ns: np.ndarray,
                   out_seq: np.ndarray, *, out_rx_mono_ns: np.ndarray | None = None) -> bool:
         """`out` must be the same arrays every call (MocapInput's): with no write since the
@@ -273,7 +284,7 @@ class CoreLoop(ControlLoop):
     # -- the ordinary cycle in C (fast_cycle.py) -----------------------------------------------
     def cycle_once(self, now_ns: int) -> None:
         fc = self.fast_cycle
-        fresh = False
+        fresh = False  # a new mocap frame went to the estimator outside the loop's own read
         if fc is not None:
             if self.requests.empty():
                 try:
@@ -281,8 +292,12 @@ class CoreLoop(ControlLoop):
                     if rc == FC_DONE:  # the usual cycle: nothing more to do here
                         self._fast_made = True
                         return
-                    if rc & FC_MOCAP:  # the last news: a mocap frame, read here, then the rest
-                        fresh = self._read_mocap()
+                    if rc & FC_ANSWERED:
+                        fresh = fc.answered
+                    elif rc & FC_MOCAP:  # a frame the C code leaves to the loop's own read
+                        if self._read_mocap():
+                            fresh = (self.mocap.last_frame_t_ns,
+                                     self.mocap.last_frame_rx_mono_ns)
                         fc.push_mocap(self)
                         rc = fc(now_ns, self.wall_clock(), self.cycle, 1)
                 except Exception as e:  # as in the loop's own cycle: fault, vented setpoints
@@ -293,16 +308,16 @@ class CoreLoop(ControlLoop):
                     return
                 if rc & FC_DONE:
                     self._fast_made = True
-                    if rc != FC_DONE:
+                    if rc & ~(FC_DONE | FC_ANSWERED | FC_CHANGED):
                         self._fast_bits(fc, rc)
                     if fresh:
-                        self._answered()
+                        self._answered(*fresh)
                     return
             fc.pull(self)
         self._fast_made = False
         super().cycle_once(now_ns)
-        if fresh and not self._fresh:  # the frame read above was not new to it
-            self._answered()
+        if fresh and not self._fresh:  # the frame taken above was not new to the loop's read
+            self._answered(*fresh)
 
     def _fast_bits(self, fc: FastCycle, rc: int) -> None:
         """What a fast cycle left the loop to report: counters, faults, the tracking count."""

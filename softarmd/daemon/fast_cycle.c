@@ -1,5 +1,6 @@
 /* The real-time core's cycle where nothing unusual happened, in one foreign call
- * (softarmd/daemon/fast_cycle.py): the node's expected frames read and decoded, the limits
+ * (softarmd/daemon/fast_cycle.py): the node's expected frames read and decoded, the mocap
+ * frame read from its seqlock and given to the estimator, the limits
  * checked, the estimator's preparation and the compiled cycle step (cycle_step.c, passed in as
  * a pointer), the setpoint frames encoded into their preallocated wire buffers and sent, and
  * the pressure-tracking test. A command, any other datagram, a limit out of bounds or the
@@ -69,11 +70,32 @@ typedef struct {
   uint8_t buf[4096];
 } fc_rx;
 
+/* The mocap frame: the seqlock in the segment, ShmMocapSource's buffers, MocapInput's arrays
+ * and counts, and what ConfigurationEstimator.add_sample keeps (core.py, mocap_input.py,
+ * estimator.py). */
+enum { FC_MAX_BODIES = 16 };
+typedef struct {
+  const uint8_t *frame;            /* the seqlock's frame in the segment */
+  long long frame_len, retries;
+  uint8_t *scratch, *good;         /* ShmMocapSource's copies (its arrays, written in place) */
+  long long off_pos, off_quat, off_t, off_seq, off_rx, nb;
+  long long torn;                  /* in/out */
+  double *pos, *quat;              /* MocapInput's arrays (pos: the staging record's) */
+  int64_t *t_ns, *seq, *rx;
+  long long last_frame_t_ns, last_frame_rx_ns, frames, partial, identical; /* in/out */
+  uint8_t prev_pose[FC_MAX_BODIES * 7 * 8];
+  long long prev_len;              /* in/out: 0 before a first frame */
+  double *est_quat, *est_tip_w;    /* the estimator's inputs */
+  long long tip_samples, last_source_ns; /* in/out */
+  double max_gap_s;
+} fc_mocap;
+
 typedef struct {
   softarm_step_fn step;
   void *step_arg;
   fc_tx *tx;
   fc_rx *rx;
+  fc_mocap *mocap;
   const int64_t *cmd_head, *cmd_tail; /* the command ring's cells */
   const int64_t *mocap_seq;           /* the mocap seqlock's sequence */
   long long mocap_last_seq;           /* the sequence of the frame the loop holds */
@@ -91,6 +113,7 @@ typedef struct {
   const double *worst;
   long long tracking_bad;             /* nonzero: a good cycle resets the count (FC_TRACK_RESET) */
   long long live;                     /* out: the structs hold newer state than the loop */
+  long long took_frame;               /* out: this call gave a new mocap frame to the estimator */
   long long cycles;                   /* out: cycles made here */
 } fc_cycle;
 
@@ -98,7 +121,8 @@ enum { IDLE = 1, ARMED = 2, RUNNING = 3, FAULT = 4, ESTOP = 5 };          /* sta
 enum { TIP = 1, RUN = 2, ESTIMATE = 8, LAW = 16, COMMITTED = 1 };          /* cycle_step */
 enum { C_MODE_UV, C_DT_UV, C_MODE_TIP, C_DT_TIP, C_PRED_UV, C_PRED_TIP, C_HOLD }; /* estimator */
 enum { FC_SLOW = 0, FC_DONE = 1, FC_TX_FAILED = 2, FC_NONFINITE = 4, FC_TRACK_BAD = 8,
-       FC_TRACK_RESET = 16, FC_MOCAP = 32, FC_CHANGED = 64 };
+       FC_TRACK_RESET = 16, FC_MOCAP = 32, FC_CHANGED = 64, FC_ANSWERED = 128 };
+enum { KEEP = 0, FUSE = 1, RESTART = 2 }; /* filter.py's modes */
 
 static uint8_t crc_table[256];
 
@@ -260,6 +284,93 @@ static int drain(fc_cycle *c, long long now, long long *took) {
   return 0;
 }
 
+/* Seqlock._consistent: the frame into scratch until the same even sequence was seen before
+ * and after; that sequence, or -1. */
+static long long read_frame(fc_cycle *c) {
+  fc_mocap *m = c->mocap;
+  for (long long k = 0; k < m->retries; k++) {
+    long long s1 = __atomic_load_n(c->mocap_seq, __ATOMIC_ACQUIRE);
+    if (s1 & 1) continue;
+    memcpy(m->scratch, m->frame, (size_t)m->frame_len);
+    __atomic_thread_fence(__ATOMIC_ACQUIRE);
+    if (__atomic_load_n(c->mocap_seq, __ATOMIC_RELAXED) == s1) return s1;
+  }
+  return -1;
+}
+
+static void filter_mode(long long t, long long last, double max_gap, double *mode, double *dt) {
+  *dt = 0.0;
+  if (last < 0) { *mode = RESTART; return; }
+  double d = (double)(t - last) * 1e-9;
+  if (d <= 0) { *mode = KEEP; return; }
+  if (d > max_gap) { *mode = RESTART; return; }
+  *mode = FUSE;
+  *dt = d;
+}
+
+/* ShmMocapSource.read_into, MocapInput.read and (for a new complete frame) the estimator's
+ * add_sample: whether a new frame went to the estimator. */
+static int read_mocap(fc_cycle *c) {
+  fc_mocap *m = c->mocap;
+  long long got = read_frame(c);
+  if (got >= 0) {
+    c->mocap_last_seq = got;
+    memcpy(m->good, m->scratch, (size_t)m->frame_len);
+  } else {
+    m->torn++;
+  }
+  long long nb = m->nb;
+  memcpy(m->pos, m->good + m->off_pos, (size_t)nb * 3 * 8);
+  memcpy(m->quat, m->good + m->off_quat, (size_t)nb * 4 * 8);
+  memcpy(m->t_ns, m->good + m->off_t, (size_t)nb * 8);
+  memcpy(m->seq, m->good + m->off_seq, (size_t)nb * 8);
+  memcpy(m->rx, m->good + m->off_rx, (size_t)nb * 8);
+  long long t = m->t_ns[0], lo = m->t_ns[0], hi = m->t_ns[0], seq_min = m->seq[0];
+  long long rx_max = m->rx[0];
+  for (long long b = 1; b < nb; b++) {
+    if (m->t_ns[b] < lo) lo = m->t_ns[b];
+    if (m->t_ns[b] > hi) hi = m->t_ns[b];
+    if (m->seq[b] < seq_min) seq_min = m->seq[b];
+    if (m->rx[b] > rx_max) rx_max = m->rx[b];
+  }
+  if (t <= m->last_frame_t_ns || seq_min < 0) return 0;
+  if (lo != hi) {
+    if (lo > m->last_frame_t_ns) m->partial++;
+    return 0;
+  }
+  m->last_frame_t_ns = t;
+  m->last_frame_rx_ns = rx_max;
+  m->frames++;
+  size_t pose_len = (size_t)nb * 7 * 8;
+  uint8_t pose[FC_MAX_BODIES * 7 * 8];
+  memcpy(pose, m->pos, (size_t)nb * 3 * 8);
+  memcpy(pose + nb * 3 * 8, m->quat, (size_t)nb * 4 * 8);
+  int same = m->prev_len == (long long)pose_len && !memcmp(pose, m->prev_pose, pose_len);
+  m->identical = same ? m->identical + 1 : 0;
+  memcpy(m->prev_pose, pose, pose_len);
+  m->prev_len = (long long)pose_len;
+  /* add_sample(quat, t, pos) with nothing pending */
+  double *ctl = c->est_ctl;
+  filter_mode(t, c->t_uv, m->max_gap_s, &ctl[C_MODE_UV], &ctl[C_DT_UV]);
+  if (ctl[C_MODE_UV] != KEEP) {
+    memcpy(m->est_quat, m->quat, (size_t)nb * 4 * 8);
+    c->t_uv = t;
+  }
+  c->est_samples++;
+  m->last_source_ns = t;
+  filter_mode(t, c->t_tip, m->max_gap_s, &ctl[C_MODE_TIP], &ctl[C_DT_TIP]);
+  if (ctl[C_MODE_TIP] != KEEP) {
+    memcpy(m->est_tip_w, m->pos + (nb - 1) * 3, 3 * 8);
+    c->t_tip = t;
+  }
+  m->tip_samples++;
+  c->est_pending = 1;
+  c->mocap_frames = m->frames;
+  c->mocap_rx_ns = m->last_frame_rx_ns;
+  c->mocap_frozen = m->identical >= 6; /* mocap_input.FROZEN_FRAMES */
+  return 1;
+}
+
 static double age_s(long long now, long long then) {
   return then < 0 ? INFINITY : (double)(now - then) * 1e-9;
 }
@@ -284,7 +395,11 @@ static int cycle_body(fc_cycle *c, long long now, long long wall, long long cycl
       changed = took ? FC_CHANGED : 0;
       if (!empty) return FC_SLOW | changed; /* the interpreter's poll reads on */
     }
-    if (*c->mocap_seq != c->mocap_last_seq) return FC_MOCAP | changed;
+  }
+  if (!inputs_read && *c->mocap_seq != c->mocap_last_seq) {
+    if (c->mocap == NULL || c->est_pending) return FC_MOCAP | changed; /* the interpreter's */
+    c->took_frame = read_mocap(c);
+    changed = FC_CHANGED;
   }
   long long st = c->state;
   double t = 0.0;
@@ -334,15 +449,18 @@ static int cycle_body(fc_cycle *c, long long now, long long wall, long long cycl
 
 int softarm_fast_cycle(fc_cycle *c, long long now, long long wall, long long cycle,
                        int inputs_read) {
+  c->took_frame = 0;
   int rc = cycle_body(c, now, wall, cycle, inputs_read);
+  if (c->took_frame) rc |= FC_ANSWERED; /* the interpreter notes its latencies after the send */
   if (rc & (FC_DONE | FC_CHANGED)) c->live = 1;
   if (rc & FC_DONE) c->cycles++;
   return rc;
 }
 
 /* The structs' sizes, which fast_cycle.py's ctypes mirrors must match. */
-void softarm_fast_cycle_sizes(long long out[3]) {
+void softarm_fast_cycle_sizes(long long out[4]) {
   out[0] = (long long)sizeof(fc_cycle);
   out[1] = (long long)sizeof(fc_tx);
   out[2] = (long long)sizeof(fc_rx);
+  out[3] = (long long)sizeof(fc_mocap);
 }

@@ -7,9 +7,10 @@ nothing at all. The interpreter's part of such a cycle (reading the inputs, chec
 limits, encoding and sending) cost most of its time. `softarm_fast_cycle` makes it in C:
 
   read    the node's frames that `ValveDriver._handle` takes without a complaint (good CRC and
-          fields, the records or raw frames the driver expects), decoded as it decodes them
-  mocap   a new frame is read by the interpreter (FC_MOCAP, nothing else done), which then
-          calls again for the rest
+          fields, the records or raw frames the driver expects), decoded as it decodes them;
+          the mocap seqlock as `ShmMocapSource` reads it, a complete new frame as
+          `MocapInput.read` takes it and given to the estimator as `add_sample` gives it
+          (FC_ANSWERED: the loop notes its latencies after the send)
   update  every limit of `ControlLoop._check_limits`, the trajectory's end, the estimator's
           preparation and the compiled cycle step (law, commit)
   write   the setpoint frames encoded into their wire buffers and sent, `ValveDriver.write`'s
@@ -23,7 +24,9 @@ The C code reads the loop's state from structs the loop fills in after every cyc
 itself (`push`); the state the C code changes (the streams' alive counters, the gripper's
 schedule, the node's last frames and counters, the estimator's last instant) stays in those
 structs until the loop needs it (`pull`, before any cycle, vent or counter report of its
-own). What it cannot report itself (a failed send, a non-finite law output, a
+own). Where a sample still waits in the estimator (never after a cycle of either kind) the C
+code leaves the mocap frame to the loop's own read (FC_MOCAP) and is called again for the
+rest. What it cannot report itself (a failed send, a non-finite law output, a
 pressure-tracking miss) it returns as bits, which the loop turns into counters, faults and
 events. tests/test_fast_cycle.py holds a core with it to one without, cycle by cycle.
 
@@ -56,6 +59,7 @@ _SOURCE = Path(__file__).with_name("fast_cycle.c")
 FC_SLOW, FC_DONE, FC_TX_FAILED, FC_NONFINITE, FC_TRACK_BAD, FC_TRACK_RESET, FC_MOCAP = (
     0, 1, 2, 4, 8, 16, 32)
 FC_CHANGED = 64  # frames were read: the struct holds newer state than the driver
+FC_ANSWERED = 128  # a new mocap frame went to the estimator: the loop notes its latencies
 MAX_RX, MAX_BANKS = 10, 8
 RX_COUNTERS = ("rx_frames", "feedback_frames", "heartbeats", "sequence_errors")
 FC_UDP, FC_SOCKETCAN = 1, 2
@@ -91,9 +95,23 @@ class Rx(ctypes.Structure):
                 ("buf", ctypes.c_uint8 * 4096)]
 
 
+MAX_BODIES = 16
+
+
+class Mocap(ctypes.Structure):
+    _fields_ = [("frame", _p), ("frame_len", _ll), ("retries", _ll), ("scratch", _p),
+                ("good", _p), ("off_pos", _ll), ("off_quat", _ll), ("off_t", _ll),
+                ("off_seq", _ll), ("off_rx", _ll), ("nb", _ll), ("torn", _ll), ("pos", _p),
+                ("quat", _p), ("t_ns", _p), ("seq", _p), ("rx", _p), ("last_frame_t_ns", _ll),
+                ("last_frame_rx_ns", _ll), ("frames", _ll), ("partial", _ll),
+                ("identical", _ll), ("prev_pose", ctypes.c_uint8 * (MAX_BODIES * 7 * 8)),
+                ("prev_len", _ll), ("est_quat", _p), ("est_tip_w", _p), ("tip_samples", _ll),
+                ("last_source_ns", _ll), ("max_gap_s", _d)]
+
+
 class Cycle(ctypes.Structure):
     _fields_ = [("step", _p), ("step_arg", _p), ("tx", ctypes.POINTER(Tx)),
-                ("rx", ctypes.POINTER(Rx)),
+                ("rx", ctypes.POINTER(Rx)), ("mocap", ctypes.POINTER(Mocap)),
                 ("cmd_head", _p), ("cmd_tail", _p), ("mocap_seq", _p), ("mocap_last_seq", _ll),
                 ("ok", _ll), ("state", _ll), ("grace_cycle", _ll), ("stale_s", _d),
                 ("heartbeat_s", _d), ("tol_bar", _d), ("mocap_frames", _ll),
@@ -102,7 +120,7 @@ class Cycle(ctypes.Structure):
                 ("t_uv", _ll), ("t_tip", _ll), ("est_ctl", _p), ("est_at", _ll),
                 ("est_pending", _ll), ("est_held", _ll),
                 ("p_cmd", _p), ("zero", _p), ("worst", _p), ("tracking_bad", _ll),
-                ("live", _ll), ("cycles", _ll)]
+                ("live", _ll), ("took_frame", _ll), ("cycles", _ll)]
 
 
 def _library():
@@ -112,9 +130,9 @@ def _library():
         return None
     tx = c_function("fast_cycle", _SOURCE, "softarm_tx_write", (_p, _p, _d), ctypes.c_int)
     sizes = c_function("fast_cycle", _SOURCE, "softarm_fast_cycle_sizes", (_p,), None)
-    got = (_ll * 3)()
+    got = (_ll * 4)()
     sizes(got)
-    want = (ctypes.sizeof(Cycle), ctypes.sizeof(Tx), ctypes.sizeof(Rx))
+    want = (ctypes.sizeof(Cycle), ctypes.sizeof(Tx), ctypes.sizeof(Rx), ctypes.sizeof(Mocap))
     if tuple(got) != want:  # a field added on one side only: never call it
         raise RuntimeError(f"fast_cycle.c's structs are {tuple(got)} bytes, their mirrors "
                            f"{want}")
@@ -317,6 +335,8 @@ class FastCycle:
         c.step_arg = step._ptr
         c.tx = ctypes.pointer(self.tx.t)
         c.rx = ctypes.pointer(self.rx.r)
+        self.m = self._mocap_struct(loop)
+        c.mocap = ctypes.pointer(self.m)
         c.cmd_head, c.cmd_tail = loop.cmd.head.ctypes.data, loop.cmd.tail.ctypes.data
         c.mocap_seq = loop.shm_mocap.lock.seq.ctypes.data
         c.stale_s, c.heartbeat_s, c.tol_bar = loop.stale_s, loop.heartbeat_s, loop.tol_bar
@@ -326,6 +346,36 @@ class FastCycle:
         self._keep = (loop.cmd.head, loop.cmd.tail, loop.shm_mocap.lock.seq, loop.p_cmd,
                       loop.zero, step.worst, loop.estimator.control_inputs)
         self.push(loop)
+
+    @staticmethod
+    def _mocap_struct(loop: CoreLoop) -> Mocap:
+        from softarmd.estimate.filter import MAX_GAP_S
+
+        src, mocap = loop.shm_mocap, loop.mocap
+        m = Mocap()
+        lock = src.lock
+        frame = lock.frame
+        base = frame.ctypes.data
+        scratch, good = src.buffers
+        nb = loop.n_bodies
+        if nb > MAX_BODIES:
+            raise ValueError(f"more than {MAX_BODIES} mocap bodies")
+        m.frame, m.frame_len, m.retries = base, frame.nbytes, lock.retries
+        m.scratch, m.good = scratch.ctypes.data, good.ctypes.data
+        m.off_pos, m.off_quat, m.off_t, m.off_seq, m.off_rx = (
+            a.ctypes.data - base for a in lock.arrays)
+        m.nb = nb
+        outs = (mocap.pos, mocap.quat, mocap.t_ns, mocap.seq, mocap.rx_mono)
+        for a, want in zip(outs, lock.arrays, strict=True):
+            if a.dtype != want.dtype or a.shape != want.shape or not a.flags.c_contiguous:
+                raise ValueError("the mocap input's arrays are not laid out as the frame's")
+        m.pos, m.quat, m.t_ns, m.seq, m.rx = (a.ctypes.data for a in outs)
+        quat, tip_w = loop.estimator.sample_inputs
+        if quat.size != 4 * nb or tip_w.size != 3:
+            raise ValueError("the estimator's inputs do not fit the mocap frame")
+        m.est_quat, m.est_tip_w = quat.ctypes.data, tip_w.ctypes.data
+        m.max_gap_s = MAX_GAP_S
+        return m
 
     @property
     def call(self):
@@ -356,8 +406,18 @@ class FastCycle:
         self.tx.live = self.rx.live = True
         self.rx.pull(bool(self.tx.t.node_vented))  # the C code keeps the flag with the tx's
         self.tx.pull()
-        loop.estimator.set_prepared(None if c.est_at < 0 else c.est_at, bool(c.est_pending),
-                                    bool(c.est_held))
+        m = self.m
+        loop.shm_mocap.last_seq = c.mocap_last_seq
+        loop.shm_mocap.torn = m.torn
+        loop.mocap.set_state(m.last_frame_t_ns, m.last_frame_rx_ns, m.frames, m.partial,
+                             m.identical, bytes(m.prev_pose[:m.prev_len]))
+
+        def opt(v: int) -> int | None:
+            return None if v < 0 else v
+
+        loop.estimator.set_sample_state(c.est_samples, m.tip_samples, opt(c.t_uv), opt(c.t_tip),
+                                        opt(m.last_source_ns), opt(c.est_at),
+                                        bool(c.est_pending), bool(c.est_held))
 
     def push(self, loop: CoreLoop) -> None:
         """The loop's state into the struct: after every cycle the loop made itself, and
@@ -381,14 +441,27 @@ class FastCycle:
 
     def push_mocap(self, loop: CoreLoop) -> None:
         """What reading a mocap frame changed: the frame held, and the estimator's sample."""
-        c, mocap = self.c, loop.mocap
+        c, m = self.c, self.m
         c.mocap_last_seq = loop.shm_mocap.last_seq
-        c.mocap_frames = mocap.frames
-        c.mocap_rx_ns = mocap.last_frame_rx_mono_ns
-        c.mocap_frozen = mocap.frozen
-        samples, t_uv, t_tip, at, pending, held = loop.estimator.prediction_state()
-        c.est_samples = samples
+        m.torn = loop.shm_mocap.torn
+        t_ns, rx_ns, frames, partial, identical, prev = loop.mocap.state()
+        m.last_frame_t_ns, m.last_frame_rx_ns, m.frames = t_ns, rx_ns, frames
+        m.partial, m.identical = partial, identical
+        m.prev_len = len(prev)
+        if prev:
+            ctypes.memmove(m.prev_pose, prev, len(prev))
+        c.mocap_frames, c.mocap_rx_ns = frames, rx_ns
+        c.mocap_frozen = loop.mocap.frozen
+        samples, tips, t_uv, t_tip, last, at, pending, held = loop.estimator.sample_state()
+        c.est_samples, m.tip_samples = samples, tips
         c.t_uv = -1 if t_uv is None else t_uv
         c.t_tip = -1 if t_tip is None else t_tip
+        m.last_source_ns = -1 if last is None else last
         c.est_at = -1 if at is None else at
         c.est_pending, c.est_held = pending, held
+
+    @property
+    def answered(self) -> tuple[int, int]:
+        """(source time, receipt) of the frame the last call gave the estimator."""
+        m = self.m
+        return m.last_frame_t_ns, m.last_frame_rx_ns

@@ -215,15 +215,17 @@ class ControlLoop:
             except Exception as e:
                 self.fault(Fault.EXCEPTION, f"unexpected {type(e).__name__} in the loop: {e}")
 
-    def _answered(self) -> None:
-        """The CAN frame answering the latest mocap frame just went out: its latencies."""
+    def _answered(self, src: int | None = None, rx_mono: int | None = None) -> None:
+        """The CAN frame answering the latest mocap frame (its source stamp and receipt: the
+        mocap input's unless given) just went out: its latencies."""
+        if src is None:
+            src, rx_mono = self.mocap.last_frame_t_ns, self.mocap.last_frame_rx_mono_ns
         k = self.e2e_count & (E2E_RING - 1)
-        src = self.mocap.last_frame_t_ns
         e2e = self.wall_clock() - src
         self.e2e_ns[k] = e2e
         if e2e > self.window_mocap_to_can_ns:
             self.window_mocap_to_can_ns = e2e
-        self.rx_to_can_ns[k] = self.clock() - self.mocap.last_frame_rx_mono_ns
+        self.rx_to_can_ns[k] = self.clock() - rx_mono
         self.e2e_src_ns[k] = src
         self.e2e_count += 1
 

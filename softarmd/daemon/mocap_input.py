@@ -55,6 +55,18 @@ class MocapInput:
         self._prev_pose = pose
         return True
 
+    def state(self) -> tuple[int, int, int, int, int, bytes]:
+        """(last frame's source time, its receipt, frames, partial, identical, its pose bytes):
+        what `read` keeps between calls, for C code that reads as it does
+        (softarmd/daemon/fast_cycle.c) and gives it back (`set_state`)."""
+        return (self.last_frame_t_ns, self.last_frame_rx_mono_ns, self.frames, self.partial,
+                self.identical, self._prev_pose)
+
+    def set_state(self, t_ns: int, rx_mono_ns: int, frames: int, partial: int, identical: int,
+                  prev_pose: bytes) -> None:
+        (self.last_frame_t_ns, self.last_frame_rx_mono_ns, self.frames, self.partial,
+         self.identical, self._prev_pose) = t_ns, rx_mono_ns, frames, partial, identical, prev_pose
+
     def age_s(self, now_mono_ns: int) -> float:
         if self.frames == 0:
             return float("inf")

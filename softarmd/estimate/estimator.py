@@ -178,14 +178,26 @@ class ConfigurationEstimator:
         softarmd/daemon/fast_cycle.c)."""
         return self._ctl
 
-    def prediction_state(self) -> tuple[int, int | None, int | None, int | None, bool, bool]:
-        """(samples, the source time each filter last fused, the last evaluation's instant,
-        whether a sample waits, whether that evaluation held phi): what `prepare` reads."""
-        return self.samples, self._t_uv, self._t_tip, self._at, self._pending, self._held
+    def sample_state(self) -> tuple[int, int, int | None, int | None, int | None, int | None,
+                                    bool, bool]:
+        """(samples, tip samples, the source time each filter last fused, the last sample's,
+        the last evaluation's instant, whether a sample waits, whether that evaluation held
+        phi): what `add_sample` and `prepare` keep between calls, for C code that does what
+        they do (softarmd/daemon/fast_cycle.c) and gives it back (`set_sample_state`)."""
+        return (self.samples, self.tip_samples, self._t_uv, self._t_tip, self.last_source_ns,
+                self._at, self._pending, self._held)
 
-    def set_prepared(self, at: int | None, pending: bool, held: bool) -> None:
-        """What `prepare` leaves, where C code prepared (softarmd/daemon/fast_cycle.c)."""
-        self._at, self._pending, self._held = at, pending, held
+    def set_sample_state(self, samples: int, tip_samples: int, t_uv: int | None,
+                         t_tip: int | None, last_source_ns: int | None, at: int | None,
+                         pending: bool, held: bool) -> None:
+        (self.samples, self.tip_samples, self._t_uv, self._t_tip, self.last_source_ns,
+         self._at, self._pending, self._held) = (samples, tip_samples, t_uv, t_tip,
+                                                 last_source_ns, at, pending, held)
+
+    @property
+    def sample_inputs(self) -> tuple[np.ndarray, np.ndarray]:
+        """The compiled call's orientation and tip inputs, which `add_sample` fills."""
+        return self._quat, self._tip_w
 
     def prepare(self, t_ns: int) -> bool:
         """Set up the evaluation that `estimate_into(t_ns, ...)` would make, and say whether
