@@ -520,8 +520,8 @@ def main() -> int:
               f"{stats_us(d['e2e_ns'])})")
     fast = d["fast_cycles"]
     print(f"  core CPU share {100 * d['cpu_share']:.1f} % of one core; {d['cycles']} cycles "
-          f"recorded, {fast} ({100 * fast / max(1, d['cycles']):.0f} %) made by the compiled "
-          f"quiet cycle; {d['plans']} plans meanwhile ({d['late_plans']} due while one still "
+          f"recorded, {fast} ({100 * fast / max(1, d['cycles']):.0f} %) made in C "
+          f"(fast_cycle.c); {d['plans']} plans meanwhile ({d['late_plans']} due while one still "
           f"planned); faults: {d['faults'] or 'none'}")
     if (ps := d["plant"]) is not None:
         print(f"  plant        its loop {100 * ps['loop_cpu_share']:.1f} % of one core (process "
