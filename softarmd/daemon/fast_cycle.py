@@ -48,6 +48,7 @@ import can
 import numpy as np
 
 from drivers.frame_io import SocketcanIO, UdpMulticastIO
+from drivers.protocol import MAX_BANKS
 from drivers.valve_driver import ValveDriver
 from softarmd.daemon.states import State
 from softarmd.model.codegen import c_function
@@ -60,10 +61,10 @@ FC_SLOW, FC_DONE, FC_TX_FAILED, FC_NONFINITE, FC_TRACK_BAD, FC_TRACK_RESET, FC_M
     0, 1, 2, 4, 8, 16, 32)
 FC_CHANGED = 64  # frames were read: the struct holds newer state than the driver
 FC_ANSWERED = 128  # a new mocap frame went to the estimator: the loop notes its latencies
-MAX_RX, MAX_BANKS = 10, 8
+MAX_RX, MAX_BODIES = 10, 16
 RX_COUNTERS = ("rx_frames", "feedback_frames", "heartbeats", "sequence_errors")
 FC_UDP, FC_SOCKETCAN = 1, 2
-MAX_STREAMS = 9
+MAX_STREAMS = MAX_BANKS + 1  # the banks and the gripper
 SHORT_SEND = -1  # a SocketCAN send that took less than a frame
 _ll, _d, _p = ctypes.c_longlong, ctypes.c_double, ctypes.c_void_p
 
@@ -93,9 +94,6 @@ class Rx(ctypes.Structure):
                 ("status_new", _ll), ("n_states", _ll), ("n_reasons", _ll), ("version", _ll),
                 *((name, _ll) for name in RX_COUNTERS), ("max_frames", _ll),
                 ("buf", ctypes.c_uint8 * 4096)]
-
-
-MAX_BODIES = 16
 
 
 class Mocap(ctypes.Structure):
@@ -134,7 +132,7 @@ def _library():
     sizes(got)
     want = (ctypes.sizeof(Cycle), ctypes.sizeof(Tx), ctypes.sizeof(Rx), ctypes.sizeof(Mocap))
     if tuple(got) != want:  # a field added on one side only: never call it
-        raise RuntimeError(f"fast_cycle.c's structs are {tuple(got)} bytes, their mirrors "
+        raise ValueError(f"fast_cycle.c's structs are {tuple(got)} bytes, their mirrors "
                            f"{want}")
     return fast, tx
 
@@ -324,8 +322,10 @@ class FastCycle:
     def __init__(self, loop: CoreLoop) -> None:
         lib = _library()
         step = loop._step
-        if lib is None or not step.compiled:
+        if lib is None:
             raise ValueError("no C compiler")
+        if not step.compiled:
+            raise ValueError("the cycle step is not compiled")
         self._fn = lib[0]
         self.tx = SetpointTx(loop.valves)
         self.rx = FeedbackRx(loop.valves)
