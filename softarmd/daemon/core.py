@@ -42,7 +42,6 @@ from softarmd.daemon.fast_cycle import (
     FC_ANSWERED,
     FC_CHANGED,
     FC_DONE,
-    FC_MOCAP,
     FC_NONFINITE,
     FC_TRACK_BAD,
     FC_TRACK_RESET,
@@ -288,18 +287,12 @@ class CoreLoop(ControlLoop):
         if fc is not None:
             if self.requests.empty():
                 try:
-                    rc = self._fc_call(self._fc_at, now_ns, self.wall_clock(), self.cycle, 0)
+                    rc = self._fc_call(self._fc_at, now_ns, self.wall_clock(), self.cycle)
                     if rc == FC_DONE:  # the usual cycle: nothing more to do here
                         self._fast_made = True
                         return
                     if rc & FC_ANSWERED:
                         fresh = fc.answered
-                    elif rc & FC_MOCAP:  # a frame the C code leaves to the loop's own read
-                        if self._read_mocap():
-                            fresh = (self.mocap.last_frame_t_ns,
-                                     self.mocap.last_frame_rx_mono_ns)
-                        fc.push_mocap(self)
-                        rc = fc(now_ns, self.wall_clock(), self.cycle, 1)
                 except Exception as e:  # as in the loop's own cycle: fault, vented setpoints
                     fc.pull(self)
                     self._fast_made = False

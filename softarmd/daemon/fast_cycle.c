@@ -18,7 +18,7 @@ typedef int (*softarm_step_fn)(void *cycle, int flags, double t);
 
 enum { FC_MAX_STREAMS = 9 };                  /* 8 banks (protocol.MAX_BANKS) + gripper */
 enum { FC_UDP = 1, FC_SOCKETCAN = 2 };        /* how frames meet the bus */
-enum { CHANNELS = 6, COUNTER_MASK = 0x0F, VENT_FLAG = 0x10, XOR_OUT = 0xFF, POLY = 0x2F };
+enum { CHANNELS = 6, COUNTER_MASK = 0x0F, VENT_FLAG = 0x10, XOR_OUT = 0xFF };
 
 /* One setpoint stream: its wire buffer, where its 8 data bytes are, its CRC data-ID seed, the
  * channels it carries and the alive counter its next frame carries. */
@@ -39,6 +39,7 @@ typedef struct {
   double grip_sent;        /* the gripper value of its last frame sent (NaN: none) */
   long long node_vented;   /* the latest feedback's Vented flag */
   long long sent_ok;       /* frames sent since the interpreter last counted them */
+  uint8_t crc[256];        /* drivers/crc8.py's table (CRC-8/AUTOSAR) */
 } fc_tx;
 
 /* One of the node's streams the driver expects: a bank's feedback, the gripper's feedback or
@@ -83,6 +84,7 @@ typedef struct {
   double *pos, *quat;              /* MocapInput's arrays (pos: the staging record's) */
   int64_t *t_ns, *seq, *rx;
   long long last_frame_t_ns, last_frame_rx_ns, frames, partial, identical; /* in/out */
+  long long frozen_frames;         /* mocap_input.FROZEN_FRAMES */
   uint8_t prev_pose[FC_MAX_BODIES * 7 * 8];
   long long prev_len;              /* in/out: 0 before a first frame */
   double *est_quat, *est_tip_w;    /* the estimator's inputs */
@@ -102,7 +104,6 @@ typedef struct {
   long long ok;                       /* the interpreter found the loop fit for this path */
   long long state, grace_cycle;       /* RUNNING: the node's Vented flag faults after it */
   double stale_s, heartbeat_s, tol_bar;
-  long long mocap_frames, mocap_rx_ns, mocap_frozen;
   long long t0_ns;
   double duration_s;
   long long est_samples, t_uv, t_tip; /* -1: nothing fused yet */
@@ -121,19 +122,8 @@ enum { IDLE = 1, ARMED = 2, RUNNING = 3, FAULT = 4, ESTOP = 5 };          /* sta
 enum { TIP = 1, RUN = 2, ESTIMATE = 8, LAW = 16, COMMITTED = 1 };          /* cycle_step */
 enum { C_MODE_UV, C_DT_UV, C_MODE_TIP, C_DT_TIP, C_PRED_UV, C_PRED_TIP, C_HOLD }; /* estimator */
 enum { FC_SLOW = 0, FC_DONE = 1, FC_TX_FAILED = 2, FC_NONFINITE = 4, FC_TRACK_BAD = 8,
-       FC_TRACK_RESET = 16, FC_MOCAP = 32, FC_CHANGED = 64, FC_ANSWERED = 128 };
+       FC_TRACK_RESET = 16, FC_CHANGED = 64, FC_ANSWERED = 128 };
 enum { KEEP = 0, FUSE = 1, RESTART = 2 }; /* filter.py's modes */
-
-static uint8_t crc_table[256];
-
-static void crc_init(void) {
-  if (crc_table[1]) return;
-  for (int b = 0; b < 256; b++) {
-    unsigned c = (unsigned)b;
-    for (int k = 0; k < 8; k++) c = (c & 0x80) ? ((c << 1) ^ POLY) & 0xFF : (c << 1) & 0xFF;
-    crc_table[b] = (uint8_t)c;
-  }
-}
 
 /* SetpointEncoder.encode_into: NaN, inf, negative and -0.0 -> 0; at or above the limit -> the
  * limit; else the nearest raw step (ties to even, as Python's round), never above the limit. */
@@ -154,11 +144,11 @@ static void encode(const fc_tx *tx, fc_stream *s, const double *values, int vent
       }
     }
     d[i] = (uint8_t)raw;
-    crc = crc_table[crc ^ (unsigned)raw];
+    crc = tx->crc[crc ^ (unsigned)raw];
   }
   unsigned b6 = (unsigned)(s->counter & COUNTER_MASK) | (vent ? VENT_FLAG : 0);
   d[6] = (uint8_t)b6;
-  d[7] = (uint8_t)(crc_table[crc ^ b6] ^ XOR_OUT);
+  d[7] = (uint8_t)(tx->crc[crc ^ b6] ^ XOR_OUT);
 }
 
 static int send_one(fc_tx *tx, fc_stream *s) {
@@ -181,7 +171,6 @@ static int send_one(fc_tx *tx, fc_stream *s) {
 /* ValveDriver.write(values, gripper_bar): one frame per bank, and the gripper frame when it
  * is due (docs/protocol.md, host rules). Returns whether every send succeeded. */
 int softarm_tx_write(fc_tx *tx, const double *values, double gripper_bar) {
-  crc_init();
   fc_stream *g = &tx->s[tx->n_banks];
   /* NaN is never equal to itself: a NaN gripper setpoint (sent as 0) goes out every write. */
   int grip = tx->grip_wait <= 0 || tx->grip_burst > 0 || tx->node_vented ||
@@ -203,9 +192,9 @@ int softarm_tx_write(fc_tx *tx, const double *values, double gripper_bar) {
   return ok;
 }
 
-static int crc_ok(const uint8_t *d, long long seed) {
+static int crc_ok(const uint8_t *table, const uint8_t *d, long long seed) {
   unsigned c = (unsigned)seed;
-  for (int i = 0; i < 7; i++) c = crc_table[c ^ d[i]];
+  for (int i = 0; i < 7; i++) c = table[c ^ d[i]];
   return (uint8_t)(c ^ XOR_OUT) == d[7];
 }
 
@@ -235,8 +224,9 @@ static fc_rx_stream *match(fc_rx *rx, long long kind, long long n, const uint8_t
 
 /* Whether ValveDriver._handle takes this frame without a complaint (its CRC and fields
  * good); any other the interpreter reads and counts. */
-static int good(const fc_rx *rx, const fc_rx_stream *s, const uint8_t *d) {
-  if (!crc_ok(d, s->seed)) return 0;
+static int good(const fc_cycle *c, const fc_rx_stream *s, const uint8_t *d) {
+  const fc_rx *rx = c->rx;
+  if (!crc_ok(c->tx->crc, d, s->seed)) return 0;
   return s->kind != RX_STATUS || ((d[0] & 0x0F) < rx->n_states && (d[0] >> 4) < rx->n_reasons &&
                                   (d[6] >> 4) == rx->version);
 }
@@ -276,7 +266,7 @@ static int drain(fc_cycle *c, long long now, long long *took) {
     if (n < 0) return errno == EAGAIN || errno == EWOULDBLOCK;
     const uint8_t *d = NULL;
     fc_rx_stream *s = match(rx, c->tx->kind, n, &d);
-    if (s == NULL || !good(rx, s, d)) return 0;
+    if (s == NULL || !good(c, s, d)) return 0;
     if (recv(fd, rx->buf, sizeof rx->buf, MSG_DONTWAIT) != n) return 0;
     take(c, s, d, now);
     (*took)++;
@@ -365,9 +355,6 @@ static int read_mocap(fc_cycle *c) {
   }
   m->tip_samples++;
   c->est_pending = 1;
-  c->mocap_frames = m->frames;
-  c->mocap_rx_ns = m->last_frame_rx_ns;
-  c->mocap_frozen = m->identical >= 6; /* mocap_input.FROZEN_FRAMES */
   return 1;
 }
 
@@ -376,35 +363,34 @@ static double age_s(long long now, long long then) {
 }
 
 /* The cycle at now (monotonic) and wall (CLOCK_REALTIME, the mocap's clock), the loop's
- * cycle counter `cycle`: FC_SLOW with nothing changed, FC_MOCAP with nothing changed when the
- * only news is a mocap frame (the interpreter reads it, then calls again with inputs_read),
- * or FC_DONE with the bits of what the interpreter still has to report (a failed send, a
- * non-finite law output, tracking). */
-static int cycle_body(fc_cycle *c, long long now, long long wall, long long cycle,
-                      int inputs_read) {
-  if (!c->ok) return FC_SLOW;
+ * cycle counter `cycle`: FC_SLOW (with FC_CHANGED if it read frames first: the interpreter
+ * goes on from there), or FC_DONE with the bits of what the interpreter still has to report
+ * (a failed send, a non-finite law output, tracking). */
+static int cycle_body(fc_cycle *c, long long now, long long wall, long long cycle) {
+  if (!c->ok || *c->cmd_tail < *c->cmd_head) return FC_SLOW;
   int changed = 0;
-  if (!inputs_read) {
-    if (*c->cmd_tail < *c->cmd_head) return FC_SLOW;
-    struct pollfd pfd = {(int)c->tx->fd, POLLIN, 0};
-    int ready = poll(&pfd, 1, 0);
-    if (ready != 0) {
-      if (ready < 0 || pfd.revents != POLLIN) return FC_SLOW; /* an error: the interpreter's */
-      long long took = 0;
-      int empty = drain(c, now, &took);
-      changed = took ? FC_CHANGED : 0;
-      if (!empty) return FC_SLOW | changed; /* the interpreter's poll reads on */
-    }
+  struct pollfd pfd = {(int)c->tx->fd, POLLIN, 0};
+  int ready = poll(&pfd, 1, 0);
+  if (ready != 0) {
+    if (ready < 0 || pfd.revents != POLLIN) return FC_SLOW; /* an error: the interpreter's */
+    long long took = 0;
+    int empty = drain(c, now, &took);
+    changed = took ? FC_CHANGED : 0;
+    if (!empty) return FC_SLOW | changed; /* the interpreter's poll reads on */
   }
-  if (!inputs_read && *c->mocap_seq != c->mocap_last_seq) {
-    if (c->mocap == NULL || c->est_pending) return FC_MOCAP | changed; /* the interpreter's */
+  if (*c->mocap_seq != c->mocap_last_seq) {
+    /* A sample still waiting (only after a cycle that raised midway): add_sample would
+     * evaluate it first, which the interpreter's cycle does. */
+    if (c->est_pending) return FC_SLOW | changed;
     c->took_frame = read_mocap(c);
     changed = FC_CHANGED;
   }
   long long st = c->state;
   double t = 0.0;
   if (st == ARMED || st == RUNNING) {
-    if (age_s(now, c->mocap_frames ? c->mocap_rx_ns : -1) > c->stale_s || c->mocap_frozen)
+    const fc_mocap *m = c->mocap;
+    if (age_s(now, m->frames ? m->last_frame_rx_ns : -1) > c->stale_s ||
+        m->identical >= m->frozen_frames)
       return FC_SLOW | changed;
     if (age_s(now, c->rx->heartbeat_ns) > c->heartbeat_s) return FC_SLOW | changed;
     long long oldest = c->rx->feedback_ns[0];
@@ -447,10 +433,9 @@ static int cycle_body(fc_cycle *c, long long now, long long wall, long long cycl
   return rc;
 }
 
-int softarm_fast_cycle(fc_cycle *c, long long now, long long wall, long long cycle,
-                       int inputs_read) {
+int softarm_fast_cycle(fc_cycle *c, long long now, long long wall, long long cycle) {
   c->took_frame = 0;
-  int rc = cycle_body(c, now, wall, cycle, inputs_read);
+  int rc = cycle_body(c, now, wall, cycle);
   if (c->took_frame) rc |= FC_ANSWERED; /* the interpreter notes its latencies after the send */
   if (rc & (FC_DONE | FC_CHANGED)) c->live = 1;
   if (rc & FC_DONE) c->cycles++;

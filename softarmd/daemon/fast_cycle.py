@@ -24,11 +24,11 @@ The C code reads the loop's state from structs the loop fills in after every cyc
 itself (`push`); the state the C code changes (the streams' alive counters, the gripper's
 schedule, the node's last frames and counters, the estimator's last instant) stays in those
 structs until the loop needs it (`pull`, before any cycle, vent or counter report of its
-own). Where a sample still waits in the estimator (never after a cycle of either kind) the C
-code leaves the mocap frame to the loop's own read (FC_MOCAP) and is called again for the
-rest. What it cannot report itself (a failed send, a non-finite law output, a
-pressure-tracking miss) it returns as bits, which the loop turns into counters, faults and
-events. tests/test_fast_cycle.py holds a core with it to one without, cycle by cycle.
+own). Where a sample still waits in the estimator (only after a cycle that raised midway) the
+C code leaves the cycle to the loop. What it cannot report itself (a failed send, a
+non-finite law output, a pressure-tracking miss) it returns as bits, which the loop turns
+into counters, faults and events. tests/test_fast_cycle.py holds a core with it to one
+without, cycle by cycle.
 
 Only for the raw socket paths of drivers/frame_io.py (SocketCAN raw frames, udp_multicast
 records over IPv4) and with a C compiler; every other bus, and the core in a thread, keep the
@@ -47,9 +47,12 @@ from typing import TYPE_CHECKING
 import can
 import numpy as np
 
+from drivers.crc8 import TABLE as CRC_TABLE
 from drivers.frame_io import SocketcanIO, UdpMulticastIO
 from drivers.protocol import MAX_BANKS
 from drivers.valve_driver import ValveDriver
+from softarmd.daemon.loop import NODE_GRACE_CYCLES
+from softarmd.daemon.mocap_input import FROZEN_FRAMES
 from softarmd.daemon.states import State
 from softarmd.model.codegen import c_function
 
@@ -57,8 +60,7 @@ if TYPE_CHECKING:
     from softarmd.daemon.core import CoreLoop
 
 _SOURCE = Path(__file__).with_name("fast_cycle.c")
-FC_SLOW, FC_DONE, FC_TX_FAILED, FC_NONFINITE, FC_TRACK_BAD, FC_TRACK_RESET, FC_MOCAP = (
-    0, 1, 2, 4, 8, 16, 32)
+FC_SLOW, FC_DONE, FC_TX_FAILED, FC_NONFINITE, FC_TRACK_BAD, FC_TRACK_RESET = 0, 1, 2, 4, 8, 16
 FC_CHANGED = 64  # frames were read: the struct holds newer state than the driver
 FC_ANSWERED = 128  # a new mocap frame went to the estimator: the loop notes its latencies
 MAX_RX, MAX_BODIES = 10, 16
@@ -78,7 +80,8 @@ class Tx(ctypes.Structure):
     _fields_ = [("kind", _ll), ("fd", _ll), ("dest", ctypes.c_uint8 * 128), ("dest_len", _ll),
                 ("limit_bar", _d), ("scale_bar", _d), ("limit_raw", _ll), ("n_banks", _ll),
                 ("s", Stream * MAX_STREAMS), ("grip_every", _ll), ("grip_wait", _ll),
-                ("grip_burst", _ll), ("grip_sent", _d), ("node_vented", _ll), ("sent_ok", _ll)]
+                ("grip_burst", _ll), ("grip_sent", _d), ("node_vented", _ll), ("sent_ok", _ll),
+                ("crc", ctypes.c_uint8 * 256)]
 
 
 class RxStream(ctypes.Structure):
@@ -102,7 +105,8 @@ class Mocap(ctypes.Structure):
                 ("off_seq", _ll), ("off_rx", _ll), ("nb", _ll), ("torn", _ll), ("pos", _p),
                 ("quat", _p), ("t_ns", _p), ("seq", _p), ("rx", _p), ("last_frame_t_ns", _ll),
                 ("last_frame_rx_ns", _ll), ("frames", _ll), ("partial", _ll),
-                ("identical", _ll), ("prev_pose", ctypes.c_uint8 * (MAX_BODIES * 7 * 8)),
+                ("identical", _ll), ("frozen_frames", _ll),
+                ("prev_pose", ctypes.c_uint8 * (MAX_BODIES * 7 * 8)),
                 ("prev_len", _ll), ("est_quat", _p), ("est_tip_w", _p), ("tip_samples", _ll),
                 ("last_source_ns", _ll), ("max_gap_s", _d)]
 
@@ -112,10 +116,9 @@ class Cycle(ctypes.Structure):
                 ("rx", ctypes.POINTER(Rx)), ("mocap", ctypes.POINTER(Mocap)),
                 ("cmd_head", _p), ("cmd_tail", _p), ("mocap_seq", _p), ("mocap_last_seq", _ll),
                 ("ok", _ll), ("state", _ll), ("grace_cycle", _ll), ("stale_s", _d),
-                ("heartbeat_s", _d), ("tol_bar", _d), ("mocap_frames", _ll),
-                ("mocap_rx_ns", _ll), ("mocap_frozen", _ll), ("t0_ns", _ll), ("duration_s", _d),
-                ("est_samples", _ll),
-                ("t_uv", _ll), ("t_tip", _ll), ("est_ctl", _p), ("est_at", _ll),
+                ("heartbeat_s", _d), ("tol_bar", _d), ("t0_ns", _ll), ("duration_s", _d),
+                ("est_samples", _ll), ("t_uv", _ll), ("t_tip", _ll), ("est_ctl", _p),
+                ("est_at", _ll),
                 ("est_pending", _ll), ("est_held", _ll),
                 ("p_cmd", _p), ("zero", _p), ("worst", _p), ("tracking_bad", _ll),
                 ("live", _ll), ("took_frame", _ll), ("cycles", _ll)]
@@ -123,7 +126,7 @@ class Cycle(ctypes.Structure):
 
 def _library():
     fast = c_function("fast_cycle", _SOURCE, "softarm_fast_cycle",
-                      (_p, _ll, _ll, _ll, ctypes.c_int), ctypes.c_int)
+                      (_p, _ll, _ll, _ll), ctypes.c_int)
     if fast is None:
         return None
     tx = c_function("fast_cycle", _SOURCE, "softarm_tx_write", (_p, _p, _d), ctypes.c_int)
@@ -186,6 +189,7 @@ class SetpointTx:
             assert isinstance(io, SocketcanIO)
             t.kind = FC_SOCKETCAN
         t.limit_bar, t.limit_raw, t.scale_bar = drv.setpoint_limits
+        t.crc[:] = CRC_TABLE
         plan = drv.tx_plan()
         t.n_banks = len(plan) - 1
         self._keep = []  # the wire buffers' ctypes views: alive as long as the struct
@@ -375,22 +379,19 @@ class FastCycle:
             raise ValueError("the estimator's inputs do not fit the mocap frame")
         m.est_quat, m.est_tip_w = quat.ctypes.data, tip_w.ctypes.data
         m.max_gap_s = MAX_GAP_S
+        m.frozen_frames = FROZEN_FRAMES
         return m
 
     @property
     def call(self):
-        """`call(address, now_ns, wall_ns, cycle, inputs_read)`: the C function itself, for
-        the loop's cycle (no Python frame between): FC_SLOW or FC_MOCAP (nothing changed, or
-        FC_CHANGED: frames read), or FC_DONE and its bits. With inputs_read the loop has just
-        read the mocap frame that FC_MOCAP announced (and pushed it)."""
+        """`call(address, now_ns, wall_ns, cycle)`: the C function itself, for the loop's
+        cycle (no Python frame between): FC_SLOW (with FC_CHANGED: frames read first), or
+        FC_DONE and its bits; FC_ANSWERED: a new mocap frame went to the estimator."""
         return self._fn
 
     @property
     def address(self) -> int:
         return self._ptr
-
-    def __call__(self, now_ns: int, wall_ns: int, cycle: int, inputs_read: int = 0) -> int:
-        return self._fn(self._ptr, now_ns, wall_ns, cycle, inputs_read)
 
     @property
     def cycles(self) -> int:
@@ -428,8 +429,8 @@ class FastCycle:
         c = self.c
         st = loop.state
         c.state = int(st)
-        c.grace_cycle = loop.state_since_cycle + loop.node_grace_cycles
-        self.push_mocap(loop)
+        c.grace_cycle = loop.state_since_cycle + NODE_GRACE_CYCLES
+        self._push_mocap(loop)
         traj = loop.trajectory
         c.t0_ns = loop.t0_ns
         c.duration_s = traj.duration_s if traj is not None else 0.0
@@ -439,8 +440,8 @@ class FastCycle:
                       and step.law_name == loop.controller.law)
         c.ok = st != State.INIT and (st != State.RUNNING or running_ok)
 
-    def push_mocap(self, loop: CoreLoop) -> None:
-        """What reading a mocap frame changed: the frame held, and the estimator's sample."""
+    def _push_mocap(self, loop: CoreLoop) -> None:
+        """The frame held, the mocap input's counts and the estimator's samples."""
         c, m = self.c, self.m
         c.mocap_last_seq = loop.shm_mocap.last_seq
         m.torn = loop.shm_mocap.torn
@@ -450,8 +451,6 @@ class FastCycle:
         m.prev_len = len(prev)
         if prev:
             ctypes.memmove(m.prev_pose, prev, len(prev))
-        c.mocap_frames, c.mocap_rx_ns = frames, rx_ns
-        c.mocap_frozen = loop.mocap.frozen
         samples, tips, t_uv, t_tip, last, at, pending, held = loop.estimator.sample_state()
         c.est_samples, m.tip_samples = samples, tips
         c.t_uv = -1 if t_uv is None else t_uv

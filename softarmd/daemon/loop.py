@@ -71,7 +71,6 @@ class ControlLoop:
         self.tol_bar = lim.pressure_tracking_tolerance_bar
         self.tol_cycles = max(1, int(lim.pressure_tracking_time_s * cfg.loop.rate_hz))
         self.max_overruns = cfg.loop.max_consecutive_overruns
-        self.node_grace_cycles = NODE_GRACE_CYCLES
         n = controller.n
         self.n_bodies = n + 1
         self.mocap = MocapInput(mocap_source, self.n_bodies)
@@ -229,18 +228,13 @@ class ControlLoop:
         self.e2e_src_ns[k] = src
         self.e2e_count += 1
 
-    def _read_mocap(self) -> bool:
-        """The latest complete mocap frame, to the estimator if new; whether it was."""
-        fresh = self.mocap.read()
-        if fresh:
-            self.estimator.add_sample(self.mocap.quat, self.mocap.last_frame_t_ns,
-                                      self.mocap.pos)
-        return fresh
-
     def _read_update(self, now_ns: int) -> np.ndarray:
         # read
         self.valves.poll(now_ns)
-        self._fresh = self._read_mocap()
+        self._fresh = self.mocap.read()
+        if self._fresh:
+            self.estimator.add_sample(self.mocap.quat, self.mocap.last_frame_t_ns,
+                                      self.mocap.pos)
         # Until a first frame the estimator leaves its outputs as they were (arming needs
         # live mocap); its evaluation is made in the cycle step, below.
         flags = ESTIMATE if self.estimator.prepare(self.wall_clock()) else 0
@@ -314,7 +308,7 @@ class ControlLoop:
             # Before the vented-flag check: without feedback that flag is stale, not news.
             self.fault(Fault.VALVE_FEEDBACK, problem)
         if (self.state == State.RUNNING and self.valves.node_reports_vented
-                and self.cycle - self.state_since_cycle > self.node_grace_cycles):
+                and self.cycle - self.state_since_cycle > NODE_GRACE_CYCLES):
             self.fault(Fault.NODE_VENTED, "the valve node vented on its own (node watchdog or "
                                           f"rejected frames: {self.valves.node_vent_reason})")
 
