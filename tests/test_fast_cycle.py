@@ -11,7 +11,7 @@ from __future__ import annotations
 import ctypes
 import os
 import socket
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 
 import can
@@ -21,6 +21,7 @@ from can.interfaces.socketcan.socketcan import build_can_frame, dissect_can_fram
 from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from support import driver_on, seqpacket, udp_pair
 
 from drivers import frame_io as fio
 from drivers import protocol
@@ -33,52 +34,18 @@ pytestmark = pytest.mark.skipif(compiler() is None, reason="needs a C compiler")
 LIMIT = 1.2
 
 
-@contextmanager
-def _pair(kind: str) -> Iterator[tuple[socket.socket, socket.socket]]:
-    if kind == "socketcan":
-        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-    else:
-        a, b = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
-        for s in (a, b):
-            s.bind(("127.0.0.1", 0))
-    try:
-        yield a, b
-    finally:
-        a.close()
-        b.close()
-
-
-def _frames(kind: str, sock: socket.socket) -> list[tuple[int, bytes]]:
-    out = []
-    for _ in range(1000):
-        try:
-            w = sock.recv(4096, socket.MSG_DONTWAIT)
-        except BlockingIOError:
-            break
-        if kind == "socketcan":
-            can_id, _, _, data = dissect_can_frame(w)
-        else:
-            m = unpack_message(w, check=True)
-            can_id, data = m.arbitration_id, m.data
-        out.append((can_id, bytes(data)))
-    return out
+def _pair(kind: str):
+    return seqpacket() if kind == "socketcan" else udp_pair()
 
 
 @contextmanager
-def _driver(kind: str, mp: pytest.MonkeyPatch, n_chambers: int, tag: str,
-            limit_bar: float = LIMIT) -> Iterator[tuple[ValveDriver, socket.socket]]:
-    with _pair(kind) as (ours, peer):
-        io = fio.SocketcanIO(ours) if kind == "socketcan" else \
-            fio.UdpMulticastIO(ours, peer.getsockname())
-        with mp.context() as m:
-            m.setattr("drivers.valve_driver.frame_io", lambda bus: io)
-            drv = ValveDriver(ValveBusConfig(n_chambers=n_chambers, gripper_every=3,
-                                             limit_bar=limit_bar),
-                              bus=can.Bus(interface="virtual", channel=f"fc-{tag}-{os.getpid()}"))
-        try:
-            yield drv, peer
-        finally:
-            drv._bus.shutdown()
+def _driver(kind: str, mp: pytest.MonkeyPatch, n_chambers: int, limit_bar: float = LIMIT
+            ) -> Iterator[tuple[ValveDriver, Callable[[], list[tuple[int, bytes]]], socket.socket]]:
+    """A driver on `kind`'s raw I/O, the (can_id, data) of the frames its peer received, and
+    the peer."""
+    with driver_on(kind, mp, n_chambers=n_chambers, gripper_every=3,
+                   limit_bar=limit_bar) as (drv, frames, peer, _):
+        yield drv, lambda: [(m.arbitration_id, bytes(m.data)) for m in frames()], peer
 
 
 pressure = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
@@ -91,14 +58,14 @@ steps = st.lists(st.one_of(
     st.just(("vent",))), min_size=1, max_size=25)
 
 
-@pytest.mark.parametrize("kind", ["udp", "socketcan"])
+@pytest.mark.parametrize("kind", ["udp_multicast", "socketcan"])
 @settings(max_examples=150, deadline=None)
 @given(seq=steps, n_chambers=st.sampled_from([3, 6, 7, 12]), limit=st.sampled_from([0.5, LIMIT]))
 def test_the_compiled_write_sends_the_drivers_frames_and_never_above_the_limit(
         kind: str, seq: list, n_chambers: int, limit: float) -> None:
     with pytest.MonkeyPatch.context() as mp, ExitStack() as stack:
-        py, py_peer = stack.enter_context(_driver(kind, mp, n_chambers, "py", limit))
-        cd, c_peer = stack.enter_context(_driver(kind, mp, n_chambers, "c", limit))
+        py, py_frames, _ = stack.enter_context(_driver(kind, mp, n_chambers, limit))
+        cd, c_frames, _ = stack.enter_context(_driver(kind, mp, n_chambers, limit))
         tx = SetpointTx(cd)
         db = protocol.load_database()
         for step in seq:
@@ -114,7 +81,7 @@ def test_the_compiled_write_sends_the_drivers_frames_and_never_above_the_limit(
                 tx.push()  # the Vented flag, as the core's push after a poll brings it
                 py.write(p, grip)
                 assert tx.write(p, grip)
-            want, got = _frames(kind, py_peer), _frames(kind, c_peer)
+            want, got = py_frames(), c_frames()
             assert got == want, step
             for can_id, data in got:
                 decoded = db.get_message_by_frame_id(can_id).decode(data)
@@ -132,8 +99,8 @@ def _same_nan(a: tuple, b: tuple) -> bool:
 
 def test_a_failed_send_is_counted_as_the_driver_counts_its_own(monkeypatch) -> None:
     with ExitStack() as stack:
-        py, py_peer = stack.enter_context(_driver("socketcan", monkeypatch, 6, "fail-py"))
-        cd, c_peer = stack.enter_context(_driver("socketcan", monkeypatch, 6, "fail-c"))
+        py, _, py_peer = stack.enter_context(_driver("socketcan", monkeypatch, 6))
+        cd, _, c_peer = stack.enter_context(_driver("socketcan", monkeypatch, 6))
         tx = SetpointTx(cd)
         py_peer.close()
         c_peer.close()  # every send now fails (EPIPE)
@@ -188,7 +155,7 @@ class PeerBus:
 
 
 @contextmanager
-def _core(mp: pytest.MonkeyPatch, fast: bool | None, tag: str, kind: str = "udp",
+def _core(mp: pytest.MonkeyPatch, fast: bool | None, tag: str, kind: str = "udp_multicast",
           cfg=None):
     from sim_bus.valve_node import ValveNode
     from softarmd.daemon.config import DaemonConfig
@@ -312,7 +279,8 @@ def _drive(loop, node, cycles: int, stuck_from: int | None = None,
 
 
 @pytest.mark.parametrize(("kind", "stuck_from", "junk"), [
-    ("udp", None, False), ("udp", 300, False), ("udp", None, True), ("socketcan", None, True)])
+    ("udp_multicast", None, False), ("udp_multicast", 300, False),
+    ("udp_multicast", None, True), ("socketcan", None, True)])
 def test_a_core_with_the_fast_cycle_records_and_sends_what_the_interpreter_does(
         monkeypatch, kind: str, stuck_from: int | None, junk: bool) -> None:
     """Tracking all along; a node whose pressures stick from cycle 300 on (the tracking

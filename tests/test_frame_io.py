@@ -14,8 +14,6 @@ import os
 import socket
 import subprocess
 import sys
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -27,7 +25,7 @@ from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-from support import assert_setpoint_frames_within
+from support import assert_setpoint_frames_within, driver_on, recv_all, seqpacket, udp_pair
 
 from drivers import frame_io as fio
 from drivers import protocol
@@ -56,38 +54,6 @@ def message_view(msg: can.Message) -> tuple[int, int, bytes]:
     """What the driver gets for `msg` through python-can's own API (MessageIO)."""
     can_id, flags, data = fio.MessageIO(SimpleNamespace(recv=lambda timeout: msg)).recv()
     return can_id, flags, bytes(data)
-
-
-@contextmanager
-def seqpacket() -> Iterator[tuple[socket.socket, socket.socket]]:
-    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-    try:
-        yield a, b
-    finally:
-        a.close()
-        b.close()
-
-
-@contextmanager
-def udp_pair() -> Iterator[tuple[socket.socket, socket.socket]]:
-    a, b = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
-    try:
-        for s in (a, b):
-            s.bind(("127.0.0.1", 0))
-        yield a, b
-    finally:
-        a.close()
-        b.close()
-
-
-def recv_all(sock: socket.socket, limit: int = 1000) -> list[bytes]:
-    out = []
-    for _ in range(limit):
-        try:
-            out.append(sock.recv(4096, socket.MSG_DONTWAIT))
-        except BlockingIOError:
-            break
-    return out
 
 
 # ---- SocketCAN ------------------------------------------------------------------------
@@ -299,35 +265,6 @@ def test_an_undecodable_datagram_is_garbled_never_raised(junk: bytes) -> None:
 
 
 # ---- the driver on each -----------------------------------------------------------------
-
-@contextmanager
-def driver_on(kind: str, monkeypatch: pytest.MonkeyPatch, **cfg) -> Iterator[tuple]:
-    """A ValveDriver whose frames go through `kind`'s I/O, and the peer socket's frames
-    (decoded with python-can's own functions)."""
-    pair = seqpacket() if kind == "socketcan" else udp_pair()
-    with pair as (ours, peer):
-        io = (fio.SocketcanIO(ours) if kind == "socketcan"
-              else fio.UdpMulticastIO(ours, peer.getsockname()))
-        monkeypatch.setattr("drivers.valve_driver.frame_io", lambda bus: io)
-
-        def frames() -> list[can.Message]:
-            out = []
-            for w in recv_all(peer):
-                if kind == "socketcan":
-                    can_id, dlc, _, data = dissect_can_frame(w)
-                    out.append(can.Message(arbitration_id=can_id, is_extended_id=False,
-                                           dlc=dlc, data=data))
-                else:
-                    out.append(unpack_message(w, check=True))
-            return out
-
-        driver = ValveDriver(ValveBusConfig(**cfg), bus=can.Bus(interface="virtual",
-                                                                channel=f"fio-{os.getpid()}"))
-        try:
-            yield driver, frames, peer, ours
-        finally:
-            driver._bus.shutdown()
-
 
 @pytest.mark.parametrize("kind", ["socketcan", "udp_multicast"])
 @settings(max_examples=60, deadline=None)
