@@ -240,8 +240,8 @@ class SetpointTx:
                 self.drv.count_tx_failure(OSError(err, os.strerror(err)))
 
     def write(self, pressures_bar: np.ndarray, gripper_bar: float = 0.0) -> bool:
-        """`ValveDriver.write` in C (tests and benchmarks; the core's cycle calls it from C).
-        False if a send failed (counted)."""
+        """`ValveDriver.write` in C, from Python (the tests; the core's cycle calls
+        softarm_tx_write from C). False if a send failed (counted)."""
         p = np.ascontiguousarray(pressures_bar, dtype=np.float64)
         if p.shape != (self.drv.cfg.n_chambers,):
             raise ValueError(f"pressures_bar has shape {p.shape}")
